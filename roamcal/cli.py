@@ -1,0 +1,98 @@
+"""The ``roamcal`` command line: a thin click layer over the library.
+
+This is the only module that knows about click. Every command calls library functions; known
+errors (:class:`~roamcal.errors.RoamcalError`) become one line on stderr and exit code 2
+(1 for a failed quality gate); ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+from rich.console import Console
+
+from roamcal import __version__
+from roamcal.errors import GateFailed, RoamcalError
+
+err_console = Console(stderr=True, highlight=False)
+console = Console(highlight=False)
+
+LOGS = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+CONFIG = click.option("--config", "-c", "config_path", type=click.Path(path_type=Path),
+                      help="YAML config naming the sensors (see README).")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="roamcal")
+@click.option("--debug", is_flag=True, help="Show tracebacks instead of one-line errors.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """Calibrate a ground vehicle's sensors and rebuild its trajectory from recorded logs."""
+    ctx.ensure_object(dict)
+    ctx.obj["debug"] = debug
+
+
+def _load_config(config_path: Path | None):  # noqa: ANN202
+    """Load the config if one was named."""
+    if config_path is None:
+        return None
+    from roamcal.config import load_config
+
+    return load_config(config_path)
+
+
+@cli.command()
+@click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), required=True,
+              help="Folder to write the log, truth.yaml, truth.csv and config.yaml into.")
+@click.option("--duration", type=float, default=120.0, show_default=True, help="Seconds.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--format", "formats", multiple=True, default=("mcap",), show_default=True,
+              type=click.Choice(["mcap", "ros1", "ros2", "csv"]),
+              help="Log format(s); repeat for several.")
+@click.option("--diff-drive", is_flag=True, help="Add differential-drive wheel rates.")
+@click.option("--gnss-outage", type=str, default=None, metavar="T0:T1",
+              help="Seconds from the start with no GNSS fixes, e.g. 60:90.")
+@click.option("--gnss-sigma", type=float, default=0.3, show_default=True, help="Metres.")
+@click.option("--name", type=str, default="drive", show_default=True,
+              help="Base name of the log files.")
+def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...],
+             diff_drive: bool, gnss_outage: str | None, gnss_sigma: float, name: str) -> None:
+    """Write a simulated drive with known ground truth and calibration."""
+    from roamcal import sim
+
+    outage = sim.parse_window(gnss_outage) if gnss_outage else None
+    opts = sim.SimOptions(duration_s=duration, seed=seed, diff_drive=diff_drive,
+                          gnss_outage_s=outage, gnss_sigma_m=gnss_sigma)
+    written = sim.simulate_to_dir(out_dir, opts, formats=formats, name=name)
+    for path in written:
+        console.print(f"wrote {path}")
+
+
+def main() -> None:
+    """Entry point: run the CLI, turning known errors into one line and an exit code."""
+    debug = "--debug" in sys.argv[1:]
+    try:
+        cli.main(standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.Abort:
+        err_console.print("roamcal: aborted")
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(2)
+    except GateFailed as exc:
+        if debug:
+            raise
+        err_console.print(f"roamcal: quality gate failed: {exc}")
+        sys.exit(1)
+    except RoamcalError as exc:
+        if debug:
+            raise
+        err_console.print(f"roamcal: error: {exc}", soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("roamcal: interrupted")
+        sys.exit(130)

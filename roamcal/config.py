@@ -1,0 +1,336 @@
+"""The YAML config: sensors, their sources, noise, initial parameters and what to estimate.
+
+The schema is a public contract (see README "Config"). :func:`load_config` validates it up front
+and raises :class:`~roamcal.errors.ConfigError` naming the file, the key path and what was
+expected, so a wrong key never surfaces later as a traceback.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from roamcal.errors import ConfigError
+from roamcal.models import SPECS
+from roamcal.stream import KIND_COLUMNS, SensorKind
+from roamcal.units import UNIT_TABLES
+
+TOP_KEYS = ("datum", "keyframe_rate", "sensors", "solver")
+SENSOR_KEYS = (
+    "kind", "topic", "file", "columns", "units", "fields", "position", "rotation_rpy",
+    "noise", "params", "estimate", "stamp", "robust", "delimiter", "msgtype",
+)
+SOLVER_KEYS = ("max_iterations", "relative_tolerance", "verbose")
+ROBUST_KERNELS = ("none", "huber", "cauchy")
+
+
+@dataclass(frozen=True)
+class Datum:
+    """Origin of the local ENU world frame (degrees, degrees, metres above the ellipsoid)."""
+
+    lat: float
+    lon: float
+    alt: float
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """One sensor's entry of the config, validated; defaults filled in by :func:`load_config`."""
+
+    name: str
+    kind: SensorKind
+    topic: str | None = None
+    file: str | None = None
+    columns: dict[str, str] = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)
+    fields: dict[str, str] = field(default_factory=dict)
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise: dict[str, float] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+    estimate: tuple[str, ...] = ()
+    stamp: str = "header"  # header | log: which time to use for ROS messages
+    robust: str = "none"  # none | huber | cauchy
+    delimiter: str | None = None  # CSV: "," or "whitespace"; None = sniff
+    msgtype: str | None = None  # expected message type of the topic, if the user names one
+
+    def param(self, name: str) -> Any:
+        """Return a parameter's initial value (config ``params:`` or the kind's default)."""
+        if name in self.params:
+            return self.params[name]
+        return SPECS[self.kind].param(name).default
+
+    @property
+    def source_label(self) -> str:
+        """Topic or file, for messages."""
+        return self.topic or self.file or self.name
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Settings of the batch solve."""
+
+    max_iterations: int = 100
+    relative_tolerance: float = 1e-6
+    verbose: bool = False
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole validated config; ``datum`` None means ``auto`` (first GNSS fix)."""
+
+    sensors: dict[str, SensorConfig]
+    datum: Datum | None = None
+    keyframe_rate: float = 10.0
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    path: str = "<config>"
+    sha256: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the effective config (defaults filled in) in the file schema."""
+        out: dict[str, Any] = {
+            "datum": "auto" if self.datum is None else self.datum.__dict__.copy(),
+            "keyframe_rate": self.keyframe_rate,
+            "solver": self.solver.__dict__.copy(),
+            "sensors": {},
+        }
+        for name, s in self.sensors.items():
+            spec = SPECS[s.kind]
+            entry: dict[str, Any] = {"kind": s.kind.value}
+            for key in ("topic", "file", "msgtype"):
+                if getattr(s, key) is not None:
+                    entry[key] = getattr(s, key)
+            for key in ("columns", "units", "fields"):
+                if getattr(s, key):
+                    entry[key] = dict(getattr(s, key))
+            entry["position"] = list(s.position)
+            entry["rotation_rpy"] = list(s.rotation_rpy)
+            entry["noise"] = {**spec.noise_defaults, **s.noise}
+            entry["params"] = {p.name: _plain(s.param(p.name)) for p in spec.params}
+            entry["estimate"] = list(s.estimate)
+            entry["stamp"] = s.stamp
+            entry["robust"] = s.robust
+            out["sensors"][name] = entry
+        return out
+
+
+def _plain(value: Any) -> Any:
+    """Turn numpy values into plain lists/floats for YAML."""
+    return np.asarray(value, dtype=float).tolist()
+
+
+class _Checker:
+    """Validate one parsed YAML document, collecting the file path for messages."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def fail(self, key: str, message: str) -> ConfigError:
+        return ConfigError(self.path, key, message)
+
+    def mapping(self, value: Any, key: str) -> dict[str, Any]:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise self.fail(key, f"expected a mapping, got {type(value).__name__} {value!r}")
+        for k in value:
+            if not isinstance(k, str):
+                raise self.fail(key, f"keys must be strings, got {k!r}")
+        return value
+
+    def number(self, value: Any, key: str, positive: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {value!r}")
+        if not np.isfinite(value) or (positive and value <= 0):
+            raise self.fail(key, f"expected a {'positive ' if positive else ''}finite number, "
+                                 f"got {value!r}")
+        return float(value)
+
+    def vector3(self, value: Any, key: str) -> tuple[float, float, float]:
+        if not isinstance(value, list | tuple) or len(value) != 3:
+            raise self.fail(key, f"expected a list of 3 numbers [x, y, z], got {value!r}")
+        x, y, z = (self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
+        return (x, y, z)
+
+    def string(self, value: Any, key: str) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(key, f"expected a non-empty string, got {value!r}")
+        return value
+
+    def unknown_keys(self, given: dict[str, Any], allowed: tuple[str, ...], key: str) -> None:
+        for k in given:
+            if k not in allowed:
+                hint = _closest(k, allowed)
+                where = f"{key}.{k}" if key else k
+                raise self.fail(where, f"unknown key{hint}; expected one of {', '.join(allowed)}")
+
+
+def _closest(word: str, options: tuple[str, ...] | list[str]) -> str:
+    """Return ' (did you mean X?)' for the nearest option, or ''."""
+    import difflib
+
+    match = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+def parse_config(doc: Any, path: str = "<config>", sha256: str = "") -> Config:
+    """Validate a parsed YAML document and return the :class:`Config` it describes."""
+    c = _Checker(path)
+    top = c.mapping(doc, "")
+    c.unknown_keys(top, TOP_KEYS, "")
+
+    datum_raw = top.get("datum", "auto")
+    datum: Datum | None = None
+    if datum_raw != "auto":
+        d = c.mapping(datum_raw, "datum")
+        if set(d) != {"lat", "lon", "alt"}:
+            raise c.fail("datum", f"expected 'auto' or {{lat, lon, alt}}, got {datum_raw!r}")
+        datum = Datum(*(c.number(d[k], f"datum.{k}") for k in ("lat", "lon", "alt")))
+        if not -90 <= datum.lat <= 90 or not -180 <= datum.lon <= 360:
+            raise c.fail("datum", f"lat must be in [-90, 90] and lon in [-180, 360] degrees, "
+                                  f"got {datum.lat}, {datum.lon}")
+
+    rate = c.number(top.get("keyframe_rate", 10.0), "keyframe_rate", positive=True)
+
+    solver_raw = c.mapping(top.get("solver"), "solver")
+    c.unknown_keys(solver_raw, SOLVER_KEYS, "solver")
+    solver = SolverConfig(
+        max_iterations=int(c.number(solver_raw.get("max_iterations", 100),
+                                    "solver.max_iterations", positive=True)),
+        relative_tolerance=c.number(solver_raw.get("relative_tolerance", 1e-6),
+                                    "solver.relative_tolerance", positive=True),
+        verbose=bool(solver_raw.get("verbose", False)),
+    )
+
+    sensors_raw = c.mapping(top.get("sensors"), "sensors")
+    if not sensors_raw:
+        raise c.fail("sensors", "expected at least one sensor (a mapping of name: {kind: ...})")
+    sensors = {name: _parse_sensor(c, name, raw) for name, raw in sensors_raw.items()}
+    return Config(sensors=sensors, datum=datum, keyframe_rate=rate, solver=solver,
+                  path=path, sha256=sha256)
+
+
+def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
+    """Validate one entry of ``sensors:``."""
+    key = f"sensors.{name}"
+    s = c.mapping(raw, key)
+    c.unknown_keys(s, SENSOR_KEYS, key)
+    if "kind" not in s:
+        raise c.fail(f"{key}.kind", f"missing; expected one of {', '.join(k.value for k in SensorKind)}")
+    try:
+        kind = SensorKind(s["kind"])
+    except ValueError:
+        kinds = tuple(k.value for k in SensorKind)
+        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{_closest(str(s['kind']), kinds)};"
+                                    f" expected one of {', '.join(kinds)}") from None
+    spec = SPECS[kind]
+    cols = KIND_COLUMNS[kind]
+
+    topic = c.string(s["topic"], f"{key}.topic") if "topic" in s else None
+    file = c.string(s["file"], f"{key}.file") if "file" in s else None
+    if topic and file:
+        raise c.fail(key, "give either topic: (a bag/MCAP source) or file: (a CSV), not both")
+
+    column_keys = ("t", *cols.all_values, *cols.variances)
+    columns = {k: c.string(v, f"{key}.columns.{k}")
+               for k, v in c.mapping(s.get("columns"), f"{key}.columns").items()}
+    c.unknown_keys(columns, column_keys, f"{key}.columns")
+    if file and columns and "t" not in columns:
+        raise c.fail(f"{key}.columns.t", "missing; name the CSV column that holds the time")
+
+    fields = {k: c.string(v, f"{key}.fields.{k}")
+              for k, v in c.mapping(s.get("fields"), f"{key}.fields").items()}
+    c.unknown_keys(fields, cols.all_values + cols.variances, f"{key}.fields")
+
+    unit_keys = (*spec.unit_keys, "t") if file else spec.unit_keys
+    units = {k: c.string(v, f"{key}.units.{k}")
+             for k, v in c.mapping(s.get("units"), f"{key}.units").items()}
+    c.unknown_keys(units, unit_keys, f"{key}.units")
+    for k, v in units.items():
+        table = UNIT_TABLES[k]
+        if v not in table:
+            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{_closest(v, list(table))}; "
+                                             f"expected one of {', '.join(table)}")
+
+    noise = c.mapping(s.get("noise"), f"{key}.noise")
+    c.unknown_keys(noise, tuple(n.name for n in spec.noise), f"{key}.noise")
+    noise_f = {k: c.number(v, f"{key}.noise.{k}", positive=True) for k, v in noise.items()}
+
+    params = c.mapping(s.get("params"), f"{key}.params")
+    c.unknown_keys(params, spec.param_names, f"{key}.params")
+    params_v: dict[str, Any] = {}
+    for pname, value in params.items():
+        pkey = f"{key}.params.{pname}"
+        if isinstance(value, dict):  # a calibration.yaml entry {value: ..., sigma: ...}
+            if "value" not in value:
+                raise c.fail(pkey, "expected a value, or a mapping with a 'value' key")
+            value = value["value"]
+        try:
+            arr = spec.param(pname).as_array(value)
+        except (ValueError, TypeError) as err:
+            raise c.fail(pkey, str(err)) from None
+        if not np.all(np.isfinite(arr)):
+            raise c.fail(pkey, f"expected finite numbers, got {value!r}")
+        params_v[pname] = arr.tolist()
+
+    est_raw = s.get("estimate", [])
+    if not isinstance(est_raw, list):
+        raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {est_raw!r}")
+    for i, p in enumerate(est_raw):
+        if p not in spec.param_names:
+            names = ", ".join(spec.param_names) or "(none: this kind has no parameters)"
+            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}"
+                                                 f"{_closest(str(p), spec.param_names)} for kind "
+                                                 f"{kind.value}; expected one of {names}")
+
+    position = c.vector3(s["position"], f"{key}.position") if "position" in s else (0.0, 0.0, 0.0)
+    rotation = (c.vector3(s["rotation_rpy"], f"{key}.rotation_rpy")
+                if "rotation_rpy" in s else (0.0, 0.0, 0.0))
+    if kind == SensorKind.IMU and "rotation_rpy" not in params_v:
+        params_v["rotation_rpy"] = list(rotation)
+    if kind == SensorKind.GNSS and "lever_arm" not in params_v:
+        params_v["lever_arm"] = list(position)
+
+    stamp = s.get("stamp", "header")
+    if stamp not in ("header", "log"):
+        raise c.fail(f"{key}.stamp", f"expected 'header' or 'log', got {stamp!r}")
+    robust = s.get("robust", "huber" if kind == SensorKind.GNSS else "none")
+    if robust not in ROBUST_KERNELS:
+        raise c.fail(f"{key}.robust", f"expected one of {', '.join(ROBUST_KERNELS)}, got {robust!r}")
+    delimiter = s.get("delimiter")
+    if delimiter is not None and delimiter not in (",", ";", "\t", "whitespace"):
+        raise c.fail(f"{key}.delimiter", f"expected ',', ';', a tab or 'whitespace', got {delimiter!r}")
+    msgtype = c.string(s["msgtype"], f"{key}.msgtype") if "msgtype" in s else None
+
+    return SensorConfig(
+        name=name, kind=kind, topic=topic, file=file, columns=columns, units=units, fields=fields,
+        position=position, rotation_rpy=rotation, noise=noise_f, params=params_v,
+        estimate=tuple(est_raw), stamp=stamp, robust=robust, delimiter=delimiter, msgtype=msgtype,
+    )
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a YAML config file."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except OSError as err:
+        raise ConfigError(str(p), "", f"cannot read the config ({err.strerror})") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ConfigError(str(p), "", f"not valid YAML{where}: {problem}") from None
+    return parse_config(doc, str(p), hashlib.sha256(text).hexdigest())
+
+
+def dump_config(config: Config) -> str:
+    """Return the effective config as YAML text (for ``config.used.yaml``)."""
+    return yaml.safe_dump(config.to_dict(), sort_keys=False)

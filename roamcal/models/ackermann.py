@@ -1,0 +1,26 @@
+"""Ackermann (bicycle) odometer: v = k_speed·z_speed, ω = v·tan(k_steer·z_steer + ψ)/L.
+
+The sensor frame sits at the rear-axle midpoint, x forward; lateral and vertical velocity are
+zero pseudo-measurements with their own sigmas.
+"""
+
+from __future__ import annotations
+
+from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+
+SPEC = ModelSpec(
+    kind="ackermann",
+    params=(
+        ParamSpec("k_speed", (), "m/s per raw unit", 1.0, 0.5, "speed gain"),
+        ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain"),
+        ParamSpec("steer_offset", (), "rad", 0.0, 0.1, "steering offset ψ"),
+        ParamSpec("wheelbase", (), "m", 1.0, 0.5, "wheelbase L"),
+    ),
+    noise=(
+        NoiseSpec("speed", "m/s", 0.05, "forward speed sigma"),
+        NoiseSpec("yaw_rate", "rad/s", 0.02, "yaw rate sigma"),
+        NoiseSpec("lateral", "m/s", 0.05, "lateral velocity pseudo-measurement sigma"),
+        NoiseSpec("vertical", "m/s", 0.1, "vertical velocity pseudo-measurement sigma"),
+    ),
+    unit_keys=("speed", "steer"),
+)

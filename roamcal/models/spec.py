@@ -1,0 +1,78 @@
+"""What each sensor kind's model declares: its calibration parameters and noise settings.
+
+Each ``models/<kind>.py`` holds one :class:`ModelSpec` (parameters with shapes, units and
+defaults; noise keys with defaults) next to the factor that uses them. The config validator and
+the calibration writer read these specs, so names live in one place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One calibration parameter: name, shape, unit, default value and default prior sigma."""
+
+    name: str
+    shape: tuple[int, ...]
+    unit: str
+    default: Any
+    prior_sigma: Any
+    doc: str = ""
+
+    def as_array(self, value: Any) -> np.ndarray:
+        """Return a value as a float64 array of this parameter's shape (ValueError if not)."""
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.shape != self.shape:
+            if arr.size == int(np.prod(self.shape)) and arr.ndim == 1 and len(self.shape) == 2:
+                return arr.reshape(self.shape)
+            want = "a number" if self.shape == () else f"shape {list(self.shape)}"
+            raise ValueError(f"expected {want}, got {np.asarray(value).tolist()!r}")
+        return arr
+
+    @property
+    def size(self) -> int:
+        """Number of scalar elements."""
+        return int(np.prod(self.shape)) if self.shape else 1
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """One noise setting: name, unit and default value (a sigma unless the unit says otherwise)."""
+
+    name: str
+    unit: str
+    default: float
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A sensor kind's parameters and noise settings, plus the ``units:`` keys it accepts."""
+
+    kind: str
+    params: tuple[ParamSpec, ...]
+    noise: tuple[NoiseSpec, ...]
+    unit_keys: tuple[str, ...] = ()
+    doc: str = ""
+
+    def param(self, name: str) -> ParamSpec:
+        """Return the named parameter's spec (KeyError if the kind has none of that name)."""
+        for p in self.params:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Names of all parameters."""
+        return tuple(p.name for p in self.params)
+
+    @property
+    def noise_defaults(self) -> dict[str, float]:
+        """Noise settings with their defaults."""
+        return {n.name: n.default for n in self.noise}

@@ -1,0 +1,271 @@
+"""The measurement stream: the one in-memory form every importer produces and the graph consumes.
+
+A :class:`MeasurementStream` maps sensor names to :class:`SensorData`. Each holds the sensor's
+kind, where it came from, and a time-sorted columnar table (a pandas DataFrame): column ``t_ns``
+(int64, nanoseconds since the Unix epoch, or since the start of a CSV file's own clock) followed
+by float64 value columns and optional float64 variance columns. Units are SI unless stated.
+
+Columns of every kind (required values; optional values; optional variances ``var_*``):
+
+========== ================================================= =========================================
+kind       values                                            optional
+========== ================================================= =========================================
+imu        gyro_x gyro_y gyro_z [rad/s],                     qw qx qy qz (orientation, if published);
+           accel_x accel_y accel_z [m/s^2] (specific force,  var_gyro_x..z [(rad/s)^2],
+           sensor frame)                                     var_accel_x..z [(m/s^2)^2]
+gnss       lat lon [deg] alt [m, ellipsoid]  — or —          status (sensor_msgs/NavSatStatus);
+           x y z [m, local ENU at the datum]                 var_e var_n var_u [m^2] (ENU)
+magnetometer mag_x mag_y mag_z [unit of the source:          var_mag_x..z
+           tesla for sensor_msgs/MagneticField, or the
+           config's ``units.mag``]
+ackermann  speed steer [raw units of the vehicle, e.g. PLC   var_speed var_steer
+           counts; ``units.steer: deg`` converts to rad]
+diff_drive wheel_left wheel_right [rad/s wheel rates]        var_wheel_left var_wheel_right
+odometry   vx vy vz [m/s] wx wy wz [rad/s] (body twist)      x y z qw qx qy qz (pose, if published);
+                                                             var_vx..var_wz
+pose       x y z [m] qw qx qy qz                             var_x var_y var_z var_roll var_pitch
+                                                             var_yaw [m^2, rad^2]
+========== ================================================= =========================================
+
+Quaternions are Hamilton, scalar first. Vectors are in the sensor's own frame unless named as
+world (ENU). The stream also carries a :class:`DropReport` of what importers removed and why.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+import pandas as pd
+
+
+class SensorKind(str, Enum):
+    """The sensor kinds roamcal models; values are the config's ``kind:`` strings."""
+
+    IMU = "imu"
+    GNSS = "gnss"
+    MAGNETOMETER = "magnetometer"
+    ACKERMANN = "ackermann"
+    DIFF_DRIVE = "diff_drive"
+    ODOMETRY = "odometry"
+    POSE = "pose"
+
+
+@dataclass(frozen=True)
+class KindColumns:
+    """The columns a kind's table holds: required value sets (any one of them), optional ones."""
+
+    required: tuple[tuple[str, ...], ...]
+    optional: tuple[str, ...] = ()
+    variances: tuple[str, ...] = ()
+
+    @property
+    def all_values(self) -> tuple[str, ...]:
+        """Every value column this kind may hold, required ones first."""
+        seen: list[str] = []
+        for group in (*self.required, self.optional):
+            seen.extend(c for c in group if c not in seen)
+        return tuple(seen)
+
+
+_XYZ = ("x", "y", "z")
+_QUAT = ("qw", "qx", "qy", "qz")
+
+KIND_COLUMNS: dict[SensorKind, KindColumns] = {
+    SensorKind.IMU: KindColumns(
+        required=(("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),),
+        optional=_QUAT,
+        variances=tuple(f"var_{a}_{x}" for a in ("gyro", "accel") for x in _XYZ),
+    ),
+    SensorKind.GNSS: KindColumns(
+        required=(("lat", "lon", "alt"), _XYZ),
+        optional=("status",),
+        variances=("var_e", "var_n", "var_u"),
+    ),
+    SensorKind.MAGNETOMETER: KindColumns(
+        required=(("mag_x", "mag_y", "mag_z"),), variances=("var_mag_x", "var_mag_y", "var_mag_z")
+    ),
+    SensorKind.ACKERMANN: KindColumns(
+        required=(("speed", "steer"),), variances=("var_speed", "var_steer")
+    ),
+    SensorKind.DIFF_DRIVE: KindColumns(
+        required=(("wheel_left", "wheel_right"),),
+        variances=("var_wheel_left", "var_wheel_right"),
+    ),
+    SensorKind.ODOMETRY: KindColumns(
+        required=(("vx", "vy", "vz", "wx", "wy", "wz"),),
+        optional=(*_XYZ, *_QUAT),
+        variances=("var_vx", "var_vy", "var_vz", "var_wx", "var_wy", "var_wz"),
+    ),
+    SensorKind.POSE: KindColumns(
+        required=((*_XYZ, *_QUAT),),
+        variances=("var_x", "var_y", "var_z", "var_roll", "var_pitch", "var_yaw"),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where a sensor's data came from: file, topic inside it (None for CSV), message type."""
+
+    file: str
+    topic: str | None = None
+    msgtype: str | None = None
+
+    def __str__(self) -> str:
+        return f"{self.file} [{self.topic}]" if self.topic else self.file
+
+
+@dataclass
+class DropCounts:
+    """What an importer removed or fixed for one sensor, for the terminal and the reports."""
+
+    read: int = 0
+    nonfinite: int = 0
+    no_fix: int = 0
+    duplicate_stamps: int = 0
+    out_of_order: int = 0
+    default_covariance: int = 0
+    log_time_used: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """Return the counts as a plain dict (for JSON reports)."""
+        return dict(self.__dict__)
+
+
+@dataclass
+class SensorData:
+    """One sensor's measurements: kind, source and a time-sorted table (see module docstring)."""
+
+    name: str
+    kind: SensorKind
+    table: pd.DataFrame
+    source: Source
+    drops: DropCounts = field(default_factory=DropCounts)
+    warnings: list[str] = field(default_factory=list)
+    units: dict[str, str] = field(default_factory=dict)  # e.g. {"mag": "T"}: non-SI columns
+
+    def __post_init__(self) -> None:
+        self.table = normalize_table(self.kind, self.table, self.name)
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        """Timestamps, int64 nanoseconds."""
+        return self.table["t_ns"].to_numpy()
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Timestamps in float seconds (loses sub-microsecond precision at epoch scale)."""
+        return self.t_ns.astype(np.float64) * 1e-9
+
+    def values(self, *columns: str) -> np.ndarray:
+        """Return the named columns as one float64 array of shape (n, len(columns))."""
+        return self.table.loc[:, list(columns)].to_numpy(dtype=np.float64)
+
+    def has(self, *columns: str) -> bool:
+        """Tell whether the table holds all the named columns."""
+        return all(c in self.table.columns for c in columns)
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    @property
+    def span_s(self) -> float:
+        """Time from first to last sample, seconds."""
+        t = self.t_ns
+        return float(t[-1] - t[0]) * 1e-9 if len(t) > 1 else 0.0
+
+    @property
+    def rate_hz(self) -> float:
+        """Mean sample rate, Hz (0 for fewer than two samples)."""
+        span = self.span_s
+        return (len(self) - 1) / span if span > 0 else 0.0
+
+
+def normalize_table(kind: SensorKind, table: pd.DataFrame, name: str = "") -> pd.DataFrame:
+    """Check a kind's columns, cast dtypes and sort by time (stable, so equal stamps keep order).
+
+    Raises ValueError naming the sensor when a required column set is missing: that is a bug in
+    an importer, not bad user input, since importers build tables from the kind's column lists.
+    """
+    spec = KIND_COLUMNS[kind]
+    if "t_ns" not in table.columns:
+        raise ValueError(f"sensor {name!r}: table has no t_ns column")
+    if not any(all(c in table.columns for c in group) for group in spec.required):
+        wanted = " or ".join("/".join(g) for g in spec.required)
+        raise ValueError(f"sensor {name!r} ({kind.value}): table needs columns {wanted}")
+    allowed = {"t_ns", *spec.all_values, *spec.variances}
+    extra = [c for c in table.columns if c not in allowed]
+    if extra:
+        raise ValueError(f"sensor {name!r} ({kind.value}): unknown columns {extra}")
+    out = table.astype({c: np.float64 for c in table.columns if c != "t_ns"})
+    out["t_ns"] = out["t_ns"].astype(np.int64)
+    if len(out) > 1 and not out["t_ns"].is_monotonic_increasing:
+        out = out.sort_values("t_ns", kind="stable")
+    return out.reset_index(drop=True)
+
+
+def count_order_problems(t_ns: np.ndarray) -> tuple[int, int]:
+    """Count (out_of_order, duplicate) stamps in arrival order, before sorting."""
+    if len(t_ns) < 2:
+        return 0, 0
+    d = np.diff(t_ns)
+    return int(np.count_nonzero(d < 0)), int(np.count_nonzero(d == 0))
+
+
+@dataclass
+class MeasurementStream(Mapping[str, SensorData]):
+    """All sensors of one run, by name; several logs merge into one stream."""
+
+    sensors: dict[str, SensorData] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> SensorData:
+        return self.sensors[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.sensors)
+
+    def __len__(self) -> int:
+        return len(self.sensors)
+
+    def add(self, data: SensorData) -> None:
+        """Add a sensor, or append to one of the same name and kind (merging logs)."""
+        old = self.sensors.get(data.name)
+        if old is None:
+            self.sensors[data.name] = data
+            return
+        if old.kind != data.kind:
+            raise ValueError(
+                f"sensor {data.name!r} is {old.kind.value} in {old.source} "
+                f"but {data.kind.value} in {data.source}"
+            )
+        merged = pd.concat([old.table, data.table], ignore_index=True)
+        for key, value in data.drops.as_dict().items():
+            setattr(old.drops, key, getattr(old.drops, key) + value)
+        old.warnings.extend(data.warnings)
+        old.table = normalize_table(old.kind, merged, old.name)
+
+    def of_kind(self, kind: SensorKind) -> list[SensorData]:
+        """Return the sensors of one kind, in insertion order."""
+        return [s for s in self.sensors.values() if s.kind == kind]
+
+    @property
+    def t0_ns(self) -> int:
+        """Earliest stamp over all sensors."""
+        return min(int(s.t_ns[0]) for s in self.sensors.values() if len(s))
+
+    @property
+    def t1_ns(self) -> int:
+        """Latest stamp over all sensors."""
+        return max(int(s.t_ns[-1]) for s in self.sensors.values() if len(s))
+
+    @property
+    def n_messages(self) -> int:
+        """Total number of samples over all sensors."""
+        return sum(len(s) for s in self.sensors.values())
+
+    def memory_bytes(self) -> int:
+        """Memory held by all tables (deep), bytes."""
+        return int(sum(s.table.memory_usage(deep=True).sum() for s in self.sensors.values()))
