@@ -1,13 +1,17 @@
 """Unit names the config accepts and their factors to roamcal's internal units.
 
-Internal units: rad/s, m/s^2, rad, m, s. Magnetic fields convert to tesla only when the config
-asks (``units: {mag: uT}`` keeps raw numbers in uT; see :data:`FIELD_UNITS`), because the
-magnetometer model is scale-free and calibration.yaml states the unit it was solved in.
+Internal units: rad/s, m/s^2, rad, m, s (times: int64 ns). Magnetic fields are never converted:
+importers keep the reading's unit (tesla for sensor_msgs/MagneticField, ``units.mag`` for a CSV)
+and record it in ``SensorData.units``, because the magnetometer model is scale-free and
+calibration.yaml states the unit it was solved in (:func:`field_factor` converts on request).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
+
+import numpy as np
 
 from roamcal.errors import RoamcalError
 
@@ -53,3 +57,81 @@ def factor(key: str, unit: str) -> float:
 def field_factor(from_unit: str, to_unit: str) -> float:
     """Return the multiplier converting a magnetic field value between two field units."""
     return FIELD_UNITS[from_unit] / FIELD_UNITS[to_unit]
+
+
+#: Spellings seen in CSV headers (``Gyroscope X (°/s)``) mapped to the names above.
+ALIASES: dict[str, str] = {
+    "dps": "deg/s", "°/s": "deg/s", "deg/sec": "deg/s", "degree/s": "deg/s",
+    "degrees/s": "deg/s", "rad/sec": "rad/s", "rps": "rad/s",
+    "m/s²": "m/s^2", "m/s/s": "m/s^2", "m/sec^2": "m/s^2", "ms^-2": "m/s^2", "m s^-2": "m/s^2",
+    "µT": "uT", "μT": "uT", "microtesla": "uT", "nanotesla": "nT", "Gauss": "gauss",
+    "gs": "gauss", "degrees": "deg", "degree": "deg", "°": "deg", "radians": "rad",
+    "sec": "s", "secs": "s", "seconds": "s", "msec": "ms", "usec": "us", "µs": "us",
+    "μs": "us", "nsec": "ns", "kph": "km/h", "kmh": "km/h", "m/sec": "m/s", "meters": "m",
+    "metres": "m",
+}
+
+#: Default unit of each ``units:`` key when neither the config nor the CSV header names one.
+DEFAULT_UNITS: dict[str, str] = {
+    "gyro": "rad/s", "accel": "m/s^2", "steer": "raw", "speed": "raw", "wheel": "rad/s",
+    "yaw_rate": "rad/s", "position": "m", "t": "s",
+}
+
+#: Per kind, which ``units:`` key scales each stream column (variances scale by its square).
+#: Magnetometer columns are listed but never converted (see module docstring).
+COLUMN_UNIT_KEYS: dict[str, dict[str, str]] = {
+    "imu": {f"{p}{a}_{x}": a for a in ("gyro", "accel") for x in "xyz" for p in ("", "var_")},
+    "gnss": {c: "position" for c in ("x", "y", "z", "alt", "var_e", "var_n", "var_u")},
+    "magnetometer": {f"{p}mag_{x}": "mag" for x in "xyz" for p in ("", "var_")},
+    "ackermann": {c: k for k in ("speed", "steer") for c in (k, f"var_{k}")},
+    "diff_drive": {f"{p}wheel_{s}": "wheel" for s in ("left", "right") for p in ("", "var_")},
+    "odometry": {
+        **{f"{p}v{x}": "speed" for x in "xyz" for p in ("", "var_")},
+        **{f"{p}w{x}": "yaw_rate" for x in "xyz" for p in ("", "var_")},
+    },
+    "pose": {},
+}
+
+
+def canonical(key: str, unit: str) -> str | None:
+    """Return the table spelling of a unit for ``units.<key>``, or None if it is not one."""
+    table = UNIT_TABLES.get(key, {})
+    for cand in (unit, unit.strip(), ALIASES.get(unit.strip(), "")):
+        if cand in table:
+            return cand
+    low = unit.strip().lower()
+    for name in table:
+        if name.lower() == low:
+            return name
+    return None
+
+
+def column_factors(kind: str, units: Mapping[str, str], columns: Iterable[str]) -> dict[str, float]:
+    """Return the multiplier of each stream column of a kind for the given ``units:`` mapping.
+
+    Columns without a unit key, and magnetometer columns (kept in their own unit), get 1.0;
+    variance columns (``var_*``) get the square of their value column's factor.
+    """
+    keys = COLUMN_UNIT_KEYS.get(kind, {})
+    out: dict[str, float] = {}
+    for col in columns:
+        key = keys.get(col)
+        if key is None or key == "mag":
+            out[col] = 1.0
+            continue
+        f = factor(key, units.get(key, DEFAULT_UNITS[key]))
+        out[col] = f * f if col.startswith("var_") else f
+    return out
+
+
+def to_ns(values: np.ndarray, unit: str) -> np.ndarray:
+    """Convert times in ``unit`` (s, ms, us, ns) to int64 nanoseconds.
+
+    Integer input is multiplied exactly (no float round trip), so nanosecond stamps at epoch
+    scale keep every digit; float input is rounded to the nearest nanosecond.
+    """
+    scale = factor("t", unit)
+    arr = np.asarray(values)
+    if np.issubdtype(arr.dtype, np.integer):
+        return arr.astype(np.int64) * np.int64(scale)
+    return np.rint(arr.astype(np.float64) * scale).astype(np.int64)
