@@ -1,12 +1,52 @@
-"""Magnetometer model (ROAMFREE's vector field): z = M·R_Sᵀ·h + s.
+"""Magnetometer model (ROAMFREE's vector field): z = M·R_Sᵀ·h + s, as vectorised GTSAM factors.
 
-M is the soft-iron matrix, s the hard-iron offset, h the local field in world ENU. Values keep
-the reading's unit (tesla for sensor_msgs/MagneticField) unless ``units.mag`` says otherwise.
+M is the soft-iron matrix, s the hard-iron offset, h the local field in world ENU; R_S is the
+sensor's orientation in the world, R_S = R_WB(t)·R_BS. Values keep the reading's unit (tesla for
+sensor_msgs/MagneticField, or the config's ``units.mag``); :func:`default_sigma` converts the
+kind's tesla default into that unit.
+
+A reading is used at its own time: R_WB(t) = R_WB(k)·ΔR(k→t), where k is the keyframe at or
+before t and ΔR the body rotation from the keyframe to the reading, integrated from the gyro
+(:func:`gyro_delta_rotations`, with a fixed nominal bias: a bias error b over an interval Δt
+rotates by |b|·Δt, 1e-4 rad for 1e-3 rad/s over 0.1 s) or interpolated between initial keyframe
+rotations (:func:`slerp_delta_rotations`). ΔR is a constant of the factor, so the factor touches
+only keyframe rotations and the estimated parameters.
+
+One :class:`gtsam.CustomFactor` holds a whole chunk of readings (several keyframes' worth,
+``chunk`` readings at most) and evaluates them with numpy, so a 50 Hz magnetometer costs a few
+Python calls per iteration, not one per sample.
+
+Builder for the graph code::
+
+    add_magnetometer_factors(
+        graph,                 # gtsam.NonlinearFactorGraph to add to
+        rot_keys,              # sequence of keys, one per keyframe (Rot3 or Pose3 values)
+        kf_index,              # (n,) int: the keyframe each reading attaches to
+        delta_R,               # (n, 3, 3): body rotation from that keyframe to the reading
+        readings,              # (n, 3): z, in the reading's unit
+        sigma,                 # float, (3,) or (n, 3): reading sigma, same unit
+        params=MagParams(...), # keys of estimated s, M (9-vector, row-major), h; fixed values
+        R_BS=np.eye(3),        # magnetometer orientation in the body frame
+        pose_keys=False,       # True when rot_keys hold Pose3 (Jacobian 3×6, rotation first)
+        chunk=256,             # readings per factor at most
+        robust_k=None,         # Huber threshold on each reading's whitened norm, or None
+    ) -> list[MagChunk]        # the chunks (keep them to compute residuals)
+
+Parameter values live in the gtsam.Values as plain vectors (``values.insert(key, vec)``,
+read with ``atVector``): s and h length 3, M length 9 row-major.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import gtsam
+import numpy as np
+
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.units import FIELD_UNITS
 
 _EYE = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
@@ -20,3 +60,367 @@ SPEC = ModelSpec(
     noise=(NoiseSpec("mag", "field unit", 1.0e-7, "reading sigma, in the reading's unit"),),
     unit_keys=("mag",),
 )
+
+#: The noise default above is in tesla; :func:`default_sigma` scales it to the reading's unit.
+SPEC_NOISE_UNIT = "T"
+
+
+def default_sigma(unit: str, configured: float | None = None) -> float:
+    """Return the reading sigma in the reading's unit: the configured one, else 1e-7 T converted."""
+    if configured is not None:
+        return float(configured)
+    scale = FIELD_UNITS.get(unit, 1.0)
+    return SPEC.noise_defaults["mag"] * FIELD_UNITS[SPEC_NOISE_UNIT] / scale
+
+
+def prior_sigmas(field_norm: float) -> dict[str, np.ndarray]:
+    """Return weak prior sigmas of s, M, h for a field of this norm (in the reading's unit).
+
+    The spec's "field unit" sigmas are read as fractions of the field norm, so the same prior
+    holds whether readings are in tesla or microtesla.
+    """
+    return {
+        "hard_iron": np.asarray(SPEC.param("hard_iron").prior_sigma, float) * field_norm,
+        "soft_iron": np.asarray(SPEC.param("soft_iron").prior_sigma, float).reshape(9),
+        "field": np.asarray(SPEC.param("field").prior_sigma, float) * field_norm,
+    }
+
+
+@dataclass(frozen=True)
+class MagParams:
+    """Keys of the estimated parameters (None = fixed) and the fixed values of the others."""
+
+    hard_iron_key: int | None = None
+    soft_iron_key: int | None = None
+    field_key: int | None = None
+    hard_iron: np.ndarray | None = None  # (3,) used when hard_iron_key is None
+    soft_iron: np.ndarray | None = None  # (3, 3) used when soft_iron_key is None
+    field: np.ndarray | None = None  # (3,) used when field_key is None
+
+    def param_keys(self) -> list[int]:
+        """Return the estimated parameter keys in factor order: s, M, h."""
+        return [k for k in (self.hard_iron_key, self.soft_iron_key, self.field_key)
+                if k is not None]
+
+    def values_from(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (s, M, h) from the graph values, or the fixed ones."""
+        s = (values.atVector(self.hard_iron_key) if self.hard_iron_key is not None
+             else _fixed(self.hard_iron, "hard_iron", (3,)))
+        m = (values.atVector(self.soft_iron_key).reshape(3, 3) if self.soft_iron_key is not None
+             else _fixed(self.soft_iron, "soft_iron", (3, 3)))
+        h = (values.atVector(self.field_key) if self.field_key is not None
+             else _fixed(self.field, "field", (3,)))
+        return np.asarray(s, float), np.asarray(m, float), np.asarray(h, float)
+
+
+def _fixed(value: np.ndarray | None, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    if value is None:
+        raise ValueError(f"magnetometer {name} is neither estimated nor given a fixed value")
+    return np.asarray(value, float).reshape(shape)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Return the skew matrices [v]× of vectors (..., 3) as (..., 3, 3)."""
+    v = np.asarray(v, float)
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+@dataclass
+class MagChunk:
+    """One factor's readings: keyframe keys touched, per-reading constants and noise."""
+
+    keys: list[int]  # distinct keyframe keys, factor order
+    local: np.ndarray  # (n,) index into keys of each reading's keyframe
+    c: np.ndarray  # (n, 3, 3): R_BSᵀ·ΔRᵀ, so that w = c·R_kᵀ·h
+    z: np.ndarray  # (n, 3)
+    sigma: np.ndarray  # (n, 3)
+    rows: np.ndarray  # (n,) index of each reading in the builder's input
+    robust_k: float | None = None
+
+
+def predict(chunk: MagChunk, rots: np.ndarray, s: np.ndarray, m: np.ndarray,
+            h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (prediction (n,3), u = R_kᵀh per keyframe (K,3), w = R_Sᵀh per reading (n,3))."""
+    u = np.einsum("kba,b->ka", rots, h)
+    w = np.einsum("nab,nb->na", chunk.c, u[chunk.local])
+    return w @ m.T + s, u, w
+
+
+def chunk_error(chunk: MagChunk, rots: np.ndarray, s: np.ndarray, m: np.ndarray,
+                h: np.ndarray) -> np.ndarray:
+    """Return prediction − reading, (n, 3), in the reading's unit."""
+    pred, _, _ = predict(chunk, rots, s, m, h)
+    return pred - chunk.z
+
+
+def huber_scale(whitened: np.ndarray, k: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-reading (error scale, Jacobian scale) of a Huber kernel on whitened norms."""
+    n = len(whitened)
+    if k is None:
+        return np.ones(n), np.ones(n)
+    r = np.linalg.norm(whitened, axis=1)
+    big = r > k
+    err = np.ones(n)
+    jac = np.ones(n)
+    rb = r[big]
+    err[big] = np.sqrt(np.maximum(2.0 * k * rb - k * k, 0.0)) / rb
+    jac[big] = np.sqrt(k / rb)
+    return err, jac
+
+
+def _evaluate(chunk: MagChunk, params: MagParams, pose_keys: bool,
+              this: gtsam.CustomFactor, values: gtsam.Values,
+              jacobians: list[np.ndarray] | None) -> np.ndarray:
+    """Whitened stacked error of one chunk, with Jacobians when asked."""
+    if pose_keys:
+        rots = np.array([values.atPose3(k).rotation().matrix() for k in chunk.keys])
+    else:
+        rots = np.array([values.atRot3(k).matrix() for k in chunk.keys])
+    s, m, h = params.values_from(values)
+    pred, u, w = predict(chunk, rots, s, m, h)
+    white = (pred - chunk.z) / chunk.sigma
+    e_scale, j_scale = huber_scale(white, chunk.robust_k)
+    if jacobians is not None:
+        n = len(chunk.z)
+        inv = (j_scale[:, None] / chunk.sigma)[:, :, None]  # (n, 3, 1) row scaling
+        a = np.einsum("ab,nbc->nac", m, chunk.c)  # M·R_BSᵀ·ΔRᵀ
+        d_rot = np.einsum("nab,nbc->nac", a, skew(u[chunk.local]))  # A·[u_k]×
+        i = 0
+        width = 6 if pose_keys else 3
+        for j in range(len(chunk.keys)):
+            jac = np.zeros((n, 3, width))
+            sel = chunk.local == j
+            jac[sel, :, :3] = d_rot[sel]
+            jacobians[i] = (jac * inv).reshape(3 * n, width)
+            i += 1
+        if params.hard_iron_key is not None:
+            jacobians[i] = (np.broadcast_to(np.eye(3), (n, 3, 3)) * inv).reshape(3 * n, 3)
+            i += 1
+        if params.soft_iron_key is not None:
+            jm = np.zeros((n, 3, 9))
+            for r in range(3):
+                jm[:, r, 3 * r:3 * r + 3] = w
+            jacobians[i] = (jm * inv).reshape(3 * n, 9)
+            i += 1
+        if params.field_key is not None:
+            jh = np.einsum("nab,ncb->nac", a, rots[chunk.local])  # A·R_kᵀ
+            jacobians[i] = (jh * inv).reshape(3 * n, 3)
+    return (white * e_scale[:, None]).reshape(-1)
+
+
+def make_chunks(rot_keys: Sequence[int], kf_index: np.ndarray, delta_r: np.ndarray,
+                readings: np.ndarray, sigma: float | np.ndarray, r_bs: np.ndarray,
+                chunk: int = 256, robust_k: float | None = None) -> list[MagChunk]:
+    """Split readings into chunks of whole keyframes (at most ``chunk`` readings each)."""
+    n = len(readings)
+    kf_index = np.asarray(kf_index, dtype=np.int64)
+    z = np.asarray(readings, float).reshape(n, 3)
+    sig = np.broadcast_to(np.asarray(sigma, float), (n, 3)).astype(float)
+    ok = np.all(np.isfinite(z), axis=1) & np.all(sig > 0, axis=1)
+    order = np.flatnonzero(ok)[np.argsort(kf_index[ok], kind="stable")]
+    c_all = np.einsum("ba,ncb->nac", np.asarray(r_bs, float), np.asarray(delta_r, float))
+    chunks: list[MagChunk] = []
+    start = 0
+    while start < len(order):
+        stop = min(start + chunk, len(order))
+        # extend or cut to a keyframe boundary so one keyframe's readings stay together
+        if stop < len(order):
+            kf_last = kf_index[order[stop - 1]]
+            cut = stop
+            while cut > start and kf_index[order[cut - 1]] == kf_last:
+                cut -= 1
+            stop = cut if cut > start else stop
+        rows = order[start:stop]
+        kfs, local = np.unique(kf_index[rows], return_inverse=True)
+        chunks.append(MagChunk(keys=[int(rot_keys[k]) for k in kfs], local=local,
+                               c=c_all[rows], z=z[rows], sigma=sig[rows], rows=rows,
+                               robust_k=robust_k))
+        start = stop
+    return chunks
+
+
+def add_magnetometer_factors(
+    graph: gtsam.NonlinearFactorGraph, rot_keys: Sequence[int], kf_index: np.ndarray,
+    delta_R: np.ndarray, readings: np.ndarray, sigma: float | np.ndarray, *,
+    params: MagParams, R_BS: np.ndarray | None = None, pose_keys: bool = False,
+    chunk: int = 256, robust_k: float | None = None,
+) -> list[MagChunk]:
+    """Add chunked magnetometer factors z = M·(R_k·ΔR·R_BS)ᵀ·h + s to ``graph``; return chunks."""
+    r_bs = np.eye(3) if R_BS is None else np.asarray(R_BS, float)
+    chunks = make_chunks(rot_keys, kf_index, delta_R, readings, sigma, r_bs, chunk, robust_k)
+    for ch in chunks:
+        graph.add(make_factor(ch, params, pose_keys))
+    return chunks
+
+
+def make_factor(ch: MagChunk, params: MagParams, pose_keys: bool = False) -> gtsam.CustomFactor:
+    """Return the CustomFactor of one chunk (unit noise: the error comes whitened)."""
+    keys = gtsam.KeyVector([*ch.keys, *params.param_keys()])
+    noise = gtsam.noiseModel.Unit.Create(3 * len(ch.z))
+    return gtsam.CustomFactor(noise, keys, partial(_evaluate, ch, params, pose_keys))
+
+
+def chunk_residuals(chunks: Sequence[MagChunk], params: MagParams, values: gtsam.Values,
+                    pose_keys: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Return (rows, prediction − reading) of all chunks' readings at ``values``."""
+    rows, errs = [], []
+    s, m, h = params.values_from(values)
+    for ch in chunks:
+        if pose_keys:
+            rots = np.array([values.atPose3(k).rotation().matrix() for k in ch.keys])
+        else:
+            rots = np.array([values.atRot3(k).matrix() for k in ch.keys])
+        rows.append(ch.rows)
+        errs.append(chunk_error(ch, rots, s, m, h))
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    return np.concatenate(rows), np.concatenate(errs)
+
+
+# --- rotations at reading times ---------------------------------------------------------------
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternion arrays (..., 4), scalar first."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Quaternions of rotation vectors (..., 3)."""
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 0, angle, 1.0), 0.5)
+    return np.concatenate([np.cos(half), rotvec * k], axis=-1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4), scalar first."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
+                   t_query: np.ndarray) -> np.ndarray:
+    """Return quaternions Q(t_query) of the body integrated from the first gyro sample.
+
+    Each sample's rate holds until the next sample (zero-order hold). The running product is a
+    log-depth parallel prefix scan, so an hour at 100 Hz takes a few vectorised passes.
+    """
+    t_s = np.asarray(t_s, float)
+    omega = np.asarray(gyro, float) - np.asarray(bias, float)
+    dt = np.diff(t_s, append=t_s[-1])
+    steps = _quat_exp(omega * dt[:, None])
+    # Q_j = step_0 · step_1 ··· step_{j-1}; prefix product (associative, order kept)
+    prefix = np.concatenate([np.array([[1.0, 0, 0, 0]]), steps[:-1]], axis=0)
+    shift = 1
+    n = len(prefix)
+    while shift < n:
+        prefix[shift:] = _quat_mul(prefix[:-shift].copy(), prefix[shift:])
+        shift *= 2
+    prefix /= np.linalg.norm(prefix, axis=1, keepdims=True)
+    j = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 1)
+    partial_step = _quat_exp(omega[j] * (np.asarray(t_query, float) - t_s[j])[:, None])
+    return _quat_mul(prefix[j], partial_step)
+
+
+def keyframe_index(t_kf: np.ndarray, t_read: np.ndarray) -> np.ndarray:
+    """Return the index of the keyframe at or before each reading (clipped to the ends)."""
+    return np.clip(np.searchsorted(t_kf, t_read, side="right") - 1, 0, len(t_kf) - 1)
+
+
+def gyro_delta_rotations(t_kf: np.ndarray, t_gyro: np.ndarray, gyro: np.ndarray,
+                         bias: np.ndarray, t_read: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (keyframe index, ΔR (n,3,3)) of each reading, from the bias-corrected gyro.
+
+    Times in seconds on one clock (subtract a common origin before converting from ns).
+    """
+    idx = keyframe_index(t_kf, t_read)
+    q_kf = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_kf, float))
+    q_rd = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_read, float))
+    conj = q_kf[idx] * np.array([1.0, -1.0, -1.0, -1.0])
+    return idx, quat_to_matrix(_quat_mul(conj, q_rd))
+
+
+def slerp_delta_rotations(t_kf: np.ndarray, rots_kf: np.ndarray,
+                          t_read: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (keyframe index, ΔR) interpolating initial keyframe rotations (no gyro at hand)."""
+    from scipy.spatial.transform import Rotation
+
+    idx = keyframe_index(t_kf, t_read)
+    nxt = np.minimum(idx + 1, len(t_kf) - 1)
+    rel = Rotation.from_matrix(np.einsum("nba,nbc->nac", rots_kf[idx], rots_kf[nxt]))
+    span = np.where(nxt > idx, np.asarray(t_kf)[nxt] - np.asarray(t_kf)[idx], 1.0)
+    alpha = np.clip((np.asarray(t_read) - np.asarray(t_kf)[idx]) / span, 0.0, 1.0)
+    return idx, Rotation.from_rotvec(rel.as_rotvec() * alpha[:, None]).as_matrix()
+
+
+# --- initial guess ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class EllipsoidFit:
+    """Hard iron s, symmetric soft iron M and field norm from a least-squares ellipsoid fit."""
+
+    hard_iron: np.ndarray
+    soft_iron: np.ndarray
+    field_norm: float
+
+
+def fit_ellipsoid(readings: np.ndarray) -> EllipsoidFit:
+    """Fit (z−s)ᵀA(z−s) = 1 by linear least squares; return s and M = A^(−1/2)/|h|.
+
+    |h| is the median norm of the readings after hard-iron removal (the scale gauge), so M is
+    near the identity when the readings already lie on a sphere of that radius.
+    """
+    z = np.asarray(readings, float)
+    z = z[np.all(np.isfinite(z), axis=1)]
+    if len(z) < 12:
+        raise ValueError("an ellipsoid fit needs at least 12 finite magnetometer readings")
+    mu = z.mean(axis=0)
+    scale = float(np.median(np.linalg.norm(z - mu, axis=1))) or 1.0
+    x, y, w = ((z - mu) / scale).T
+    design = np.column_stack([x * x, y * y, w * w, 2 * x * y, 2 * x * w, 2 * y * w,
+                              2 * x, 2 * y, 2 * w])
+    coef, *_ = np.linalg.lstsq(design, np.ones(len(x)), rcond=None)
+    a, b, c, d, e, f, g, hh, i = coef
+    q = np.array([[a, d, e], [d, b, f], [e, f, c]])
+    lin = np.array([g, hh, i])
+    centre = -np.linalg.solve(q, lin)
+    k = 1.0 + centre @ q @ centre
+    a_mat = q / k  # (u−c)ᵀ A (u−c) = 1 in scaled coordinates
+    evals, evecs = np.linalg.eigh(a_mat)
+    if np.any(evals <= 0):
+        raise ValueError("magnetometer readings do not span an ellipsoid; turn the sensor "
+                         "through more orientations")
+    s = mu + scale * centre
+    off = z - s
+    a_inv_half = scale * (evecs * (1.0 / np.sqrt(evals))) @ evecs.T  # A^(-1/2) in raw units
+    norm = float(np.median(np.linalg.norm(off, axis=1)))
+    return EllipsoidFit(hard_iron=s, soft_iron=a_inv_half / norm, field_norm=norm)
+
+
+def corrected_field(readings: np.ndarray, hard_iron: np.ndarray,
+                    soft_iron: np.ndarray) -> np.ndarray:
+    """Return M⁻¹·(z − s): the readings with hard and soft iron removed (sensor frame)."""
+    return np.linalg.solve(np.asarray(soft_iron, float),
+                           (np.asarray(readings, float) - hard_iron).T).T
+
+
+def norm_spread(vectors: np.ndarray) -> float:
+    """Return std/mean of the vectors' norms (finite rows only)."""
+    v = np.asarray(vectors, float)
+    n = np.linalg.norm(v[np.all(np.isfinite(v), axis=1)], axis=1)
+    return float(n.std() / n.mean()) if len(n) else float("nan")
