@@ -199,6 +199,12 @@ def parse_config(doc: Any, path: str = "<config>", sha256: str = "") -> Config:
 
     solver_raw = c.mapping(top.get("solver"), "solver")
     c.unknown_keys(solver_raw, SOLVER_KEYS, "solver")
+    max_it = solver_raw.get("max_iterations", 100)
+    if isinstance(max_it, float) and not max_it.is_integer():
+        raise c.fail("solver.max_iterations",
+                     f"expected a whole number, got {solver_raw['max_iterations']!r}")
+    if not isinstance(solver_raw.get("verbose", False), bool):
+        raise c.fail("solver.verbose", f"expected true or false, got {solver_raw['verbose']!r}")
     solver = SolverConfig(
         max_iterations=int(c.number(solver_raw.get("max_iterations", 100),
                                     "solver.max_iterations", positive=True)),
@@ -221,7 +227,8 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     s = c.mapping(raw, key)
     c.unknown_keys(s, SENSOR_KEYS, key)
     if "kind" not in s:
-        raise c.fail(f"{key}.kind", f"missing; expected one of {', '.join(k.value for k in SensorKind)}")
+        raise c.fail(f"{key}.kind",
+                     f"missing; expected one of {', '.join(k.value for k in SensorKind)}")
     try:
         kind = SensorKind(s["kind"])
     except ValueError:
@@ -240,6 +247,11 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     columns = {k: c.string(v, f"{key}.columns.{k}")
                for k, v in c.mapping(s.get("columns"), f"{key}.columns").items()}
     c.unknown_keys(columns, column_keys, f"{key}.columns")
+    if columns and not any(all(k in columns for k in g) for g in cols.required):
+        want = " or ".join(", ".join(g) for g in cols.required)
+        missing = [k for k in cols.required[0] if k not in columns]
+        raise c.fail(f"{key}.columns", f"maps no complete column set for kind {kind.value} "
+                                       f"(missing {', '.join(missing)}); expected t and {want}")
     if file and columns and "t" not in columns:
         raise c.fail(f"{key}.columns.t", "missing; name the CSV column that holds the time")
 
@@ -273,7 +285,11 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
         try:
             arr = spec.param(pname).as_array(value)
         except (ValueError, TypeError) as err:
-            raise c.fail(pkey, str(err)) from None
+            shape = spec.param(pname).shape
+            want = ("a number" if shape == () else "a 3x3 matrix as nested rows"
+                    if shape == (3, 3) else f"a list of {shape[0]} numbers")
+            msg = str(err) if str(err).startswith("expected") else f"expected {want}, got {value!r}"
+            raise c.fail(pkey, msg) from None
         if not np.all(np.isfinite(arr)):
             raise c.fail(pkey, f"expected finite numbers, got {value!r}")
         params_v[pname] = arr.tolist()
@@ -282,6 +298,8 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     if not isinstance(est_raw, list):
         raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {est_raw!r}")
     for i, p in enumerate(est_raw):
+        if p in est_raw[:i]:
+            raise c.fail(f"{key}.estimate[{i}]", f"{p!r} is listed twice; list each parameter once")
         if p not in spec.param_names:
             names = ", ".join(spec.param_names) or "(none: this kind has no parameters)"
             raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}"
@@ -301,10 +319,12 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
         raise c.fail(f"{key}.stamp", f"expected 'header' or 'log', got {stamp!r}")
     robust = s.get("robust", "huber" if kind == SensorKind.GNSS else "none")
     if robust not in ROBUST_KERNELS:
-        raise c.fail(f"{key}.robust", f"expected one of {', '.join(ROBUST_KERNELS)}, got {robust!r}")
+        raise c.fail(f"{key}.robust",
+                     f"expected one of {', '.join(ROBUST_KERNELS)}, got {robust!r}")
     delimiter = s.get("delimiter")
     if delimiter is not None and delimiter not in (",", ";", "\t", "whitespace"):
-        raise c.fail(f"{key}.delimiter", f"expected ',', ';', a tab or 'whitespace', got {delimiter!r}")
+        raise c.fail(f"{key}.delimiter",
+                     f"expected ',', ';', a tab or 'whitespace', got {delimiter!r}")
     msgtype = c.string(s["msgtype"], f"{key}.msgtype") if "msgtype" in s else None
 
     return SensorConfig(

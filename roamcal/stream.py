@@ -241,6 +241,11 @@ class MeasurementStream(Mapping[str, SensorData]):
                 f"sensor {data.name!r} is {old.kind.value} in {old.source} "
                 f"but {data.kind.value} in {data.source}"
             )
+        if old.units != data.units:
+            raise ValueError(
+                f"sensor {data.name!r} has units {old.units or 'unstated'} in {old.source} "
+                f"but {data.units or 'unstated'} in {data.source}; give the same units"
+            )
         merged = pd.concat([old.table, data.table], ignore_index=True)
         for key, value in data.drops.as_dict().items():
             setattr(old.drops, key, getattr(old.drops, key) + value)
