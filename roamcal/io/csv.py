@@ -158,6 +158,10 @@ def sniff(path: Path, delimiter: str | None = None) -> Layout:
         names = _split(header_line, sep)
     if data is None:
         raise LogReadError(str(path), "has a header line but no data rows")
+    if sep == r"\s+" and len(data.split()) != len(names):
+        raise LogReadError(str(path), f"the header names {len(names)} columns but the first data "
+                                      f"row has {len(data.split())} whitespace-separated values; "
+                                      f"header names must not contain spaces")
     decimal = "," if sep in (";", r"\s+", "\t") and "," in data and "." not in data else "."
     return Layout(header=_unique(names), data_line=idx + 1, sep=sep, decimal=decimal)
 
@@ -284,9 +288,10 @@ def _plan(path: Path, layout: Layout, s: SensorConfig, config: Config) -> Plan:
         columns = dict(s.columns)
         for col, h in columns.items():
             if h not in header:
+                free = [n for n in header if n not in columns.values()]
                 raise LogReadError(
                     str(path), f"column {h!r} ({key}.columns.{col} in {config.path}) is not in "
-                               f"the header{_closest(h, header)}; the header has: "
+                               f"the header{_closest(h, free)}; the header has: "
                                f"{', '.join(map(repr, header))} (separator {layout.sep_label})")
         groups = KIND_COLUMNS[s.kind].required
         if not any(set(g) <= set(columns) for g in groups):
@@ -426,10 +431,10 @@ def _check_numeric(path: Path, layout: Layout, col: pd.Series, is_time: bool) ->
 def _time_values(col: pd.Series) -> tuple[np.ndarray, np.ndarray]:
     """Return (values, finite mask) of a time column, int64 kept exact when it is integer."""
     if isinstance(col.dtype, pd.Int64Dtype) or pd.api.types.is_integer_dtype(col):
-        ok = col.notna().to_numpy()
+        ok = np.array(col.notna().to_numpy(), dtype=bool)
         return col.to_numpy(dtype=np.int64, na_value=0), ok
     vals = pd.to_numeric(col, errors="coerce").to_numpy(dtype=np.float64)
-    return vals, np.isfinite(vals)
+    return vals, np.array(np.isfinite(vals), dtype=bool)
 
 
 def _build(path: Path, layout: Layout, frame: pd.DataFrame, plan: Plan) -> SensorData:
