@@ -86,12 +86,12 @@ def main() -> None:
     except GateFailed as exc:
         if debug:
             raise
-        err_console.print(f"roamcal: quality gate failed: {exc}")
+        err_console.print(f"roamcal: quality gate failed: {exc}", markup=False)
         sys.exit(1)
     except RoamcalError as exc:
         if debug:
             raise
-        err_console.print(f"roamcal: error: {exc}", soft_wrap=True)
+        err_console.print(f"roamcal: error: {exc}", soft_wrap=True, markup=False)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("roamcal: interrupted")

@@ -1,0 +1,225 @@
+"""Config validation: every wrong config gives one line naming the file, the key and the fix."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from roamcal.config import dump_config, load_config, parse_config
+from roamcal.errors import ConfigError
+from roamcal.stream import SensorKind
+
+GOOD = """\
+datum: {lat: 45.5, lon: 9.2, alt: 120.0}
+keyframe_rate: 10
+solver: {max_iterations: 50}
+sensors:
+  imu:
+    kind: imu
+    topic: /imu/data
+    position: [0.96, -0.03, 0.90]
+    rotation_rpy: [0, 0, 1.5707963]
+    noise: {gyro: 2.0e-3}
+    estimate: [gyro_bias]
+  gps:
+    kind: gnss
+    file: gps.csv
+    columns: {t: Time, x: X, y: Y, z: Z}
+    units: {t: ms, position: cm}
+    position: [0.70, -0.46, 0.88]
+    estimate: [lever_arm]
+  mag:
+    kind: magnetometer
+    topic: /imu/mag
+    params:
+      soft_iron: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+      hard_iron: {value: [1.0e-6, 0, 0], sigma: [1.0e-6, 1.0e-6, 1.0e-6]}
+    estimate: [hard_iron, soft_iron]
+  car:
+    kind: ackermann
+    topic: /vehicle/ackermann
+    units: {steer: deg}
+    params: {k_speed: 0.0584, k_steer: -0.5622, steer_offset: -0.006, wheelbase: 1.25}
+    estimate: [k_speed, k_steer, steer_offset]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "config.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_good_config_loads_with_defaults_filled_in(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, GOOD))
+    assert cfg.datum is not None and cfg.datum.lat == 45.5
+    assert cfg.solver.max_iterations == 50 and cfg.keyframe_rate == 10.0
+    assert cfg.sensors["imu"].kind == SensorKind.IMU
+    assert cfg.sensors["imu"].params["rotation_rpy"] == [0, 0, 1.5707963]
+    assert cfg.sensors["gps"].param("lever_arm") == [0.70, -0.46, 0.88]  # from position
+    assert cfg.sensors["gps"].robust == "huber"
+    assert cfg.sensors["mag"].params["hard_iron"] == [1e-6, 0, 0]
+    assert cfg.sensors["car"].param("wheelbase") == 1.25
+    assert cfg.sensors["imu"].param("gyro_bias") == [0.0, 0.0, 0.0]  # the kind's default
+    assert len(cfg.sha256) == 64
+
+
+def test_effective_config_reloads_to_the_same_config(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, GOOD))
+    again = load_config(write(tmp_path, dump_config(cfg), "used.yaml"))
+    assert again.to_dict() == cfg.to_dict()
+    assert again.to_dict()["sensors"]["imu"]["noise"]["gyro"] == 2.0e-3
+
+
+def with_sensor(entry: str) -> str:
+    return f"sensors:\n  s:\n    {entry}\n"
+
+
+BAD = [
+    # (config text, key path in the message, what the message says)
+    ("sensor:\n  imu: {kind: imu}\n", "sensor", "unknown key (did you mean 'sensors'?)"),
+    ("keyframe_rte: 5\nsensors:\n  a: {kind: pose}\n", "keyframe_rte",
+     "did you mean 'keyframe_rate'?"),
+    (with_sensor("kind: imus"), "sensors.s.kind", "unknown kind 'imus' (did you mean 'imu'?)"),
+    (with_sensor("{topic: /imu}"), "sensors.s.kind", "missing; expected one of imu, gnss"),
+    (with_sensor("{kind: imu, positon: [0, 0, 0]}"), "sensors.s.positon",
+     "did you mean 'position'?"),
+    (with_sensor("{kind: imu, position: 0.5}"), "sensors.s.position",
+     "expected a list of 3 numbers [x, y, z], got 0.5"),
+    (with_sensor("{kind: imu, position: [1, 2]}"), "sensors.s.position", "list of 3 numbers"),
+    (with_sensor("{kind: imu, position: [1, 2, up]}"), "sensors.s.position[2]",
+     "expected a number, got 'up'"),
+    (with_sensor("{kind: imu, units: {gyro: degs}}"), "sensors.s.units.gyro",
+     "unknown unit 'degs' (did you mean 'deg/s'?); expected one of rad/s, deg/s"),
+    (with_sensor("{kind: magnetometer, units: {mag: microtesla}}"), "sensors.s.units.mag",
+     "expected one of T, mT, uT"),
+    (with_sensor("{kind: imu, units: {mag: uT}}"), "sensors.s.units.mag",
+     "unknown key; expected one of gyro, accel"),
+    (with_sensor("{kind: imu, estimate: [gyro_bais]}"), "sensors.s.estimate[0]",
+     "unknown parameter 'gyro_bais' (did you mean 'gyro_bias'?) for kind imu"),
+    (with_sensor("{kind: pose, estimate: [lever_arm]}"), "sensors.s.estimate[0]",
+     "this kind has no parameters"),
+    (with_sensor("{kind: imu, estimate: gyro_bias}"), "sensors.s.estimate",
+     "expected a list of parameter names"),
+    (with_sensor("{kind: gnss, estimate: [lever_arm, lever_arm]}"), "sensors.s.estimate[1]",
+     "listed twice"),
+    (with_sensor("{kind: magnetometer, params: {soft_iron: [[1, 0], [0, 1]]}}"),
+     "sensors.s.params.soft_iron", "expected shape [3, 3]"),
+    (with_sensor("{kind: magnetometer, params: {soft_iron: [[1, 0, 0], [0, 1]]}}"),
+     "sensors.s.params.soft_iron", "expected a 3x3 matrix as nested rows"),
+    (with_sensor("{kind: gnss, params: {lever_arm: [0.1, 0.2]}}"), "sensors.s.params.lever_arm",
+     "expected shape [3], got [0.1, 0.2]"),
+    (with_sensor("{kind: ackermann, params: {k_speed: [1, 2]}}"), "sensors.s.params.k_speed",
+     "expected a number"),
+    (with_sensor("{kind: ackermann, params: {k_speed: fast}}"), "sensors.s.params.k_speed",
+     "expected a number, got 'fast'"),
+    (with_sensor("{kind: ackermann, params: {wheelbas: 1.2}}"), "sensors.s.params.wheelbas",
+     "did you mean 'wheelbase'?"),
+    (with_sensor("{kind: ackermann, noise: {speed: -0.1}}"), "sensors.s.noise.speed",
+     "expected a positive finite number"),
+    (with_sensor("{kind: imu, topic: /imu, file: imu.csv}"), "sensors.s",
+     "either topic: (a bag/MCAP source) or file: (a CSV), not both"),
+    (with_sensor("{kind: gnss, file: g.csv, columns: {x: X, y: Y, z: Z}}"),
+     "sensors.s.columns.t", "name the CSV column that holds the time"),
+    (with_sensor("{kind: gnss, file: g.csv, columns: {t: T, x: X, y: Y}}"),
+     "sensors.s.columns", "maps no complete column set for kind gnss"),
+    (with_sensor("{kind: gnss, file: g.csv, columns: {t: T, lattitude: LAT}}"),
+     "sensors.s.columns.lattitude", "unknown key; expected one of t, lat, lon, alt"),
+    (with_sensor("{kind: gnss, file: g.csv, delimiter: '|'}"), "sensors.s.delimiter",
+     "expected ',', ';', a tab or 'whitespace'"),
+    (with_sensor("{kind: gnss, robust: tukey}"), "sensors.s.robust",
+     "expected one of none, huber, cauchy"),
+    ("datum: {lat: 95, lon: 0, alt: 0}\n" + with_sensor("{kind: pose}"), "datum",
+     "lat must be in [-90, 90]"),
+    ("datum: {lat: 45}\n" + with_sensor("{kind: pose}"), "datum",
+     "expected 'auto' or {lat, lon, alt}"),
+    ("keyframe_rate: 0\n" + with_sensor("{kind: pose}"), "keyframe_rate",
+     "expected a positive finite number"),
+    ("solver: {verbose: 'no'}\n" + with_sensor("{kind: pose}"), "solver.verbose",
+     "expected true or false"),
+    ("solver: {max_iterations: 2.5}\n" + with_sensor("{kind: pose}"), "solver.max_iterations",
+     "expected a whole number"),
+    ("datum: auto\n", "sensors", "expected at least one sensor"),
+    ("sensors: [imu, gps]\n", "sensors", "expected a mapping, got list"),
+]
+
+
+@pytest.mark.parametrize(("text", "key", "message"), BAD,
+                         ids=[f"{i:02d}-{b[1]}" for i, b in enumerate(BAD)])
+def test_wrong_config_names_file_key_and_expectation(tmp_path: Path, text: str, key: str,
+                                                     message: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: {key}: "), msg
+    assert message in msg
+    assert "\n" not in msg
+    assert err.value.key == key and err.value.path == str(path)
+
+
+def test_bad_yaml_syntax_gives_line_number(tmp_path: Path) -> None:
+    path = write(tmp_path, "sensors:\n  imu:\n    kind: imu\n    position: [0, 0, 0\n"
+                           "  gps:\n    kind: gnss\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: not valid YAML at line 5")
+    assert "\n" not in msg
+
+
+def test_missing_config_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.yaml"
+    with pytest.raises(ConfigError, match=r"nope\.yaml: cannot read the config"):
+        load_config(path)
+
+
+def test_parse_config_accepts_a_calibration_entry_as_initial_value() -> None:
+    doc = yaml.safe_load(with_sensor("{kind: ackermann, params: {k_speed: {value: 0.06, "
+                                     "sigma: 0.001}}}"))
+    assert parse_config(doc).sensors["s"].param("k_speed") == pytest.approx(0.06)
+
+
+def _commands_taking_a_config() -> list[str]:
+    from roamcal.cli import cli
+
+    return sorted(name for name, cmd in cli.commands.items()
+                  if any(p.name == "config_path" for p in cmd.params))
+
+
+def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
+    commands = _commands_taking_a_config()
+    if not commands:
+        pytest.skip("no roamcal command takes --config yet")
+    bad = write(tmp_path, "sensors:\n  imu: {kind: imu, file: imu.csv, units: {gyro: degs}}\n")
+    log = write(tmp_path, "t,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z\n0,0,0,0,0,0,9.8\n",
+                "imu.csv")
+    for command in commands:
+        proc = subprocess.run(
+            [sys.executable, "-c", "from roamcal.cli import main; main()", command,
+             "--config", str(bad), str(log)],
+            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert proc.returncode == 2, (command, proc.stderr)
+        assert "Traceback" not in proc.stderr
+        assert "sensors.imu.units.gyro" in proc.stderr and str(bad.name) in proc.stderr
+
+
+def test_cli_main_turns_a_config_error_into_exit_2_and_one_line(tmp_path: Path) -> None:
+    """Run the real entry point in a process, with a command that only loads the config."""
+    bad = write(tmp_path, with_sensor("{kind: imu, position: 0.5}"))
+    code = ("import click\nfrom roamcal import cli\nfrom roamcal.config import load_config\n"
+            "@cli.cli.command('check-config')\n@click.argument('path')\n"
+            "def check(path):\n    load_config(path)\n"
+            "cli.main()\n")
+    proc = subprocess.run([sys.executable, "-c", code, "check-config", str(bad)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0] == (f"roamcal: error: {bad}: sensors.s.position: expected a list of 3 "
+                        f"numbers [x, y, z], got 0.5")
