@@ -1,0 +1,368 @@
+"""MCAP files (ROS 2 CDR or ROS 1 messages) into sensors, at close to the speed of reading them.
+
+The mcap library reads the container: header, summary (schemas, channels, chunk indexes) and
+each Chunk record. mcap's own message iterator builds a Python object per message (about 140k
+messages/s here), so inside a chunk we only walk the record headers and keep, per channel, the
+byte offsets of its messages; runs of equal-length, evenly spaced messages become zero-copy
+strided 2-D views that :mod:`roamcal.io.cdr` decodes column-wise. Files without a summary (or a
+cut-off end) are read linearly with mcap's StreamReader, keeping what precedes the damage.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roamcal.config import Config
+from roamcal.errors import LogReadError
+from roamcal.io.rosmsg import (
+    Block,
+    RawTopic,
+    TopicInfo,
+    TopicScan,
+    build_all,
+    fielddefs_from_text,
+    normalize_msgtype,
+    select_topics,
+)
+from roamcal.stream import SensorData
+
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
+_MSG_HEAD = struct.Struct("<BQHIQ")  # opcode, record length, channel, sequence, log time
+_REC_HEAD = struct.Struct("<BQ")
+_DATA_OFFSET = 31  # opcode 1 + length 8 + channel 2 + sequence 4 + log time 8 + publish time 8
+
+
+@dataclass
+class _Channel:
+    """A channel's topic and definition, and the message blocks gathered so far."""
+
+    topic: str
+    msgtype: str
+    encoding: str  # cdr | ros1 | other
+    schema_encoding: str
+    schema_text: str
+    blocks: list[Block] = field(default_factory=list)
+    count: int = 0
+
+
+@dataclass
+class _Gathered:
+    """Everything read from one file: channels by id, and warnings (truncation)."""
+
+    channels: dict[int, _Channel] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _channel(schema: Any, channel: Any) -> _Channel:
+    """Describe an mcap Channel (and its Schema) record."""
+    name = normalize_msgtype(schema.name) if schema is not None else "(no schema)"
+    text = bytes(schema.data).decode("utf-8", "replace") if schema is not None else ""
+    enc = schema.encoding if schema is not None else ""
+    return _Channel(channel.topic, name, channel.message_encoding, enc, text)
+
+
+def _decompress(path: str, chunk: Any, offset: int) -> bytes:
+    """Return a chunk's records, uncompressed and CRC-checked."""
+    from mcap import stream_reader
+
+    try:
+        if chunk.compression == "":
+            data = chunk.data
+            if len(data) != chunk.uncompressed_size:
+                raise EOFError
+        elif chunk.compression == "zstd" and stream_reader.zstandard is not None:
+            data = stream_reader.zstandard.decompress(chunk.data, chunk.uncompressed_size)
+        elif chunk.compression == "lz4" and stream_reader.lz4 is not None:
+            data = stream_reader.lz4.decompress(chunk.data)
+        else:
+            raise LogReadError(path, f"chunk at byte {offset} uses compression "
+                                     f"{chunk.compression!r}, which roamcal cannot decompress")
+    except EOFError:
+        raise
+    except LogReadError:
+        raise
+    except Exception as err:
+        raise LogReadError(path, f"chunk at byte {offset} is corrupt (cannot decompress: "
+                                 f"{err})") from err
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise LogReadError(path, f"chunk at byte {offset} is corrupt (CRC mismatch); the file "
+                                 f"is damaged")
+    return data
+
+
+def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
+                wanted: set[int] | None, keep_data: bool) -> None:
+    """Collect the message offsets of each wanted channel in one chunk's records."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Schema
+
+    per: dict[int, tuple[list[int], list[int], list[int]]] = {}
+    schemas: dict[int, Any] = {}
+    pos, end = 0, len(data)
+    unpack_msg, unpack_rec = _MSG_HEAD.unpack_from, _REC_HEAD.unpack_from
+    try:
+        while pos < end:
+            if end - pos >= 31:
+                op, length, cid, _, t = unpack_msg(data, pos)
+            else:
+                op, length = unpack_rec(data, pos)
+            nxt = pos + 9 + length
+            if nxt > end:
+                raise ValueError("record runs past the end of the chunk")
+            if op == _OP_MESSAGE:
+                if wanted is None or cid in wanted:
+                    lists = per.get(cid)
+                    if lists is None:
+                        lists = per[cid] = ([], [], [])
+                    lists[0].append(pos)
+                    lists[1].append(length)
+                    lists[2].append(t)
+            elif op == _OP_SCHEMA:
+                rec = Schema.read(ReadDataStream(io.BytesIO(data[pos + 9:nxt])))
+                schemas[rec.id] = rec
+            elif op == _OP_CHANNEL:
+                rec = Channel.read(ReadDataStream(io.BytesIO(data[pos + 9:nxt])))
+                if rec.id not in got.channels:
+                    got.channels[rec.id] = _channel(schemas.get(rec.schema_id), rec)
+            pos = nxt
+    except (struct.error, ValueError, UnicodeDecodeError) as err:
+        raise LogReadError(path, f"chunk at byte {offset} is corrupt ({err})") from err
+    for cid, (p, lengths, t) in per.items():
+        ch = got.channels.get(cid)
+        if ch is None:
+            raise LogReadError(path, f"chunk at byte {offset} has messages of unknown "
+                                     f"channel {cid}; the file is corrupt")
+        _add_blocks(ch, data, np.asarray(p, np.int64), np.asarray(lengths, np.int64) - 22,
+                    np.asarray(t, np.int64), keep_data)
+
+
+def _add_blocks(ch: _Channel, data: bytes, pos: np.ndarray, lengths: np.ndarray,
+                t: np.ndarray, keep_data: bool) -> None:
+    """Append a chunk's messages of one channel as blocks (strided views where spacing allows)."""
+    n = len(pos)
+    idx = np.arange(ch.count, ch.count + n, dtype=np.int64)
+    ch.count += n
+    if not keep_data:
+        ch.blocks.append(Block(np.empty((n, 0), np.uint8), t, idx))
+        return
+    first = int(lengths[0])
+    if (lengths == first).all() and (n == 1 or (np.diff(pos) == pos[1] - pos[0]).all()):
+        stride = int(pos[1] - pos[0]) if n > 1 else first + _DATA_OFFSET
+        view = np.ndarray((n, first), dtype=np.uint8, buffer=data,
+                          offset=int(pos[0]) + _DATA_OFFSET, strides=(stride, 1))
+        ch.blocks.append(Block(view, t, idx))
+        return
+    for length in np.unique(lengths):
+        sel = np.flatnonzero(lengths == length)
+        m = int(length)
+        joined = b"".join([data[p + _DATA_OFFSET:p + _DATA_OFFSET + m] for p in pos[sel].tolist()])
+        rows = np.frombuffer(joined, dtype=np.uint8).reshape(len(sel), m)
+        ch.blocks.append(Block(rows, t[sel], idx[sel]))
+
+
+def _open(path: str) -> Any:
+    """Open a file, rejecting empty and non-MCAP files with one clear message."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        fh = p.open("rb")
+    except OSError as err:
+        raise LogReadError(path, f"cannot open ({err.strerror})") from err
+    if size == 0:
+        fh.close()
+        raise LogReadError(path, "the file is empty; expected an MCAP log")
+    head = fh.read(8)
+    fh.seek(0)
+    if head != b"\x89MCAP0\r\n":
+        fh.close()
+        raise LogReadError(path, "not an MCAP file (its first bytes are not the MCAP magic)")
+    return fh
+
+
+def _summary(fh: Any) -> Any:
+    """Return the file's summary, or None when it has none or its end is damaged."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        summary = make_reader(fh).get_summary()
+    except (McapError, struct.error, OSError, ValueError, UnicodeDecodeError):
+        return None
+    if summary is None or not summary.chunk_indexes:
+        return None
+    return summary
+
+
+def _gather(path: str, select: Any, keep_data: bool = True) -> _Gathered:
+    """Read the file; ``select(channels) -> set of ids | None`` picks channels to keep."""
+    with _open(path) as fh:
+        summary = _summary(fh)
+        if summary is not None:
+            return _gather_indexed(path, fh, summary, select, keep_data)
+        return _gather_linear(path, fh, select, keep_data)
+
+
+def _gather_indexed(path: str, fh: Any, summary: Any, select: Any, keep_data: bool) -> _Gathered:
+    """Read the chunks the summary indexes that hold wanted channels."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.exceptions import McapError
+    from mcap.records import Chunk
+
+    got = _Gathered()
+    for cid, channel in summary.channels.items():
+        got.channels[cid] = _channel(summary.schemas.get(channel.schema_id), channel)
+    wanted = select(got.channels)
+    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if wanted is not None and not (set(ci.message_index_offsets) & wanted):
+            continue
+        offset = ci.chunk_start_offset
+        try:
+            fh.seek(offset)
+            op = fh.read(1)
+            if op != b"\x06":
+                raise ValueError("no chunk record at its indexed offset")
+            fh.seek(offset + 9)
+            chunk = Chunk.read(ReadDataStream(fh))
+            data = _decompress(path, chunk, offset)
+        except (McapError, struct.error, ValueError, UnicodeDecodeError, EOFError,
+                MemoryError) as err:
+            raise LogReadError(path, f"chunk at byte {offset} is corrupt or cut off "
+                                     f"({type(err).__name__}: {err})") from err
+        _walk_chunk(path, data, offset, got, wanted, keep_data)
+    return got
+
+
+def _gather_linear(path: str, fh: Any, select: Any, keep_data: bool) -> _Gathered:
+    """Read the file front to back; a cut-off end keeps what came before, with a warning."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    got = _Gathered()
+    schemas: dict[int, Any] = {}
+    loose: dict[int, tuple[list[bytes], list[int]]] = {}
+    reader = StreamReader(fh, emit_chunks=True)
+    size = Path(path).stat().st_size
+    last_t: int | None = None
+    try:
+        for record in reader.records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                got.channels.setdefault(record.id,
+                                        _channel(schemas.get(record.schema_id), record))
+            elif isinstance(record, Chunk):
+                offset = fh.tell()
+                data = _decompress(path, record, offset)
+                _walk_chunk(path, data, offset, got, None, keep_data)
+                last_t = record.message_end_time
+            elif isinstance(record, Message):
+                lists = loose.setdefault(record.channel_id, ([], []))
+                lists[0].append(record.data)
+                lists[1].append(record.log_time)
+                last_t = record.log_time
+    except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as err:
+        at = fh.tell()
+        when = f", after log time {last_t * 1e-9:.3f} s" if last_t is not None else ""
+        got.warnings.append(f"{path}: the file ends early or is damaged at byte {at} of {size} "
+                            f"({type(err).__name__}); imported what precedes it{when}")
+    from roamcal.io.rosmsg import blocks_from_bytes
+
+    for cid, (datas, stamps) in loose.items():
+        ch = got.channels.get(cid)
+        if ch is None:
+            continue
+        ch.blocks.extend(blocks_from_bytes(datas, stamps, ch.count))
+        ch.count += len(datas)
+    wanted = select(got.channels)
+    if wanted is not None:
+        for cid, ch in got.channels.items():
+            if cid not in wanted:
+                ch.blocks.clear()
+    return got
+
+
+def _topics(path: str, channels: dict[int, _Channel], defs_needed: bool
+            ) -> dict[str, tuple[TopicInfo, list[int]]]:
+    """Group channels into topics (several channels may share one)."""
+    out: dict[str, tuple[TopicInfo, list[int]]] = {}
+    for cid, ch in channels.items():
+        ros1 = ch.encoding == "ros1"
+        if ch.encoding not in ("cdr", "ros1"):
+            continue
+        defs = (fielddefs_from_text(path, ch.msgtype, ch.schema_encoding, ch.schema_text,
+                                    ros1=ros1) if defs_needed else None)
+        if ch.topic in out:
+            info, ids = out[ch.topic]
+            out[ch.topic] = (TopicInfo(ch.topic, info.msgtype, info.count + ch.count, ros1,
+                                       info.fielddefs), [*ids, cid])
+        else:
+            out[ch.topic] = (TopicInfo(ch.topic, ch.msgtype, ch.count, ros1, defs), [cid])
+    return out
+
+
+def read(path: Path, config: Config | None) -> list[SensorData]:
+    """Read the configured (or all recognised) topics of an MCAP file into sensors."""
+    spath = str(path)
+    chosen: dict[str, Any] = {}
+
+    def select(channels: dict[int, _Channel]) -> set[int]:
+        topics = _topics(spath, channels, defs_needed=False)
+        infos = {t: info for t, (info, _) in topics.items()}
+        wanted = select_topics(spath, infos, config)
+        chosen["wanted"] = wanted
+        return {cid for w in wanted for cid in topics[w.topic][1]}
+
+    got = _gather(spath, select)
+    wanted = chosen["wanted"]
+    topics = _topics(spath, {cid: ch for cid, ch in got.channels.items()
+                             if any(ch.topic == w.topic for w in wanted)}, defs_needed=True)
+    raws = {}
+    for topic, (info, ids) in topics.items():
+        blocks = [b for cid in ids for b in got.channels[cid].blocks]
+        if len(ids) > 1:  # renumber arrival order across channels by log time
+            blocks = _merge_channels(blocks)
+        raws[topic] = RawTopic(info, blocks)
+    sensors = build_all(spath, raws, wanted)
+    if sensors:
+        sensors[0].warnings.extend(got.warnings)
+    return sensors
+
+
+def _merge_channels(blocks: list[Block]) -> list[Block]:
+    """Order the messages of several channels of one topic by log time."""
+    t = np.concatenate([b.log_ns for b in blocks])
+    order = np.argsort(t, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    out, start = [], 0
+    for b in blocks:
+        n = len(b.log_ns)
+        out.append(Block(b.data, b.log_ns, rank[start:start + n]))
+        start += n
+    return out
+
+
+def scan(path: Path) -> list[TopicScan]:
+    """List an MCAP's topics with every message's log time (no payload decoding)."""
+    spath = str(path)
+    got = _gather(spath, lambda channels: None, keep_data=False)
+    out = []
+    for ch in got.channels.values():
+        t = (np.concatenate([b.log_ns for b in ch.blocks]) if ch.blocks
+             else np.empty(0, np.int64))
+        out.append(TopicScan(TopicInfo(ch.topic, ch.msgtype, len(t), ch.encoding == "ros1"),
+                             np.sort(t)))
+    return out
+
+
+def warnings_of(path: Path) -> list[str]:
+    """Return the truncation warnings reading this file produces (for ``inspect``)."""
+    return _gather(str(path), lambda channels: set(), keep_data=False).warnings
