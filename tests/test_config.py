@@ -223,3 +223,18 @@ def test_cli_main_turns_a_config_error_into_exit_2_and_one_line(tmp_path: Path) 
     assert len(lines) == 1
     assert lines[0] == (f"roamcal: error: {bad}: sensors.s.position: expected a list of 3 "
                         f"numbers [x, y, z], got 0.5")
+
+
+def test_config_reference_matches_the_code() -> None:
+    """docs/config.md's per-kind tables are generated from SPECS; they must be current."""
+    import importlib.util
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "gen_config_doc.py"
+    spec = importlib.util.spec_from_file_location("gen_config_doc", script)
+    assert spec is not None and spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    text = gen.DOC.read_text(encoding="utf-8")
+    assert gen.updated(text) == text, "run: python docs/gen_config_doc.py"
+    for kind in SensorKind:
+        assert f"### `{kind.value}`" in text

@@ -359,3 +359,35 @@ def test_header_and_rows_of_different_width_in_whitespace_file(tmp_path: Path) -
     with pytest.raises(LogReadError) as err:
         csvio.read(log, None)
     assert "names 8 columns but the first data row has 7" in one_line(err)
+
+
+def test_csv_written_by_roamcal_reads_back_exactly(tmp_path: Path) -> None:
+    import pandas as pd
+
+    from roamcal.io.writer import write_csv_dir
+    from roamcal.stream import MeasurementStream, SensorData, Source
+
+    rng = np.random.default_rng(1)
+    t0 = 1_700_000_000_000_000_007
+    n = 500
+    t = t0 + np.arange(n, dtype=np.int64) * 10_000_001
+    stream = MeasurementStream()
+    imu_cols = ["gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z", "var_gyro_x"]
+    stream.add(SensorData("imu", SensorKind.IMU, pd.DataFrame(
+        {"t_ns": t, **{c: rng.standard_normal(n) for c in imu_cols}}), Source("x.mcap", "/imu")))
+    stream.add(SensorData("mag", SensorKind.MAGNETOMETER, pd.DataFrame(
+        {"t_ns": t[::2], **{c: rng.standard_normal(n // 2) * 4e-5
+                           for c in ("mag_x", "mag_y", "mag_z")}}),
+        Source("x.mcap", "/mag"), units={"mag": "T"}))
+    stream.add(SensorData("gnss", SensorKind.GNSS, pd.DataFrame(
+        {"t_ns": t[::20], "lat": 45 + rng.random(n // 20) * 1e-4,
+         "lon": 9 + rng.random(n // 20) * 1e-4, "alt": 100 + rng.random(n // 20)}),
+        Source("x.mcap", "/fix")))
+    base = {"sensors": {name: {"kind": d.kind.value, "topic": f"/{name}"}
+                        for name, d in stream.items()}}
+    folder = write_csv_dir(tmp_path / "log", stream, base_config=base)
+    back = load_stream(sorted(folder.glob("*.csv")), load_config(folder / "config.yaml"))
+    assert set(back) == set(stream)
+    for name, data in stream.items():
+        pd.testing.assert_frame_equal(back[name].table, data.table, check_exact=True)
+        assert back[name].units == data.units
