@@ -391,3 +391,29 @@ def test_csv_written_by_roamcal_reads_back_exactly(tmp_path: Path) -> None:
     for name, data in stream.items():
         pd.testing.assert_frame_equal(back[name].table, data.table, check_exact=True)
         assert back[name].units == data.units
+
+
+@pytest.mark.parametrize(("header", "row", "kinds"), [
+    ("t x y z qw qx qy qz", "0 1 2 3 1 0 0 0", {SensorKind.POSE}),
+    ("t,x,y,z", "0,1,2,3", {SensorKind.GNSS}),
+    ("t,vx,vy,vz,wx,wy,wz,x,y,z,qw,qx,qy,qz", "0,1,0,0,0,0,0.1,5,6,7,1,0,0,0",
+     {SensorKind.ODOMETRY}),
+    ("t_ns,speed,steer,wheel_left,wheel_right", "0,1,2,3,4",
+     {SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE}),
+])
+def test_kind_inferred_from_stream_names(tmp_path: Path, header: str, row: str,
+                                         kinds: set[SensorKind]) -> None:
+    log = tmp_path / "log.csv"
+    log.write_text(f"{header}\n{row}\n")
+    found = csvio.read(log, None)
+    assert {d.kind for d in found} == kinds
+    if len(kinds) == 1:
+        assert found[0].name == "log"
+        assert found[0].table.shape[1] == len(header.replace(",", " ").split())
+
+
+def test_byte_order_mark_and_windows_line_ends(tmp_path: Path) -> None:
+    log = tmp_path / "fix.csv"
+    log.write_bytes(b"\xef\xbb\xbft,lat,lon,alt\r\n0,45,9,100\r\n1,45,9,101\r\n")
+    [gps] = csvio.read(log, None)
+    assert gps.values("alt")[:, 0].tolist() == [100, 101]
