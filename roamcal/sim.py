@@ -508,7 +508,7 @@ def _wheels(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorDa
     sv = 0.0 if opts.noiseless else opts.speed_noise
     sd = 0.0 if opts.noiseless else opts.steer_noise
     # encoders read exactly zero when the vehicle stands still
-    v = np.where(kin.speed > 1e-3, kin.speed + rng.standard_normal(n) * sv, 0.0)
+    v = np.where(kin.speed > 0.0, kin.speed + rng.standard_normal(n) * sv, 0.0)
     delta = _steer_angle(kin, opts.wheelbase) + rng.standard_normal(n) * sd
     table = pd.DataFrame({"t_ns": _stamps(path, idx), "speed": v / opts.k_speed,
                           "steer": (delta - opts.steer_offset) / opts.k_steer})

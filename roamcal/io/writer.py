@@ -227,7 +227,7 @@ def _joints(types: Any, data: SensorData, topic: Topic, ros1: bool, datum: Any
             ) -> Iterator[tuple[int, Message]]:
     joint = types["sensor_msgs/msg/JointState"]
     t = data.t_ns
-    rates = data.values("wheel_left", "wheel_right")
+    rates = np.ascontiguousarray(data.values("wheel_left", "wheel_right"))
     empty = np.zeros(0)
     names = ["left_wheel", "right_wheel"]
     heads = _headers(types, t, topic.frame_id, ros1)
