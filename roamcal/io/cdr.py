@@ -17,6 +17,7 @@ packed little-endian, no alignment, no header; strings without the NUL.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -227,7 +228,8 @@ class _Walker:
             raise DecodeError("sequence runs past the end of the message")
         return self.settle(end)
 
-    def _loop(self, pos: Pos, active: np.ndarray | None, body) -> Pos:  # noqa: ANN001
+    def _loop(self, pos: Pos, active: np.ndarray | None,
+              body: Callable[[np.ndarray, np.ndarray], Pos]) -> Pos:
         pos = self.align(pos, 4)
         count = self.read(pos, "u4", active).astype(np.int64)
         if active is not None:

@@ -253,10 +253,16 @@ def select_topics(path: str, topics: dict[str, TopicInfo], config: Config | None
     """
     if config is None:
         out = []
-        for info in topics.values():
+        names: set[str] = set()
+        for info in sorted(topics.values(), key=lambda i: i.topic):
             kind = default_kind(info.msgtype, info.topic)
             if kind is not None:
-                out.append(Wanted(info.topic, sensor_name(info.topic), kind))
+                name = base = sensor_name(info.topic)
+                k = 2
+                while name in names:
+                    name, k = f"{base}_{k}", k + 1
+                names.add(name)
+                out.append(Wanted(info.topic, name, kind))
         return out
     out = []
     for name, sensor in config.sensors.items():
@@ -380,7 +386,7 @@ def _extractor(path: str, info: TopicInfo, want: Wanted, plan: cdr.Plan) -> tupl
                                      f"{', '.join(names)})", info.topic)
         return std, False
     for col, fpath in fields.items():
-        if not plan.has(fpath):
+        if "?" not in plan.leaves and not plan.has(fpath):
             names = sorted(p for p, d in plan.leaves.items() if d != "string")[:20]
             raise LogReadError(path, f"sensors.{want.name}.fields.{col}: {info.msgtype} has no "
                                      f"numeric field {fpath!r}; fields are {', '.join(names)}",
@@ -478,7 +484,8 @@ def build_sensor(path: str, raw: RawTopic, want: Wanted) -> SensorData:
         default_cov |= ~ok
         if ok.any():
             for col, p in group.columns.items():
-                table[col] = np.where(ok, cols[p][keep], np.nan)
+                value = cols[p][keep]
+                table[col] = np.where(ok & (value > 0), value, np.nan)
     if ext.covariances:
         drops.default_covariance = int(default_cov.sum())
         if drops.default_covariance:
@@ -543,14 +550,18 @@ def fielddefs_from_text(path: str, msgtype: str, encoding: str, text: str, *, ro
     An empty definition falls back to the standard types rosbags ships (ROS 1 Noetic or ROS 2
     Humble), so logs recorded without definitions still read standard messages.
     """
-    from rosbags.typesys import Stores, TypesysError, get_types_from_idl, get_types_from_msg
+    from rosbags.typesys import (
+        Stores,
+        TypesysError,
+        get_types_from_idl,
+        get_types_from_msg,
+        get_typestore,
+    )
 
+    base = dict(get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE).fielddefs)
     try:
         if not text.strip():
-            from rosbags.typesys import get_typestore
-
-            store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-            return dict(store.fielddefs)
+            return base
         if encoding.endswith("idl"):
             sep = "=" * 80 + "\n"
             typs: dict[str, Any] = {}
@@ -559,8 +570,8 @@ def fielddefs_from_text(path: str, msgtype: str, encoding: str, text: str, *, ro
                     typs.update(get_types_from_idl(chunk.split("\n", 1)[1]))
             else:
                 typs.update(get_types_from_idl(text))
-            return typs
-        return dict(get_types_from_msg(text, msgtype))
+            return {**base, **typs}
+        return {**base, **get_types_from_msg(text, msgtype)}
     except (TypesysError, ValueError, KeyError, IndexError) as err:
         raise LogReadError(path, f"cannot parse the definition of {msgtype} ({err})") from err
 
