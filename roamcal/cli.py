@@ -70,6 +70,26 @@ def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...]
         console.print(f"wrote {path}")
 
 
+@cli.command("inspect")
+@LOGS
+@click.option("--json", "as_json", is_flag=True, help="Print the topic list as JSON.")
+@click.option("--write-config", "config_out", type=click.Path(path_type=Path), default=None,
+              help="Write a starter config naming every readable topic.")
+def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None) -> None:
+    """List each topic of the logs: type, count, rate, span, gaps, and its role."""
+    from roamcal import inspect as insp
+
+    reports = insp.inspect_logs(logs)
+    if as_json:
+        click.echo(insp.to_json(reports))
+    else:
+        for table in insp.topic_tables(reports):
+            console.print(table)
+    if config_out is not None:
+        insp.write_starter_config(reports, config_out)
+        (err_console if as_json else console).print(f"wrote {config_out}")
+
+
 def main() -> None:
     """Entry point: run the CLI, turning known errors into one line and an exit code."""
     debug = "--debug" in sys.argv[1:]
