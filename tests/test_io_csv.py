@@ -417,3 +417,20 @@ def test_byte_order_mark_and_windows_line_ends(tmp_path: Path) -> None:
     log.write_bytes(b"\xef\xbb\xbft,lat,lon,alt\r\n0,45,9,100\r\n1,45,9,101\r\n")
     [gps] = csvio.read(log, None)
     assert gps.values("alt")[:, 0].tolist() == [100, 101]
+
+
+def test_time_in_nanoseconds_read_as_seconds_is_caught(tmp_path: Path) -> None:
+    log = tmp_path / "rostopic.csv"
+    log.write_text("%time,lat,lon,alt\n1700000000123456789,45,9,100\n")
+    cfg = write_config(tmp_path, {"sensors": {"gps": {
+        "kind": "gnss", "file": log.name,
+        "columns": {"t": "%time", "lat": "lat", "lon": "lon", "alt": "alt"}}}})
+    with pytest.raises(LogReadError, match=r"beyond the year 2096.*sensors\.gps\.units\.t"):
+        csvio.read(log, cfg)
+
+
+def test_comment_lines_inside_the_data_are_skipped(tmp_path: Path) -> None:
+    log = tmp_path / "fix.csv"
+    log.write_text("t,lat,lon,alt\n0,45,9,100\n# paused logging\n1,45,9,101  # resumed\n")
+    [gps] = csvio.read(log, None)
+    assert gps.values("alt")[:, 0].tolist() == [100, 101] and gps.drops.nonfinite == 0

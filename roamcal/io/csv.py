@@ -390,7 +390,8 @@ def _read_frame(path: Path, layout: Layout, plans: Sequence[Plan]) -> pd.DataFra
     int_time = {p.columns["t"] for p in plans if p.units.get("t") in _INT_TIME_UNITS}
     kwargs = dict(sep=layout.sep, header=None, names=list(layout.header), usecols=used,
                   skiprows=layout.data_line, index_col=False, engine="c", decimal=layout.decimal,
-                  encoding="utf-8-sig", encoding_errors="replace", low_memory=False)
+                  encoding="utf-8-sig", encoding_errors="replace", low_memory=False,
+                  comment="#")
     try:
         try:
             frame = pd.read_csv(path, dtype=dict.fromkeys(int_time, "Int64"), **kwargs)
@@ -437,6 +438,21 @@ def _time_values(col: pd.Series) -> tuple[np.ndarray, np.ndarray]:
     return vals, np.array(np.isfinite(vals), dtype=bool)
 
 
+_MAX_T_NS = 4.0e18  # 2096-10-02 since the Unix epoch: later stamps mean a wrong time unit
+
+
+def _check_time_range(path: Path, plan: Plan, t: np.ndarray, unit: str) -> None:
+    """Raise LogReadError when the time column, read in ``unit``, lies beyond year 2096."""
+    if len(t) == 0:
+        return
+    biggest = float(np.max(np.abs(t)))
+    if biggest * U.factor("t", unit) > _MAX_T_NS:
+        raise LogReadError(
+            str(path), f"time column {plan.columns['t']!r} of sensor {plan.name!r} reaches "
+                       f"{biggest:.6g} {unit}, beyond the year 2096: the unit is probably "
+                       f"smaller; set sensors.{plan.name}.units.t to ms, us or ns")
+
+
 def _build(path: Path, layout: Layout, frame: pd.DataFrame, plan: Plan) -> SensorData:
     """Turn the plan's columns of the frame into a converted, sorted SensorData."""
     t_raw, keep = _time_values(frame[plan.columns["t"]])
@@ -450,7 +466,9 @@ def _build(path: Path, layout: Layout, frame: pd.DataFrame, plan: Plan) -> Senso
         values[col] = v * factors[col] if factors[col] != 1.0 else v
     n = len(frame)
     n_keep = int(keep.sum())
-    t_ns = U.to_ns(t_raw[keep], plan.units.get("t", "s"))
+    unit = plan.units.get("t", "s")
+    _check_time_range(path, plan, t_raw[keep], unit)
+    t_ns = U.to_ns(t_raw[keep], unit)
     table = pd.DataFrame({"t_ns": t_ns, **{c: v[keep] for c, v in values.items()}})
     ooo, dup = count_order_problems(t_ns)
     drops = DropCounts(read=n, nonfinite=n - n_keep, out_of_order=ooo, duplicate_stamps=dup)
