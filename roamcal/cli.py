@@ -57,14 +57,20 @@ def _load_config(config_path: Path | None):  # noqa: ANN202
 @click.option("--gnss-sigma", type=float, default=0.3, show_default=True, help="Metres.")
 @click.option("--name", type=str, default="drive", show_default=True,
               help="Base name of the log files.")
+@click.option("--truth-init", is_flag=True,
+              help="Start config.yaml's parameters at the truth instead of 10 % off.")
+@click.option("--truth-rate", type=float, default=100.0, show_default=True,
+              help="Rows per second of truth.csv (must divide the IMU's 100 Hz).")
 def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...],
-             diff_drive: bool, gnss_outage: str | None, gnss_sigma: float, name: str) -> None:
+             diff_drive: bool, gnss_outage: str | None, gnss_sigma: float, name: str,
+             truth_init: bool, truth_rate: float) -> None:
     """Write a simulated drive with known ground truth and calibration."""
     from roamcal import sim
 
     outage = sim.parse_window(gnss_outage) if gnss_outage else None
     opts = sim.SimOptions(duration_s=duration, seed=seed, diff_drive=diff_drive,
-                          gnss_outage_s=outage, gnss_sigma_m=gnss_sigma)
+                          gnss_outage_s=outage, gnss_sigma_m=gnss_sigma,
+                          truth_init=truth_init, truth_rate_hz=truth_rate)
     written = sim.simulate_to_dir(out_dir, opts, formats=formats, name=name)
     for path in written:
         console.print(f"wrote {path}")
