@@ -34,7 +34,7 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj["debug"] = debug
 
 
-def _load_config(config_path: Path | None):  # noqa: ANN202
+def _load_config(config_path: Path | None):
     """Load the config if one was named."""
     if config_path is None:
         return None

@@ -5,43 +5,39 @@ kind, where it came from, and a time-sorted columnar table (a pandas DataFrame):
 (int64, nanoseconds since the Unix epoch, or since the start of a CSV file's own clock) followed
 by float64 value columns and optional float64 variance columns. Units are SI unless stated.
 
-Columns of every kind (required values; optional values; optional variances ``var_*``):
+Columns of every kind (required values, then optional values and variances ``var_*``):
 
-========== ================================================= =========================================
-kind       values                                            optional
-========== ================================================= =========================================
-imu        gyro_x gyro_y gyro_z [rad/s],                     qw qx qy qz (orientation, if published);
-           accel_x accel_y accel_z [m/s^2] (specific force,  var_gyro_x..z [(rad/s)^2],
-           sensor frame)                                     var_accel_x..z [(m/s^2)^2]
-gnss       lat lon [deg] alt [m, ellipsoid]  — or —          status (sensor_msgs/NavSatStatus);
-           x y z [m, local ENU at the datum]                 var_e var_n var_u [m^2] (ENU)
-magnetometer mag_x mag_y mag_z [unit of the source:          var_mag_x..z
-           tesla for sensor_msgs/MagneticField, or the
-           config's ``units.mag``]
-ackermann  speed steer [raw units of the vehicle, e.g. PLC   var_speed var_steer
-           counts; ``units.steer: deg`` converts to rad]
-diff_drive wheel_left wheel_right [rad/s wheel rates]        var_wheel_left var_wheel_right
-odometry   vx vy vz [m/s] wx wy wz [rad/s] (body twist)      x y z qw qx qy qz (pose, if published);
-                                                             var_vx..var_wz
-pose       x y z [m] qw qx qy qz                             var_x var_y var_z var_roll var_pitch
-                                                             var_yaw [m^2, rad^2]
-========== ================================================= =========================================
+- **imu** — gyro_x gyro_y gyro_z [rad/s]; accel_x accel_y accel_z [m/s^2] (specific force,
+  sensor frame). Optional: qw qx qy qz (orientation, if published); var_gyro_x..z [(rad/s)^2],
+  var_accel_x..z [(m/s^2)^2].
+- **gnss** — lat lon [deg] alt [m, ellipsoid], *or* x y z [m, local ENU at the datum].
+  Optional: status (sensor_msgs/NavSatStatus); var_e var_n var_u [m^2] (ENU).
+- **magnetometer** — mag_x mag_y mag_z in the source's unit (tesla for
+  sensor_msgs/MagneticField, or the config's ``units.mag``; recorded in ``SensorData.units``).
+  Optional: var_mag_x..z.
+- **ackermann** — speed steer in the vehicle's raw units (e.g. PLC counts; ``units.steer: deg``
+  converts to rad). Optional: var_speed var_steer.
+- **diff_drive** — wheel_left wheel_right [rad/s wheel rates]. Optional: var_wheel_left/right.
+- **odometry** — vx vy vz [m/s] wx wy wz [rad/s] (body twist). Optional: x y z qw qx qy qz
+  (pose, if published); var_vx..var_wz.
+- **pose** — x y z [m] qw qx qy qz. Optional: var_x var_y var_z [m^2] var_roll var_pitch
+  var_yaw [rad^2].
 
 Quaternions are Hamilton, scalar first. Vectors are in the sensor's own frame unless named as
-world (ENU). The stream also carries a :class:`DropReport` of what importers removed and why.
+world (ENU). Each sensor also carries :class:`DropCounts`: what its importer removed or fixed, and why.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import pandas as pd
 
 
-class SensorKind(str, Enum):
+class SensorKind(StrEnum):
     """The sensor kinds roamcal models; values are the config's ``kind:`` strings."""
 
     IMU = "imu"
