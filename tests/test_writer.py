@@ -218,9 +218,6 @@ def test_roamcal_importers_read_back_the_simulated_stream(fmt: str, result: sim.
     for name, data in result.stream.items():
         back = got[name]
         assert back.kind == data.kind
-        np.testing.assert_array_equal(back.t_ns, data.t_ns)
-        cols = [c for c in writer.table_columns(data) if back.has(c)]
-        values = [c for c in cols if not c.startswith("var_") and c != "status"]
-        assert values, name
-        np.testing.assert_allclose(back.values(*values), data.values(*values), rtol=1e-12,
-                                   atol=0, err_msg=name)
+        assert sorted(back.table.columns) == sorted(data.table.columns), name
+        pd.testing.assert_frame_equal(back.table.loc[:, list(data.table.columns)], data.table,
+                                      check_exact=True, obj=name)
