@@ -6,6 +6,8 @@ zero pseudo-measurements with their own sigmas.
 
 from __future__ import annotations
 
+import numpy as np
+
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 
 SPEC = ModelSpec(
@@ -24,3 +26,18 @@ SPEC = ModelSpec(
     ),
     unit_keys=("speed", "steer"),
 )
+
+
+def twist(speed: np.ndarray, steer: np.ndarray, k_speed: float, k_steer: float,
+          steer_offset: float, wheelbase: float) -> tuple[np.ndarray, ...]:
+    """Return (v, ω, dv/dθ, dω/dθ) per reading, θ in SPEC order (vectorised over readings)."""
+    v = k_speed * speed
+    a = k_steer * steer + steer_offset
+    tan = np.tan(a)
+    sec2 = 1.0 + tan * tan
+    w = v * tan / wheelbase
+    zero = np.zeros_like(v)
+    dv = np.stack([speed, zero, zero, zero], axis=1)
+    dw = np.stack([speed * tan / wheelbase, v * sec2 * steer / wheelbase, v * sec2 / wheelbase,
+                   -w / wheelbase], axis=1)
+    return v, w, dv, dw

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 
 SPEC = ModelSpec(
@@ -19,3 +21,14 @@ SPEC = ModelSpec(
     ),
     unit_keys=("wheel",),
 )
+
+
+def twist(wheel_left: np.ndarray, wheel_right: np.ndarray, wheel_radius_left: float,
+          wheel_radius_right: float, track_width: float) -> tuple[np.ndarray, ...]:
+    """Return (v, ω, dv/dθ, dω/dθ) per reading, θ in SPEC order (vectorised over readings)."""
+    v = 0.5 * (wheel_radius_left * wheel_left + wheel_radius_right * wheel_right)
+    w = (wheel_radius_right * wheel_right - wheel_radius_left * wheel_left) / track_width
+    zero = np.zeros_like(v)
+    dv = np.stack([0.5 * wheel_left, 0.5 * wheel_right, zero], axis=1)
+    dw = np.stack([-wheel_left / track_width, wheel_right / track_width, -w / track_width], axis=1)
+    return v, w, dv, dw

@@ -6,6 +6,9 @@ sensor's ``position``). A robust kernel keeps a jumping fix from dragging the so
 
 from __future__ import annotations
 
+import gtsam
+import numpy as np
+
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 
 SPEC = ModelSpec(
@@ -18,3 +21,25 @@ SPEC = ModelSpec(
     ),
     unit_keys=("position",),
 )
+
+
+def noise_model(sigma: np.ndarray, robust: str, k: float) -> gtsam.noiseModel.Base:
+    """Return the fix's Gaussian model, wrapped in a Huber or Cauchy kernel when asked."""
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
+    if robust == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    if robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
+    return base
+
+
+def add_factors(graph: gtsam.NonlinearFactorGraph, pose_keys: list[int], enu: np.ndarray,
+                sigma: np.ndarray, robust: str, k: float, lever_key: int | None,
+                lever_arm: np.ndarray) -> None:
+    """Add one GPS factor per fix at its own keyframe: antenna = p + R·lever_arm."""
+    for key, z, s in zip(pose_keys, enu, sigma, strict=True):
+        model = noise_model(s, robust, k)
+        if lever_key is None:
+            graph.add(gtsam.GPSFactorArm(key, z, lever_arm, model))
+        else:
+            graph.add(gtsam.GPSFactorArmCalib(key, lever_key, z, model))

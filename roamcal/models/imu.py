@@ -6,7 +6,11 @@ Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random 
 
 from __future__ import annotations
 
+import gtsam
+import numpy as np
+
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.units import G0
 
 SPEC = ModelSpec(
     kind="imu",
@@ -23,3 +27,58 @@ SPEC = ModelSpec(
     ),
     unit_keys=("gyro", "accel"),
 )
+
+
+def preintegration_params(noise: dict[str, float], r_bs: np.ndarray,
+                          t_bs: np.ndarray) -> gtsam.PreintegrationCombinedParams:
+    """Return GTSAM's combined-IMU parameters: Z-up gravity G0, noise densities, IMU placement."""
+    p = gtsam.PreintegrationCombinedParams.MakeSharedU(G0)
+    eye = np.eye(3)
+    p.setGyroscopeCovariance(eye * noise["gyro"] ** 2)
+    p.setAccelerometerCovariance(eye * noise["accel"] ** 2)
+    p.setIntegrationCovariance(eye * 1e-8)
+    p.setBiasOmegaCovariance(eye * noise["gyro_bias_walk"] ** 2)
+    p.setBiasAccCovariance(eye * noise["accel_bias_walk"] ** 2)
+    p.setBodyPSensor(gtsam.Pose3(gtsam.Rot3(r_bs), np.asarray(t_bs, dtype=float)))
+    return p
+
+
+def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: np.ndarray,
+                 params: gtsam.PreintegrationCombinedParams,
+                 bias: gtsam.imuBias.ConstantBias) -> list[gtsam.PreintegratedCombinedMeasurements]:
+    """Preintegrate every sample between consecutive keyframes (times in float seconds).
+
+    Each sample holds from its stamp to the next one; pieces are cut exactly at keyframe times,
+    so no sample is dropped and none is snapped to a keyframe.
+    """
+    hold_end = np.r_[t_imu[1:], t_imu[-1] + (t_imu[-1] - t_imu[-2] if len(t_imu) > 1 else 0.01)]
+    edges = np.unique(np.concatenate([t_imu, hold_end, t_key]))
+    edges = edges[(edges >= t_key[0]) & (edges <= t_key[-1])]
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    tau = np.diff(edges)
+    r = np.clip(np.searchsorted(t_imu, mid, side="right") - 1, 0, len(t_imu) - 1)
+    k = np.searchsorted(t_key, mid, side="right") - 1
+    ok = tau > 1e-9
+    r, k, tau = r[ok], k[ok], tau[ok]
+    acc_rows, gyr_rows = list(accel), list(gyro)
+    out = []
+    bounds = np.searchsorted(k, np.arange(len(t_key)))
+    for i in range(len(t_key) - 1):
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        for j in range(bounds[i], bounds[i + 1]):
+            ri = r[j]
+            pim.integrateMeasurement(acc_rows[ri], gyr_rows[ri], tau[j])
+        out.append(pim)
+    return out
+
+
+def mean_specific_force(t_imu: np.ndarray, accel: np.ndarray, gyro: np.ndarray,
+                        window_s: float = 2.0) -> np.ndarray:
+    """Return the mean specific force of the first ``window_s`` (still samples if there are any).
+
+    At rest it is +g along the sensor's up axis: the gravity check of the mounting rotation.
+    """
+    first = t_imu <= t_imu[0] + window_s
+    still = first & (np.linalg.norm(gyro, axis=1) < 0.05)
+    use = still if np.count_nonzero(still) >= 10 else first
+    return accel[use].mean(axis=0)

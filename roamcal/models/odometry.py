@@ -1,6 +1,11 @@
-"""Twist odometry (nav_msgs/Odometry, TwistStamped): v_x = speed_scale·z_vx, ω_z = yaw_rate_scale·z_wz."""
+"""Twist odometry: v_x = speed_scale·z_vx, ω_z = yaw_rate_scale·z_wz (nav_msgs/Odometry twist).
+
+The twist is the sensor frame's; lateral and vertical velocity are zero pseudo-measurements.
+"""
 
 from __future__ import annotations
+
+import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 
@@ -18,3 +23,11 @@ SPEC = ModelSpec(
     ),
     unit_keys=("speed", "yaw_rate"),
 )
+
+
+def twist(vx: np.ndarray, wz: np.ndarray, speed_scale: float,
+          yaw_rate_scale: float) -> tuple[np.ndarray, ...]:
+    """Return (v, ω, dv/dθ, dω/dθ) per reading, θ in SPEC order (vectorised over readings)."""
+    zero = np.zeros_like(vx)
+    return (speed_scale * vx, yaw_rate_scale * wz, np.stack([vx, zero], axis=1),
+            np.stack([zero, wz], axis=1))

@@ -1,0 +1,253 @@
+"""Initial guess for the vehicle graph, built from the log alone (no hand tuning).
+
+Positions come from the position fixes (outliers screened, smoothed), velocities from their
+smoothed derivative, heading from the GNSS course blended with the integrated gyro (so stops and
+reversing do not break it), roll/pitch from the accelerometer's gravity direction. Before that
+the IMU's configured mounting rotation is checked against gravity, and, when ``rotation_rpy`` is
+estimated, aligned with the vehicle's motion (Wahba's problem on rates and specific force).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from roamcal.errors import SolveError
+from roamcal.graph import Inputs
+from roamcal.models import factors as fx
+from roamcal.models import imu as imu_model
+from roamcal.units import G0
+
+MOVING_MPS = 1.0
+
+
+@dataclass
+class InitialGuess:
+    """Keyframe states: rotations (N,3,3), positions, world velocities; initial biases."""
+
+    rot: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    mounting_sigma: np.ndarray | None = None
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Return the angle between two vectors in degrees."""
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def check_mounting(inp: Inputs) -> None:
+    """Check the IMU's configured rotation against gravity; replace it if it points > 20° off.
+
+    At rest the specific force is +g along the base frame's up axis, so R_bs·f must point up.
+    """
+    im = inp.imu
+    f_s = imu_model.mean_specific_force(im.t_s, im.accel, im.gyro)
+    f_b = im.r_bs @ f_s
+    up = np.array([0.0, 0.0, 1.0])
+    ang = _angle_deg(f_b, up)
+    if ang <= 20.0:
+        return
+    fix = _rotation_between(f_b, up) @ im.r_bs
+    old = np.degrees(fx.matrix_to_rpy(im.r_bs)).round(1).tolist()
+    new = fx.matrix_to_rpy(fix)
+    hint = "" if "rotation_rpy" in im.estimate else " (add rotation_rpy to estimate: to refine it)"
+    inp.notes.append(
+        f"IMU {im.name}: the configured rotation_rpy {old} deg puts gravity {ang:.0f} deg from "
+        f"up (mean specific force {np.round(f_s, 2).tolist()} m/s^2 in the sensor frame); using "
+        f"the gravity-consistent rotation {np.degrees(new).round(1).tolist()} deg instead{hint}")
+    im.r_bs = fix
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return the smallest rotation taking direction a to direction b."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis)
+    if s < 1e-9:
+        if np.dot(a, b) > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return fx.so3_exp(np.pi * perp / np.linalg.norm(perp))
+    return fx.so3_exp(axis / s * np.arctan2(s, float(np.dot(a, b))))
+
+
+def _window(n: int, rate_pts: float, seconds: float) -> int:
+    """Return an odd Savitzky–Golay window of about ``seconds`` (at least 5, at most n)."""
+    w = max(5, round(seconds * rate_pts) | 1)
+    return w if w <= n else (n if n % 2 else n - 1)
+
+
+def _screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Return a mask of fixes agreeing with their neighbours' median (drops jumps)."""
+    n = len(t)
+    if n < 7:
+        return np.ones(n, bool)
+    from scipy.ndimage import median_filter
+
+    med = median_filter(enu, size=(7, 1), mode="nearest")
+    dev = np.linalg.norm(enu - med, axis=1)
+    return dev < np.maximum(5.0, 10.0 * np.linalg.norm(sigma, axis=1))
+
+
+def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
+    """Return the mean of samples x within ±half seconds of each centre."""
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    lo = np.searchsorted(t, centres - half)
+    hi = np.searchsorted(t, centres + half)
+    cnt = np.maximum(hi - lo, 1)[:, None]
+    return (c[hi] - c[lo]) / cnt
+
+
+def initial_guess(inp: Inputs) -> InitialGuess:
+    """Return the initial keyframe states (SolveError when the log shows no motion)."""
+    t_key = inp.t_key
+    n = len(t_key)
+    im = inp.imu
+    dt_med = float(np.median(np.diff(t_key)))
+    rate = 1.0 / dt_med
+    # antenna (or pose) positions at the keyframes
+    if inp.gnss:
+        g = inp.gnss[0]
+        ok = _screen_fixes(g.t_s, g.enu, g.sigma)
+        t_fix, p_fix, lever = g.t_s[ok], g.enu[ok], g.lever_arm
+    else:
+        _, ts, vals, _, c = inp.poses[0]
+        t_fix, p_fix, lever = ts, vals[:, :3], np.asarray(c.position, float)
+    ant = np.column_stack([np.interp(t_key, t_fix, p_fix[:, i]) for i in range(3)])
+    w = _window(n, rate, 2.0)
+    ant_s = savgol_filter(ant, w, 2, axis=0, mode="interp")
+    vel = savgol_filter(ant, w, 2, deriv=1, delta=dt_med, axis=0, mode="interp")
+    span = np.ptp(ant_s[:, :2], axis=0)
+    hspeed = np.hypot(vel[:, 0], vel[:, 1])
+    moving = hspeed > MOVING_MPS
+    if np.hypot(*span) < 2.0 or np.count_nonzero(moving) < max(10, 0.02 * n):
+        raise SolveError(
+            f"the vehicle barely moves in this log (position spread {np.hypot(*span):.1f} m, "
+            f"{np.count_nonzero(moving)} keyframes above {MOVING_MPS} m/s): calibration needs "
+            f"driving with turns; for a hand-held IMU use the attitude-only mode")
+    # still start: gyro bias guess
+    gyro_bias, accel_bias = im.gyro_bias.copy(), im.accel_bias.copy()
+    if "gyro_bias" in im.estimate:
+        still = _still_start(im.t_s, im.gyro, im.accel)
+        if still is not None:
+            gyro_bias = im.gyro[still].mean(axis=0)
+    # heading: gyro-integrated yaw, offset to the GNSS course where moving
+    w_b = (im.gyro - gyro_bias) @ im.r_bs.T
+    dts = np.diff(im.t_s, append=im.t_s[-1])
+    yaw_g_imu = np.cumsum(w_b[:, 2] * dts)
+    yaw_g = np.interp(t_key, im.t_s, yaw_g_imu)
+    course = np.arctan2(vel[:, 1], vel[:, 0])
+    sign = _reverse_sign(inp, t_key)
+    course = np.where(sign < 0, course + np.pi, course)
+    d = np.unwrap(course[moving] - yaw_g[moving])
+    d_all = np.interp(t_key, t_key[moving], d)
+    d_all = savgol_filter(d_all, _window(n, rate, 10.0), 1, mode="interp")
+    yaw = yaw_g + d_all
+    # pitch from the climb rate (no side slip), roll 0: the vehicle's own geometry
+    spd = np.linalg.norm(vel, axis=1)
+    pitch_geo = np.where(spd > MOVING_MPS, -np.arcsin(np.clip(vel[:, 2] / np.maximum(spd, 1e-3),
+                                                              -0.5, 0.5)), 0.0)
+    mounting_sigma = None
+    if "rotation_rpy" in im.estimate:
+        rot_geo = fx.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
+        mounting_sigma = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
+        w_b = (im.gyro - gyro_bias) @ im.r_bs.T
+    # roll/pitch from gravity: accel averaged ±0.5 s, minus the motion's acceleration
+    f_b = _box_mean(im.t_s, (im.accel - accel_bias) @ im.r_bs.T, t_key, 0.5)
+    wz = _box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
+    along = savgol_filter(hspeed * sign, w, 2, deriv=1, delta=dt_med, mode="interp")
+    gb = f_b - np.column_stack([along, hspeed * sign * wz, np.zeros(n)])
+    roll = np.arctan2(gb[:, 1], gb[:, 2])
+    pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
+    rot = fx.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
+    pos = ant_s - rot @ lever
+    return InitialGuess(rot, pos, vel, gyro_bias, accel_bias, mounting_sigma)
+
+
+def _still_start(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray | None:
+    """Return the mask of the still samples at the start (None when shorter than 1 s)."""
+    moving = (np.linalg.norm(gyro - np.median(gyro[: max(10, len(gyro) // 100)], axis=0), axis=1)
+              > 0.02)
+    acc_dev = np.abs(np.linalg.norm(accel, axis=1) - np.median(np.linalg.norm(accel[:50], axis=1)))
+    moving |= acc_dev > 0.3
+    first = int(np.argmax(moving)) if moving.any() else len(t)
+    if first < 2 or t[first - 1] - t[0] < 1.0:
+        return None
+    end = max(1, int(first * 0.9))
+    mask = np.zeros(len(t), bool)
+    mask[:end] = True
+    return mask
+
+
+def _reverse_sign(inp: Inputs, t_key: np.ndarray) -> np.ndarray:
+    """Return +1/−1 per keyframe: −1 where an odometer says the vehicle reverses."""
+    for data, c in inp.twist:
+        from roamcal.graph import _twist_inputs
+
+        z = _twist_inputs(data, c)
+        t = (data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9
+        if c.kind.value == "ackermann":
+            v = z[0] * float(c.param("k_speed"))
+        elif c.kind.value == "diff_drive":
+            v = z[0] * float(c.param("wheel_radius_left")) + z[1] * float(
+                c.param("wheel_radius_right"))
+        else:
+            v = z[0] * float(c.param("speed_scale"))
+        ok = np.isfinite(v)
+        if np.count_nonzero(ok) > 2:
+            return np.where(np.interp(t_key, t[ok], v[ok]) < -0.3, -1.0, 1.0)
+    return np.ones(len(t_key))
+
+
+def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np.ndarray,
+                    accel_bias: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Estimate the IMU rotation R_bs by Wahba's problem; set it on ``inp`` and return sigma.
+
+    Pairs: the gyro rate against the rate of the geometric attitude (yaw from the course,
+    pitch from the climb, roll 0), and the specific force against Rᵀ(a + g) from the fixes'
+    velocity, both averaged per keyframe interval. The graph then holds the result fixed.
+    """
+    im = inp.imu
+    t_key = inp.t_key
+    dt = np.diff(t_key)
+    mid = 0.5 * (t_key[:-1] + t_key[1:])
+    w_geo = fx.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / dt[:, None]
+    acc_w = np.diff(vel, axis=0) / dt[:, None] + np.array([0.0, 0.0, G0])
+    f_geo = np.einsum("nji,nj->ni", 0.5 * (rot[:-1] + rot[1:]), acc_w)
+    half = 0.5 * dt
+    w_s = _box_mean(im.t_s, im.gyro - gyro_bias, mid, float(np.median(half)))
+    f_s = _box_mean(im.t_s, im.accel - accel_bias, mid, float(np.median(half)))
+    mv = moving[:-1] & moving[1:]
+    from scipy.signal import medfilt
+
+    sm = max(3, round(1.0 / float(np.median(dt))) | 1)
+    f_geo = medfilt(f_geo, (sm, 1))
+    w_geo = medfilt(w_geo, (sm, 1))
+    xs = np.vstack([f_s[mv] / 0.5, w_s[mv] / 0.02])
+    xb = np.vstack([f_geo[mv] / 0.5, w_geo[mv] / 0.02])
+    h = xs.T @ xb
+    u, _, vt = np.linalg.svd(h)
+    dfix = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    r = vt.T @ dfix @ u.T
+    res = xb - xs @ r.T
+    s2 = float(np.sum(res * res)) / max(len(xs) * 3 - 3, 1)
+    info = sum(fx.hat(x).T @ fx.hat(x) for x in (xb[::max(1, len(xb) // 2000)]))
+    info = info * max(1, len(xb) // 2000)
+    cov = s2 * np.linalg.inv(info + 1e-9 * np.eye(3))
+    before = np.degrees(fx.matrix_to_rpy(im.r_bs)).round(1).tolist()
+    im.r_bs = r
+    after = np.degrees(fx.matrix_to_rpy(r)).round(2).tolist()
+    inp.notes.append(
+        f"IMU {im.name}: rotation_rpy estimated before the solve by aligning the IMU's rates "
+        f"and specific force with the vehicle's motion from the fixes (Wahba), then held fixed "
+        f"in the graph: {after} deg (was {before} deg)")
+    return np.sqrt(np.diag(cov))

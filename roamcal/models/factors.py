@@ -1,0 +1,288 @@
+"""Vectorised machinery shared by the Python-side sensor models.
+
+Sensors read at 50–100 Hz must not cost a Python call per sample per iteration, so the
+odometry-type and magnetometer models are evaluated for *all* keyframe intervals at once with
+numpy: each interval's readings become a few whitened rows over the keys (X_k, X_k+1, C) —
+the two poses around them and the one calibration vector. The solver turns each interval's rows
+into one GTSAM JacobianFactor (three keys is the most GTSAM's Python wrapper builds directly).
+
+Pose tangent order follows GTSAM's Pose3: [rotation (3), translation in the body frame (3)],
+right perturbation R ← R·Exp(θ), p ← p + R·δp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# ----------------------------------------------------------------------------- SO(3), batched
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Return the skew matrices [v]× of vectors (..., 3) as (..., 3, 3)."""
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Return Exp(φ) for rotation vectors (..., 3) (Rodrigues, stable near zero)."""
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    th = np.sqrt(th2)
+    small = th2 < 1e-12
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    k = hat(phi)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def so3_log(rot: np.ndarray) -> np.ndarray:
+    """Return Log(R) as rotation vectors (..., 3) for rotations (..., 3, 3) with angle < π."""
+    tr = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
+    th = np.arccos(tr)
+    w = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                  rot[..., 1, 0] - rot[..., 0, 1]], axis=-1)
+    small = th < 1e-6
+    s = np.where(small, 1.0, np.sin(np.where(small, 1.0, th)))
+    f = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * s))
+    return w * f[..., None]
+
+
+def so3_jr(phi: np.ndarray) -> np.ndarray:
+    """Return the right Jacobian Jr(φ) of SO(3), batched."""
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    th = np.sqrt(th2)
+    small = th2 < 1e-10
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (safe - np.sin(safe)) / (safe ** 3))
+    k = hat(phi)
+    return np.eye(3) - a * k + b * (k @ k)
+
+
+def so3_jr_inv(phi: np.ndarray) -> np.ndarray:
+    """Return the inverse right Jacobian Jr⁻¹(φ) of SO(3), batched."""
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    th = np.sqrt(th2)
+    small = th2 < 1e-10
+    safe = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
+                 1.0 / (safe * safe) - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    k = hat(phi)
+    return np.eye(3) + 0.5 * k + c * (k @ k)
+
+
+def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
+    """Return R = Rz(yaw)·Ry(pitch)·Rx(roll) for (..., 3) roll/pitch/yaw (GTSAM's Rot3.RzRyRx)."""
+    r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    out = np.empty((*rpy.shape[:-1], 3, 3))
+    out[..., 0, 0], out[..., 1, 0], out[..., 2, 0] = cy * cp, sy * cp, -sp
+    out[..., 0, 1] = cy * sp * sr - sy * cr
+    out[..., 0, 2] = cy * sp * cr + sy * sr
+    out[..., 1, 1] = sy * sp * sr + cy * cr
+    out[..., 1, 2] = sy * sp * cr - cy * sr
+    out[..., 2, 1], out[..., 2, 2] = cp * sr, cp * cr
+    return out
+
+
+def matrix_to_rpy(rot: np.ndarray) -> np.ndarray:
+    """Return roll/pitch/yaw (..., 3) of rotations (..., 3, 3): inverse of :func:`rpy_to_matrix`."""
+    roll = np.arctan2(rot[..., 2, 1], rot[..., 2, 2])
+    pitch = np.arcsin(np.clip(-rot[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+# ----------------------------------------------------------------------------- rows
+
+
+@dataclass
+class IntervalRows:
+    """Whitened linearised rows of one sensor, per keyframe interval.
+
+    ``interval[i]`` is the interval index k (rows touch X_k and X_k+1); ``e`` (n, m) the whitened
+    errors; ``jx0``/``jx1`` (n, m, 6) the Jacobians on the two poses; ``jc`` (n, m, nc) on the
+    calibration vector (nc may be 0).
+    """
+
+    interval: np.ndarray
+    e: np.ndarray
+    jx0: np.ndarray | None = None
+    jx1: np.ndarray | None = None
+    jc: np.ndarray | None = None
+
+
+# ----------------------------------------------------------------------------- twist odometry
+
+
+@dataclass(frozen=True)
+class TwistPieces:
+    """Readings cut at keyframe times: piece j lies in interval ``interval[j]``.
+
+    Each reading holds over the time halfway to its neighbours (capped at 1.5 median periods, so
+    gaps stay gaps); ``tau`` is the piece length and ``period`` its reading's full hold time.
+    ``covered`` tells which intervals the readings cover to at least 90 %.
+    """
+
+    interval: np.ndarray
+    reading: np.ndarray
+    tau: np.ndarray
+    period: np.ndarray
+    covered: np.ndarray
+    n_intervals: int
+
+
+def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
+    """Cut the readings' hold periods at the keyframe times (all in float seconds)."""
+    n_int = len(t_key) - 1
+    if len(t_read) == 0 or n_int < 1:
+        empty = np.zeros(0, dtype=np.int64)
+        return TwistPieces(empty, empty, np.zeros(0), np.zeros(0), np.zeros(n_int, bool), n_int)
+    dt = np.diff(t_read)
+    cap = 0.75 * float(np.median(dt)) if len(dt) else 0.05
+    half_prev = np.minimum(np.concatenate([[cap], dt / 2]), cap)
+    half_next = np.minimum(np.concatenate([dt / 2, [cap]]), cap)
+    lo, hi = t_read - half_prev, t_read + half_next
+    edges = np.unique(np.concatenate([lo, hi, t_key]))
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    tau = np.diff(edges)
+    r = np.searchsorted(hi, mid, side="right")  # first reading whose hold ends after mid
+    r = np.minimum(r, len(t_read) - 1)
+    inside = (lo[r] <= mid) & (mid < hi[r])
+    k = np.searchsorted(t_key, mid, side="right") - 1
+    keep = inside & (k >= 0) & (k < n_int) & (tau > 0)
+    k, r, tau = k[keep], r[keep], tau[keep]
+    period = (hi - lo)[r]
+    cover = np.bincount(k, weights=tau, minlength=n_int)
+    covered = cover >= 0.9 * np.diff(t_key)
+    return TwistPieces(k, r, tau, period, covered, n_int)
+
+
+def _segment_cumsum(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Return the exclusive cumulative sum of ``values`` restarting at each new group (sorted)."""
+    c = np.cumsum(values, axis=0)
+    excl = c - values
+    starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
+    base = excl[starts]
+    counts = np.diff(np.r_[starts, len(groups)])
+    return excl - np.repeat(base, counts, axis=0)
+
+
+def preintegrate_twist(pieces: TwistPieces, v: np.ndarray, w: np.ndarray, dv: np.ndarray,
+                       dw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate the planar twist (v forward, w yaw rate, per reading) over every interval.
+
+    Returns (delta (n_int, 3) = [x, y, yaw] in the sensor frame at the interval start,
+    jac (n_int, 3, p) = d delta / d params), ``dv``/``dw`` being (n_readings, p).
+    """
+    k, r, tau = pieces.interval, pieces.reading, pieces.tau
+    n, p = pieces.n_intervals, dv.shape[1]
+    vj, wj, dvj, dwj = v[r], w[r], dv[r], dw[r]
+    turn = wj * tau
+    psi = _segment_cumsum(turn, k) + 0.5 * turn
+    dpsi = _segment_cumsum(dwj * tau[:, None], k) + 0.5 * dwj * tau[:, None]
+    c, s = np.cos(psi), np.sin(psi)
+    delta = np.zeros((n, 3))
+    delta[:, 0] = np.bincount(k, weights=vj * c * tau, minlength=n)
+    delta[:, 1] = np.bincount(k, weights=vj * s * tau, minlength=n)
+    delta[:, 2] = np.bincount(k, weights=turn, minlength=n)
+    jac = np.zeros((n, 3, p))
+    gx = (dvj * c[:, None] - (vj * s)[:, None] * dpsi) * tau[:, None]
+    gy = (dvj * s[:, None] + (vj * c)[:, None] * dpsi) * tau[:, None]
+    for i in range(p):
+        jac[:, 0, i] = np.bincount(k, weights=gx[:, i], minlength=n)
+        jac[:, 1, i] = np.bincount(k, weights=gy[:, i], minlength=n)
+        jac[:, 2, i] = np.bincount(k, weights=dwj[:, i] * tau, minlength=n)
+    return delta, jac
+
+
+def twist_variance(pieces: TwistPieces, sigma: np.ndarray) -> np.ndarray:
+    """Return per-interval variances (n_int, len(sigma)) of integrated white reading noise."""
+    wgt = np.bincount(pieces.interval, weights=pieces.tau * pieces.period,
+                      minlength=pieces.n_intervals)
+    return wgt[:, None] * np.asarray(sigma, dtype=float)[None, :] ** 2
+
+
+def relative_sensor_motion(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray,
+                           t_bs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Return the sensor frame's motion over each interval and its Jacobians on the two poses.
+
+    ``rot`` (N, 3, 3) and ``pos`` (N, 3) are the base poses at the keyframes; the sensor sits at
+    ``t_bs`` with rotation ``r_bs`` in the base frame. Returns (t (n,3), phi (n,3), Jt0, Jt1,
+    Jphi0, Jphi1) with t the sensor displacement in the sensor frame at the interval start and
+    phi = Log of the sensor's relative rotation, Jacobians (n, 3, 6) in Pose3 tangent order.
+    """
+    r0, r1, p0, p1 = rot[:-1], rot[1:], pos[:-1], pos[1:]
+    d = p1 + r1 @ t_bs - p0 - r0 @ t_bs
+    u = np.einsum("nji,nj->ni", r0, d)  # R0ᵀ d
+    rrel = np.swapaxes(r0, 1, 2) @ r1
+    t = u @ r_bs  # R_bsᵀ u
+    phi_b = so3_log(rrel)
+    phi = phi_b @ r_bs
+    rbsT = r_bs.T
+    hr = hat(t_bs)
+    n = len(u)
+    jt0 = np.zeros((n, 3, 6))
+    jt1 = np.zeros((n, 3, 6))
+    jt0[:, :, :3] = rbsT @ (hat(u) + hr)
+    jt0[:, :, 3:] = -rbsT
+    jt1[:, :, :3] = -(rbsT @ rrel) @ hr
+    jt1[:, :, 3:] = rbsT @ rrel
+    jri = so3_jr_inv(phi_b)
+    jp0 = np.zeros((n, 3, 6))
+    jp1 = np.zeros((n, 3, 6))
+    jp0[:, :, :3] = -rbsT @ jri @ np.swapaxes(rrel, 1, 2)
+    jp1[:, :, :3] = rbsT @ jri
+    return t, phi, jt0, jt1, jp0, jp1
+
+
+def twist_rows(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray, t_bs: np.ndarray,
+               pieces: TwistPieces, delta: np.ndarray, jdelta: np.ndarray,
+               sigma: np.ndarray) -> IntervalRows:
+    """Whitened rows [x, y, z, yaw] of the pose-derived minus the odometry-integrated motion.
+
+    ``sigma`` is the per-reading [speed, lateral, vertical, yaw_rate] sigma; the Jacobian on the
+    calibration is minus that of the integrated odometry.
+    """
+    t, phi, jt0, jt1, jp0, jp1 = relative_sensor_motion(rot, pos, r_bs, t_bs)
+    sd = np.sqrt(twist_variance(pieces, sigma))
+    m = pieces.covered & np.all(sd > 0, axis=1)
+    idx = np.flatnonzero(m)
+    err = np.stack([t[:, 0] - delta[:, 0], t[:, 1] - delta[:, 1], t[:, 2],
+                    phi[:, 2] - delta[:, 2]], axis=1)[idx]
+    j0 = np.concatenate([jt0, jp0[:, 2:3]], axis=1)[idx]
+    j1 = np.concatenate([jt1, jp1[:, 2:3]], axis=1)[idx]
+    p = jdelta.shape[2]
+    jc = np.zeros((len(idx), 4, p))
+    jc[:, 0] = -jdelta[idx, 0]
+    jc[:, 1] = -jdelta[idx, 1]
+    jc[:, 3] = -jdelta[idx, 2]
+    w = 1.0 / sd[idx]
+    return IntervalRows(idx, err * w, j0 * w[:, :, None], j1 * w[:, :, None], jc * w[:, :, None])
+
+
+# ----------------------------------------------------------------------------- vector field
+
+
+def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return R(t) = R_k·Exp(s·φ_k) at readings and dε/dθ_k, dε/dθ_k+1 (right perturbations).
+
+    φ_k = Log(R_kᵀ R_k+1); ``interval`` gives k and ``frac`` s ∈ [0, 1] per reading.
+    """
+    r0, r1 = rot[interval], rot[interval + 1]
+    rrel = np.swapaxes(r0, 1, 2) @ r1
+    phi = so3_log(rrel)
+    sphi = frac[:, None] * phi
+    es = so3_exp(sphi)
+    rt = r0 @ es
+    jri = so3_jr_inv(phi)
+    jrs = so3_jr(sphi) * frac[:, None, None]
+    d0 = np.swapaxes(es, 1, 2) - jrs @ jri @ np.swapaxes(rrel, 1, 2)
+    d1 = jrs @ jri
+    return rt, d0, d1

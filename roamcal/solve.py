@@ -1,0 +1,552 @@
+"""Solve the vehicle graph in batch and return a :class:`~roamcal.solution.Solution`.
+
+Levenberg–Marquardt is driven here rather than by GTSAM's optimizer: each iteration linearises
+the C++ factors with ``NonlinearFactorGraph.linearize``, adds the numpy-linearised odometry rows
+as one JacobianFactor per keyframe interval, and solves with an explicit time ordering
+(calibration last), which keeps the cost linear in the log's length. The damping λ·I sits on the
+poses and the calibration vector; velocities and biases enter the cost quadratically once the
+poses are fixed, so they take the Gauss–Newton step. Marginals of the calibration come from the
+final undamped linearisation.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import pandas as pd
+import pymap3d
+from gtsam.symbol_shorthand import B, V, X
+
+from roamcal import graph as gr
+from roamcal import init as initmod
+from roamcal.config import Config
+from roamcal.errors import SolveError
+from roamcal.models import SPECS
+from roamcal.models import factors as fx
+from roamcal.solution import ParamEstimate, SensorResiduals, Solution, SolverSummary
+from roamcal.stream import MeasurementStream, SensorKind
+
+Progress = Callable[[str, float], None]
+
+HINTS = {
+    "steer_offset": "it needs turns both ways",
+    "k_steer": "it needs turning at speed",
+    "wheelbase": "it trades off against k_steer: hold one of them fixed",
+    "k_speed": "it needs driving at speed with good GNSS",
+    "lever_arm": "it needs turns (x/y) and tilting (z)",
+    "gyro_bias": "it needs a still period or turns with good odometry",
+    "accel_bias": "it needs tilting and speed changes",
+    "track_width": "it needs turning",
+    "yaw_rate_scale": "it needs turning",
+    "speed_scale": "it needs driving at speed with good GNSS",
+}
+
+
+# ----------------------------------------------------------------------------- state access
+
+
+def _poses(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """Return keyframe rotations (N,3,3) and positions (N,3) from the values."""
+    a = gtsam.utilities.extractPose3(values)
+    return a[:, :9].reshape(-1, 3, 3), a[:, 9:12].copy()
+
+
+def _cvec(vg: gr.VehicleGraph, values: gtsam.Values) -> np.ndarray:
+    """Return the calibration vector c0 (empty when nothing Python-side is estimated)."""
+    return values.atVector(gr.C_KEY) if vg.layout.dim else np.zeros(0)
+
+
+def _py_rows(vg: gr.VehicleGraph, values: gtsam.Values) -> list[fx.IntervalRows]:
+    """Evaluate every Python-side sensor's rows at the values."""
+    rot, pos = _poses(values)
+    c = _cvec(vg, values)
+    return [s.rows(rot, pos, c) for s in vg.py_sensors]
+
+
+def _py_error(rows: list[fx.IntervalRows]) -> float:
+    """Return ½·Σ e² of the whitened rows."""
+    return 0.5 * float(sum(np.sum(r.e * r.e) for r in rows))
+
+
+# ----------------------------------------------------------------------------- linear system
+
+
+@dataclass
+class _Stacked:
+    """All Python rows stacked per interval (damping rows appended per interval)."""
+
+    starts: np.ndarray
+    a0: np.ndarray
+    a1: np.ndarray
+    ac: np.ndarray
+    b: np.ndarray
+
+
+def _stack(rows: list[fx.IntervalRows], n_int: int, nc: int, lam: float) -> _Stacked:
+    """Lay out every interval's rows, plus √λ·I on X_k, contiguously (vectorised)."""
+    ks, es, j0s, j1s, jcs = [], [], [], [], []
+    for r in rows:
+        if len(r.interval) == 0:
+            continue
+        m = r.e.shape[1]
+        ks.append(np.repeat(r.interval, m))
+        es.append(r.e.reshape(-1))
+        j0s.append(r.jx0.reshape(-1, 6))
+        j1s.append(r.jx1.reshape(-1, 6))
+        jcs.append(r.jc.reshape(-1, nc) if nc else np.zeros((len(ks[-1]), 0)))
+    damp = 6 if lam > 0 else 0
+    k = np.concatenate(ks) if ks else np.zeros(0, np.int64)
+    order = np.argsort(k, kind="stable")
+    k = k[order]
+    cnt = np.bincount(k, minlength=n_int) + damp
+    starts = np.r_[0, np.cumsum(cnt)]
+    total = int(starts[-1])
+    a0 = np.zeros((total, 6))
+    a1 = np.zeros((total, 6))
+    ac = np.zeros((total, nc))
+    b = np.zeros(total)
+    if len(k):
+        first = np.searchsorted(k, np.arange(n_int))
+        rank = np.arange(len(k)) - first[k]
+        dest = starts[k] + rank
+        a0[dest] = np.concatenate(j0s)[order]
+        a1[dest] = np.concatenate(j1s)[order]
+        if nc:
+            ac[dest] = np.concatenate(jcs)[order]
+        b[dest] = -np.concatenate(es)[order]
+    if damp:
+        sq = math.sqrt(lam)
+        base = starts[1:] - 6
+        for i in range(6):
+            a0[base + i, i] = sq
+    return _Stacked(starts, a0, a1, ac, b)
+
+
+_UNIT: dict[int, gtsam.noiseModel.Unit] = {}
+
+
+def _unit(m: int) -> gtsam.noiseModel.Unit:
+    """Return a cached unit noise model of dimension m."""
+    if m not in _UNIT:
+        _UNIT[m] = gtsam.noiseModel.Unit.Create(m)
+    return _UNIT[m]
+
+
+def _py_factors(vg: gr.VehicleGraph, rows: list[fx.IntervalRows],
+                lam: float) -> gtsam.GaussianFactorGraph:
+    """Return the Python rows (and the damping) as GaussianFactors, one per interval."""
+    n = vg.n_keyframes
+    nc = vg.layout.dim
+    out = gtsam.GaussianFactorGraph()
+    st = _stack(rows, n - 1, nc, lam)
+    s = st.starts
+    for k in range(n - 1):
+        a, e = int(s[k]), int(s[k + 1])
+        if e == a:
+            continue
+        model = _unit(e - a)
+        if nc:
+            out.push_back(gtsam.JacobianFactor(X(k), st.a0[a:e], X(k + 1), st.a1[a:e], gr.C_KEY,
+                                               st.ac[a:e], st.b[a:e], model))
+        else:
+            out.push_back(gtsam.JacobianFactor(X(k), st.a0[a:e], X(k + 1), st.a1[a:e], st.b[a:e],
+                                               model))
+    if lam > 0:
+        sq = math.sqrt(lam)
+        out.push_back(gtsam.JacobianFactor(X(n - 1), sq * np.eye(6), np.zeros(6), _unit(6)))
+        for key in vg.lever_keys.values():
+            out.push_back(gtsam.JacobianFactor(key, sq * np.eye(3), np.zeros(3), _unit(3)))
+        if nc:
+            out.push_back(gtsam.JacobianFactor(gr.C_KEY, sq * np.eye(nc), np.zeros(nc),
+                                               _unit(nc)))
+    return out
+
+
+def _explain(err: RuntimeError, vg: gr.VehicleGraph) -> SolveError:
+    """Turn GTSAM's indeterminant-system error into a one-line explanation."""
+    text = str(err)
+    m = re.search(r"variable\s+(\w)(\d+)", text)
+    where = ""
+    if m:
+        sym, idx = m.group(1), int(m.group(2))
+        if sym in "xvb" and idx < vg.n_keyframes:
+            where = f" near keyframe {idx} (t = {vg.inputs.t_key[idx]:.1f} s into the log)"
+        elif sym == "c":
+            names = ", ".join(f"{e.sensor}.{e.param}" for e in vg.layout.entries)
+            where = f" in the calibration ({names})"
+        elif sym == "l":
+            where = " in a GNSS lever arm"
+    return SolveError(f"the graph is degenerate{where}: the log does not constrain it (a sensor "
+                      f"gap, no motion, or a parameter nothing observes); estimate fewer "
+                      f"parameters or use a longer drive")
+
+
+# ----------------------------------------------------------------------------- LM
+
+
+@dataclass
+class LMResult:
+    """Outcome of the Levenberg–Marquardt loop."""
+
+    values: gtsam.Values
+    iterations: int
+    initial_error: float
+    final_error: float
+    converged: bool
+    linear: gtsam.GaussianFactorGraph
+
+
+def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
+                        rel_tol: float = 1e-6, progress: Progress | None = None) -> LMResult:
+    """Minimise the graph's cost from ``vg.values`` (see module docstring)."""
+    values = vg.values
+    rows = _py_rows(vg, values)
+    err = vg.nonlinear.error(values) + _py_error(rows)
+    err0 = err
+    lam = 1e-4
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        lin = vg.nonlinear.linearize(values)
+        accepted = False
+        while lam < 1e12:
+            g = gtsam.GaussianFactorGraph()
+            g.push_back(lin)
+            g.push_back(_py_factors(vg, rows, lam))
+            try:
+                delta = g.optimize(vg.ordering)
+            except RuntimeError as e:
+                if "ndeterminant" in str(e) and lam < 1e6:
+                    lam *= 10.0
+                    continue
+                raise _explain(e, vg) from None
+            new = values.retract(delta)
+            new_rows = _py_rows(vg, new)
+            new_err = vg.nonlinear.error(new) + _py_error(new_rows)
+            if np.isfinite(new_err) and new_err <= err:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = True
+            break
+        decrease = (err - new_err) / max(err, 1e-300)
+        values, rows, err = new, new_rows, new_err
+        lam = max(lam / 10.0, 1e-9)
+        if progress:
+            progress("solve", min(1.0, it / max_iterations))
+        if decrease < rel_tol:
+            converged = True
+            break
+    final = gtsam.GaussianFactorGraph()
+    final.push_back(vg.nonlinear.linearize(values))
+    final.push_back(_py_factors(vg, rows, 0.0))
+    return LMResult(values, it, err0, err, converged, final)
+
+
+# ----------------------------------------------------------------------------- extraction
+
+
+def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
+    """Return unit quaternions (N,4) w x y z (w ≥ 0) of rotation matrices (N,3,3)."""
+    q = np.empty((len(rot), 4))
+    tr = np.trace(rot, axis1=1, axis2=2)
+    q[:, 0] = np.sqrt(np.maximum(0.0, 1 + tr)) / 2
+    q[:, 1] = np.sqrt(np.maximum(0.0, 1 + rot[:, 0, 0] - rot[:, 1, 1] - rot[:, 2, 2])) / 2
+    q[:, 2] = np.sqrt(np.maximum(0.0, 1 - rot[:, 0, 0] + rot[:, 1, 1] - rot[:, 2, 2])) / 2
+    q[:, 3] = np.sqrt(np.maximum(0.0, 1 - rot[:, 0, 0] - rot[:, 1, 1] + rot[:, 2, 2])) / 2
+    q[:, 1] = np.copysign(q[:, 1], rot[:, 2, 1] - rot[:, 1, 2])
+    q[:, 2] = np.copysign(q[:, 2], rot[:, 0, 2] - rot[:, 2, 0])
+    q[:, 3] = np.copysign(q[:, 3], rot[:, 1, 0] - rot[:, 0, 1])
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
+                marginals: gtsam.Marginals | None) -> pd.DataFrame:
+    """Return the keyframe trajectory table (contract columns)."""
+    inp = vg.inputs
+    rot, pos = _poses(values)
+    vel = gtsam.utilities.extractVectors(values, "v")
+    q = _rot_to_quat(rot)
+    lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
+                                         inp.datum.lon, inp.datum.alt)
+    t = inp.t0_ns * 1e-9 + inp.t_key
+    df = pd.DataFrame({"t": t, "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
+                       "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+                       "vx": vel[:, 0], "vy": vel[:, 1], "vz": vel[:, 2],
+                       "lat": lat, "lon": lon, "alt": alt})
+    if marginals is not None and vg.n_keyframes <= 3000:
+        sig = np.empty((vg.n_keyframes, 3))
+        for k in range(vg.n_keyframes):
+            c = marginals.marginalCovariance(X(k))[3:, 3:]
+            sig[k] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
+        df["sigma_x"], df["sigma_y"], df["sigma_z"] = sig.T
+    return df
+
+
+def _bias_series(vg: gr.VehicleGraph, values: gtsam.Values) -> pd.DataFrame:
+    """Return the bias states per keyframe (sensor frame)."""
+    n = vg.n_keyframes
+    arr = np.empty((n, 6))
+    for k in range(n):
+        b = values.atConstantBias(B(k))
+        arr[k, :3] = b.gyroscope()
+        arr[k, 3:] = b.accelerometer()
+    cols = [f"gyro_bias_{a}" for a in "xyz"] + [f"accel_bias_{a}" for a in "xyz"]
+    df = pd.DataFrame(arr, columns=cols)
+    df.insert(0, "t", vg.inputs.t0_ns * 1e-9 + vg.inputs.t_key)
+    return df
+
+
+def _observable(est: np.ndarray | None, prior: np.ndarray) -> bool | None:
+    """Return whether the posterior sigma is clearly below the prior (> 2x) everywhere."""
+    if est is None:
+        return None
+    return bool(np.all(np.asarray(est) < 0.5 * np.asarray(prior)))
+
+
+def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
+            cov: dict[str, np.ndarray], mounting_sigma: np.ndarray | None,
+            config: Config) -> list[ParamEstimate]:
+    """Collect every parameter of every sensor, estimated or fixed."""
+    out: list[ParamEstimate] = []
+    im = vg.inputs.imu
+    ispec = SPECS[SensorKind.IMU]
+    bcov = cov.get("bias")  # [accel, gyro] order, as GTSAM's ConstantBias
+    for name, cols, sl in (("gyro_bias", [f"gyro_bias_{a}" for a in "xyz"], slice(3, 6)),
+                           ("accel_bias", [f"accel_bias_{a}" for a in "xyz"], slice(0, 3))):
+        est = name in im.estimate
+        val = bias[cols].to_numpy().mean(axis=0)
+        sig = np.sqrt(np.diag(bcov)[sl]) if (est and bcov is not None) else None
+        p = ispec.param(name)
+        out.append(ParamEstimate(im.name, name, val, sig, p.unit, est,
+                                 np.asarray(p.prior_sigma, float)))
+    p = ispec.param("rotation_rpy")
+    rest = "rotation_rpy" in im.estimate
+    out.append(ParamEstimate(im.name, "rotation_rpy", fx.matrix_to_rpy(im.r_bs),
+                             mounting_sigma if rest else None, p.unit, rest,
+                             np.asarray(p.prior_sigma, float),
+                             note="estimated before the solve (Wahba), held fixed in the graph"
+                             if rest else ""))
+    gspec = SPECS[SensorKind.GNSS].param("lever_arm")
+    for gi in vg.inputs.gnss:
+        lk = vg.lever_keys.get(gi.name)
+        val = values.atPoint3(lk) if lk is not None else gi.lever_arm
+        sig = np.sqrt(np.diag(cov[f"lever:{gi.name}"])) if lk is not None and \
+            f"lever:{gi.name}" in cov else None
+        out.append(ParamEstimate(gi.name, "lever_arm", np.asarray(val), sig, gspec.unit,
+                                 lk is not None, np.asarray(gspec.prior_sigma, float)))
+    c = _cvec(vg, values)
+    csig = np.sqrt(np.diag(cov["c"])) if "c" in cov else None
+    for s in vg.py_sensors:
+        spec = SPECS[s.kind]
+        th = s.params(c)
+        for i, p in enumerate(spec.params):
+            slot = s.slots[i]
+            sig = np.array(csig[slot.start]) if (slot is not None and csig is not None) else None
+            out.append(ParamEstimate(s.name, p.name, np.array(th[i]), sig, p.unit,
+                                     slot is not None, np.asarray(p.prior_sigma, float)))
+    for pe in out:
+        if pe.estimated:
+            pe.observable = _observable(pe.sigma, pe.prior_sigma)
+    return out
+
+
+def _gnss_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
+    """Return per-fix residuals (antenna prediction − fix) in ENU, whitened, with outliers."""
+    rot, pos = _poses(values)
+    out = {}
+    for gi, kidx in zip(vg.inputs.gnss, vg.gnss_keyframes, strict=True):
+        lk = vg.lever_keys.get(gi.name)
+        lever = values.atPoint3(lk) if lk is not None else gi.lever_arm
+        pred = pos[kidx] + rot[kidx] @ lever
+        r = pred - gi.enu
+        w = r / gi.sigma
+        d = np.linalg.norm(w, axis=1)
+        down = d > gi.robust_k if gi.robust != "none" else np.zeros(len(d), bool)
+        tab = pd.DataFrame({"t_ns": vg.inputs.t0_ns + np.round(gi.t_s * 1e9).astype(np.int64),
+                            "e": r[:, 0], "n": r[:, 1], "u": r[:, 2],
+                            "w_e": w[:, 0], "w_n": w[:, 1], "w_u": w[:, 2], "downweighted": down})
+        out[gi.name] = SensorResiduals(gi.name, "gnss", ("e", "n", "u"), ("m", "m", "m"), tab,
+                                       int(np.count_nonzero(down)))
+    return out
+
+
+def _twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
+    """Return per-reading residuals of the odometry models at the solved trajectory."""
+    rot, _pos = _poses(values)
+    vel = gtsam.utilities.extractVectors(values, "v")
+    t_key = vg.inputs.t_key
+    c = _cvec(vg, values)
+    out = {}
+    for s in vg.py_sensors:
+        ok = (s.t_s >= t_key[0]) & (s.t_s < t_key[-1])
+        t = s.t_s[ok]
+        k = np.clip(np.searchsorted(t_key, t, side="right") - 1, 0, len(t_key) - 2)
+        frac = (t - t_key[k]) / (t_key[k + 1] - t_key[k])
+        rt, _, _ = fx.interpolate_rotation(rot, k, frac)
+        w_int = fx.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
+        w_b = w_int[k]
+        v_w = vel[k] * (1 - frac[:, None]) + vel[k + 1] * frac[:, None]
+        v_b = np.einsum("nji,nj->ni", rt, v_w) + np.cross(w_b, s.t_bs)
+        v_s = v_b @ s.r_bs
+        w_s = w_b @ s.r_bs
+        v, w, _, _ = s.twist(c)
+        v, w = v[ok], w[ok]
+        sg = s.sigma
+        r = np.column_stack([v_s[:, 0] - v, w_s[:, 2] - w, v_s[:, 1], v_s[:, 2]])
+        wr = r / np.array([sg[0], sg[3], sg[1], sg[2]])
+        tab = pd.DataFrame({"t_ns": vg.inputs.t0_ns + np.round(t * 1e9).astype(np.int64),
+                            "speed": r[:, 0], "yaw_rate": r[:, 1], "lateral": r[:, 2],
+                            "vertical": r[:, 3], "w_speed": wr[:, 0], "w_yaw_rate": wr[:, 1],
+                            "w_lateral": wr[:, 2], "w_vertical": wr[:, 3],
+                            "downweighted": np.zeros(len(t), bool)})
+        out[s.name] = SensorResiduals(s.name, s.kind.value,
+                                      ("speed", "yaw_rate", "lateral", "vertical"),
+                                      ("m/s", "rad/s", "m/s", "m/s"), tab, 0)
+    return out
+
+
+def _imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals:
+    """Return each IMU factor's whitened error norm (per keyframe interval)."""
+    n = vg.n_keyframes - 1
+    w = np.array([math.sqrt(2.0 * vg.nonlinear.at(k).error(values)) for k in range(n)])
+    tab = pd.DataFrame({"t_ns": vg.inputs.t0_ns + np.round(vg.inputs.t_key[1:] * 1e9)
+                        .astype(np.int64), "imu": w, "w_imu": w,
+                        "downweighted": np.zeros(n, bool)})
+    return SensorResiduals(vg.inputs.imu.name, "imu", ("imu",), ("1",), tab, 0)
+
+
+def _covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
+                 ) -> tuple[dict[str, np.ndarray], list[tuple[str, int]], np.ndarray]:
+    """Return marginal covariances of the calibration nodes and their joint matrix.
+
+    Every keyframe node except the middle bias is eliminated in time order (linear cost); the
+    remaining small dense information matrix over the calibration nodes is inverted.
+    """
+    n = vg.n_keyframes
+    mid = n // 2
+    elim: list[int] = []
+    for k in range(n):
+        elim.extend((X(k), V(k)) if k == mid else (X(k), V(k), B(k)))
+    _, rem = linear.eliminatePartialMultifrontal(gtsam.Ordering(elim))
+    keys, labels = [], []
+    for gi in vg.inputs.gnss:
+        lk = vg.lever_keys.get(gi.name)
+        if lk is not None:
+            keys.append(lk)
+            labels.extend((f"{gi.name}.lever_arm[{i}]", 0) for i in range(3))
+    if vg.layout.dim:
+        keys.append(gr.C_KEY)
+        for e in vg.layout.entries:
+            labels.extend((f"{e.sensor}.{e.param}" + (f"[{i}]" if e.size > 1 else ""), 0)
+                          for i in range(e.size))
+    keys.append(B(mid))
+    im = vg.inputs.imu.name
+    labels.extend((f"{im}.accel_bias[{i}]", 0) for i in range(3))
+    labels.extend((f"{im}.gyro_bias[{i}]", 0) for i in range(3))
+    aug = rem.augmentedHessian(gtsam.Ordering(keys))
+    info = aug[:-1, :-1]
+    try:
+        joint = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        joint = np.linalg.pinv(info)
+    cov: dict[str, np.ndarray] = {"bias": joint[-6:, -6:]}
+    off = 0
+    for gi in vg.inputs.gnss:
+        if gi.name in vg.lever_keys:
+            cov[f"lever:{gi.name}"] = joint[off:off + 3, off:off + 3]
+            off += 3
+    if vg.layout.dim:
+        d = vg.layout.dim
+        cov["c"] = joint[off:off + d, off:off + d]
+    return cov, labels, joint
+
+
+def _correlations(labels: list[tuple[str, int]], joint: np.ndarray | None,
+                  estimated: set[str]) -> list[tuple[str, str, float]]:
+    """Return pairs of estimated calibration components with |ρ| > 0.9."""
+    if joint is None:
+        return []
+    sd = np.sqrt(np.maximum(np.diag(joint), 1e-300))
+    rho = joint / np.outer(sd, sd)
+    out = []
+    names = [lab for lab, _ in labels]
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if names[i].split("[")[0] in estimated and names[j].split("[")[0] in estimated \
+                    and abs(rho[i, j]) > 0.9:
+                out.append((names[i], names[j], float(rho[i, j])))
+    return out
+
+
+def _observability_notes(params: list[ParamEstimate]) -> list[str]:
+    """Return a note for every estimated parameter whose sigma is not clearly below its prior."""
+    notes = []
+    for p in params:
+        if p.estimated and p.observable is False and p.sigma is not None:
+            ratio = np.max(np.asarray(p.sigma) / np.asarray(p.prior_sigma))
+            hint = HINTS.get(p.name, "the log does not excite it")
+            msg = (f"{p.key} is barely observable in this log: {hint} (posterior sigma is "
+                   f"{ratio:.0%} of the prior)")
+            p.note = (p.note + "; " if p.note else "") + "barely observable"
+            notes.append(msg)
+    return notes
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def calibrate(stream: MeasurementStream, config: Config,
+              progress: Progress | None = None) -> Solution:
+    """Calibrate a log with a position source: build the vehicle graph, solve, report.
+
+    Raises SolveError with a one-line explanation for logs that cannot be solved.
+    """
+    tic = time.perf_counter()
+    step = progress or (lambda stage, frac: None)
+    step("prepare", 0.0)
+    inp = gr.prepare(stream, config)
+    initmod.check_mounting(inp)
+    guess = initmod.initial_guess(inp)
+    step("build", 0.0)
+    vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    step("solve", 0.0)
+    res = levenberg_marquardt(vg, config.solver.max_iterations, config.solver.relative_tolerance,
+                              step)
+    step("marginals", 0.0)
+    try:
+        cov, labels, joint = _covariances(vg, res.linear)
+    except RuntimeError as e:
+        raise _explain(e, vg) from None
+    bias = _bias_series(vg, res.values)
+    params = _params(vg, res.values, bias, cov, guess.mounting_sigma, config)
+    residuals = _gnss_residuals(vg, res.values)
+    residuals.update(_twist_residuals(vg, res.values))
+    residuals[inp.imu.name] = _imu_residuals(vg, res.values)
+    notes = list(inp.notes)
+    notes.extend(_observability_notes(params))
+    for name, r in residuals.items():
+        if r.kind == "gnss" and r.downweighted:
+            notes.append(f"{name}: {r.downweighted} of {len(r.table)} fixes down-weighted by the "
+                         f"robust kernel (beyond {vg.inputs.gnss[0].robust_k:g} sigma)")
+    estimated = {p.key for p in params if p.estimated}
+    summary = SolverSummary(res.iterations, res.initial_error, res.final_error,
+                            time.perf_counter() - tic, res.converged, vg.n_keyframes,
+                            int(vg.nonlinear.size()) + vg.n_keyframes - 1,
+                            "LevenbergMarquardt (hand-driven, explicit time ordering)")
+    traj = _trajectory(vg, res.values, None)
+    step("done", 1.0)
+    return Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
+                    datum=inp.datum, bias_series=bias, notes=notes,
+                    correlations=_correlations(labels, joint, estimated),
+                    extras={"keyframes": vg.n_keyframes})
+
+
+__all__ = ["calibrate", "levenberg_marquardt"]
