@@ -81,16 +81,31 @@ def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...]
 @click.option("--json", "as_json", is_flag=True, help="Print the topic list as JSON.")
 @click.option("--write-config", "config_out", type=click.Path(path_type=Path), default=None,
               help="Write a starter config naming every readable topic.")
-def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None) -> None:
-    """List each topic of the logs: type, count, rate, span, gaps, and its role."""
+@CONFIG
+def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
+                config_path: Path | None) -> None:
+    """List each topic of the logs: type, count, rate, span, gaps, and its role.
+
+    With --config, also import the logs as the config says and print what was read and dropped.
+    """
     from roamcal import inspect as insp
 
-    reports = insp.inspect_logs(logs)
+    config = _load_config(config_path)
+
+    warnings: list[str] = []
+    reports = insp.inspect_logs(logs, warnings)
+    for text in warnings:
+        err_console.print(f"roamcal: warning: {text}", markup=False, soft_wrap=True)
     if as_json:
         click.echo(insp.to_json(reports))
     else:
         for table in insp.topic_tables(reports):
             console.print(table)
+    if config is not None:
+        from roamcal.io import load_stream
+
+        stream = load_stream(logs, config)
+        insp.print_drop_summary(stream, err_console if as_json else console)
     if config_out is not None:
         insp.write_starter_config(reports, config_out)
         (err_console if as_json else console).print(f"wrote {config_out}")

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import yaml
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from roamcal.errors import LogReadError
@@ -75,7 +76,7 @@ def _report(file: str, scan: TopicScan, name: str | None) -> TopicReport:
     )
 
 
-def scan_log(path: Path) -> list[TopicScan]:
+def scan_log(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a log's topics with their log times, whatever its format."""
     fmt = detect_format(path)
     if fmt == "mcap":
@@ -87,14 +88,15 @@ def scan_log(path: Path) -> list[TopicScan]:
     else:
         raise LogReadError(str(path), "inspect reads MCAP files and ROS bags; a CSV file has no "
                                       "topics (map its columns in the config instead)")
-    return mod.scan(path)
+    return mod.scan(path, warnings)
 
 
-def inspect_logs(paths: Sequence[str | Path]) -> list[TopicReport]:
-    """Summarise every topic of every log (sensor names unique across logs, as the reader does)."""
+def inspect_logs(paths: Sequence[str | Path], warnings: list[str] | None = None
+                 ) -> list[TopicReport]:
+    """Summarise every topic of every log; damage warnings are appended to ``warnings``."""
     reports: list[TopicReport] = []
     for log in paths:
-        scans = sorted(scan_log(Path(log)), key=lambda s: s.info.topic)
+        scans = sorted(scan_log(Path(log), warnings), key=lambda s: s.info.topic)
         for scan in scans:
             reports.append(_report(str(log), scan, sensor_name(scan.info.topic)))
     return reports
@@ -109,13 +111,14 @@ def topic_tables(reports: Sequence[TopicReport]) -> list[Table]:
     """Build the rich tables ``roamcal inspect`` prints, one per log file."""
     tables = []
     for file in dict.fromkeys(r.file for r in reports):
-        table = Table(title=str(file), title_justify="left", pad_edge=False)
+        table = Table(title=escape(str(file)), title_justify="left", pad_edge=False)
         for col in ("topic", "type", "count", "Hz", "span s", "max gap s", "gaps", "role"):
             right = col in ("count", "Hz", "span s", "max gap s", "gaps")
             table.add_column(col, justify="right" if right else "left", overflow="fold")
         for r in (r for r in reports if r.file == file):
-            role = f"{r.kind} ({r.sensor})" if r.kind else "-"
-            table.add_row(r.topic, r.msgtype.rsplit("/", 1)[-1], str(r.count), f"{r.rate_hz:.2f}",
+            role = escape(f"{r.kind} ({r.sensor})") if r.kind else "-"
+            table.add_row(escape(r.topic), r.msgtype.rsplit("/", 1)[-1], str(r.count),
+                          f"{r.rate_hz:.2f}",
                           f"{r.span_s:.1f}", f"{r.largest_gap_s:.3f}", str(r.gaps), role)
         tables.append(table)
     return tables
@@ -165,24 +168,25 @@ def write_starter_config(reports: Sequence[TopicReport], path: str | Path) -> No
 
 def drop_table(stream: MeasurementStream) -> Table:
     """Build the per-sensor table of what the importers read, dropped and fixed."""
-    table = Table(title="import summary")
-    cols = ("sensor", "kind", "source", "read", "kept", "NaN/inf", "no fix", "out of order",
-            "duplicate", "default cov", "log time")
-    for col in cols:
-        table.add_column(col, justify="left" if col in ("sensor", "kind", "source") else "right")
+    table = Table(title="import summary", title_justify="left", pad_edge=False)
+    heads = ("sensor", "kind", "source", "read", "kept", "NaN/inf", "no fix", "order/dup",
+             "default cov", "log time")
+    for col in heads:
+        table.add_column(col, justify="left" if col in heads[:3] else "right", overflow="fold")
     for name, data in stream.items():
         d = data.drops
-        table.add_row(name, data.kind.value, str(data.source), str(d.read), str(len(data)),
-                      str(d.nonfinite), str(d.no_fix), str(d.out_of_order),
-                      str(d.duplicate_stamps), str(d.default_covariance), str(d.log_time_used))
+        source = data.source.topic or Path(data.source.file).name
+        table.add_row(escape(name), data.kind.value, escape(source), str(d.read), str(len(data)),
+                      str(d.nonfinite), str(d.no_fix), f"{d.out_of_order}/{d.duplicate_stamps}",
+                      str(d.default_covariance), str(d.log_time_used))
     return table
 
 
 def print_drop_summary(stream: MeasurementStream, console: Console, warnings: bool = True
                        ) -> None:
-    """Print the import summary table, then each sensor's warnings."""
+    """Print the import summary table, then each sensor's warnings (once each)."""
     console.print(drop_table(stream))
     if warnings:
         for data in stream.values():
             for text in dict.fromkeys(data.warnings):
-                console.print(f"[yellow]warning:[/] {text}", soft_wrap=True)
+                console.print(f"[yellow]warning:[/] {escape(text)}", soft_wrap=True)

@@ -206,6 +206,7 @@ def _gather(path: str, select: Any, keep_data: bool = True) -> _Gathered:
         summary = _summary(fh)
         if summary is not None:
             return _gather_indexed(path, fh, summary, select, keep_data)
+        fh.seek(0)
         return _gather_linear(path, fh, select, keep_data)
 
 
@@ -270,9 +271,10 @@ def _gather_linear(path: str, fh: Any, select: Any, keep_data: bool) -> _Gathere
                 last_t = record.log_time
     except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as err:
         at = fh.tell()
-        when = f", after log time {last_t * 1e-9:.3f} s" if last_t is not None else ""
-        got.warnings.append(f"{path}: the file ends early or is damaged at byte {at} of {size} "
-                            f"({type(err).__name__}); imported what precedes it{when}")
+        when = f" (up to log time {last_t * 1e-9:.3f} s)" if last_t is not None else ""
+        got.warnings.append(f"{path}: the file ends early (cut off or damaged at byte {at} of "
+                            f"{size}: {' '.join(str(err).split()) or type(err).__name__}); "
+                            f"imported the messages before that point{when}")
     from roamcal.io.rosmsg import blocks_from_bytes
 
     for cid, (datas, stamps) in loose.items():
@@ -350,10 +352,12 @@ def _merge_channels(blocks: list[Block]) -> list[Block]:
     return out
 
 
-def scan(path: Path) -> list[TopicScan]:
+def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List an MCAP's topics with every message's log time (no payload decoding)."""
     spath = str(path)
     got = _gather(spath, lambda channels: None, keep_data=False)
+    if warnings is not None:
+        warnings.extend(got.warnings)
     out = []
     for ch in got.channels.values():
         t = (np.concatenate([b.log_ns for b in ch.blocks]) if ch.blocks
@@ -361,8 +365,3 @@ def scan(path: Path) -> list[TopicScan]:
         out.append(TopicScan(TopicInfo(ch.topic, ch.msgtype, len(t), ch.encoding == "ros1"),
                              np.sort(t)))
     return out
-
-
-def warnings_of(path: Path) -> list[str]:
-    """Return the truncation warnings reading this file produces (for ``inspect``)."""
-    return _gather(str(path), lambda channels: set(), keep_data=False).warnings

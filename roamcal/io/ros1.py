@@ -18,6 +18,6 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
     return read_with_rosbags(str(path), config, ros1=True)
 
 
-def scan(path: Path) -> list[TopicScan]:
+def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 1 bag's topics with their log times."""
     return scan_with_rosbags(str(path), ros1=True)

@@ -23,6 +23,6 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
     return read_with_rosbags(str(_folder(path)), config, ros1=False)
 
 
-def scan(path: Path) -> list[TopicScan]:
+def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 2 bag's topics with their log times."""
     return scan_with_rosbags(str(_folder(path)), ros1=False)

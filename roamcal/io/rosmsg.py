@@ -191,6 +191,8 @@ EXTRACTORS: dict[tuple[str, SensorKind], Extractor] = {
     ("geometry_msgs/msg/PoseWithCovarianceStamped", K.POSE): _pose("pose.pose", "pose.covariance"),
 }
 
+EXTRACTORS_TYPES = frozenset(t for t, _ in EXTRACTORS)
+
 #: The kind a topic gets without a config, by message type.
 DEFAULT_KINDS: dict[str, SensorKind] = {
     "sensor_msgs/msg/Imu": K.IMU,
@@ -270,9 +272,12 @@ def select_topics(path: str, topics: dict[str, TopicInfo], config: Config | None
             continue
         info = topics[sensor.topic]
         if sensor.msgtype and normalize_msgtype(sensor.msgtype) != info.msgtype:
-            raise LogReadError(path, f"messages are {info.msgtype}, but sensors.{name}.msgtype "
-                                     f"in the config says {sensor.msgtype}; fix or remove "
-                                     f"msgtype:", sensor.topic)
+            given = normalize_msgtype(sensor.msgtype)
+            known = given in EXTRACTORS_TYPES or given in (info.fielddefs or {})
+            what = "" if known else " (a type neither defined in the log nor a standard one)"
+            raise LogReadError(path, f"sensors.{name}.msgtype in the config is "
+                                     f"{sensor.msgtype}{what}, but the topic carries "
+                                     f"{info.msgtype}; fix or remove msgtype:", sensor.topic)
         out.append(Wanted(sensor.topic, name, sensor.kind, sensor))
     return out
 
@@ -633,10 +638,38 @@ def _rosbags_topics(reader: Any, ros1: bool) -> dict[str, tuple[TopicInfo, list[
     return out
 
 
+def _check_file(path: str, ros1: bool) -> None:
+    """Reject empty files and files that are not ROS 1 bags before rosbags sees them."""
+    from pathlib import Path
+
+    p = Path(path)
+    if not ros1 or p.is_dir():
+        return
+    try:
+        with p.open("rb") as fh:
+            head = fh.read(13)
+    except OSError as err:
+        raise LogReadError(path, f"cannot open ({err.strerror})") from err
+    if not head:
+        raise LogReadError(path, "the file is empty; expected a ROS 1 bag")
+    if head != b"#ROSBAG V2.0\n":
+        raise LogReadError(path, "not a ROS 1 bag (it does not start with '#ROSBAG V2.0')")
+
+
+def _bag_error(path: str, ros1: bool, err: BaseException) -> LogReadError:
+    """Translate a rosbags failure into one line naming the file and what to do."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    if ros1:
+        hint = ("; if the recording was cut short, `rosbag reindex` rebuilds the index"
+                if "index" in text.lower() or "header" in text.lower() else "")
+        return LogReadError(path, f"cannot read this ROS 1 bag: {text}{hint}")
+    return LogReadError(path, f"cannot read this ROS 2 bag folder: {text}")
+
+
 def read_with_rosbags(path: str, config: Config | None, *, ros1: bool) -> list[SensorData]:
     """Read a ROS 1 bag or ROS 2 bag folder through rosbags into sensors."""
+    _check_file(path, ros1)
     errors = _rosbags_errors()
-    what = "ROS 1 bag" if ros1 else "ROS 2 bag"
     try:
         with _open_anyreader(path, ros1) as reader:
             topics = _rosbags_topics(reader, ros1)
@@ -647,21 +680,25 @@ def read_with_rosbags(path: str, config: Config | None, *, ros1: bool) -> list[S
                 info, conns = topics[topic]
                 datas: list[bytes] = []
                 stamps: list[int] = []
-                for _, t, data in reader.messages(conns):
-                    datas.append(data)
-                    stamps.append(t)
+                try:
+                    for _, t, data in reader.messages(conns):
+                        datas.append(data)
+                        stamps.append(t)
+                except errors as err:
+                    text = " ".join(str(err).split()) or type(err).__name__
+                    raise LogReadError(path, f"a chunk is corrupt or cut off after "
+                                             f"{len(datas)} messages ({text})", topic) from err
                 raws[topic] = RawTopic(info, blocks_from_bytes(datas, stamps))
     except LogReadError:
         raise
     except errors as err:
-        raise LogReadError(path, f"cannot read this {what}: {err}" + (
-            "; if the recording was cut short, `rosbag reindex` may recover it" if ros1 else ""
-        )) from err
+        raise _bag_error(path, ros1, err) from err
     return build_all(path, raws, wanted)
 
 
 def scan_with_rosbags(path: str, *, ros1: bool) -> list[TopicScan]:
     """List a ROS 1/2 bag's topics with every message's log time (no decoding)."""
+    _check_file(path, ros1)
     errors = _rosbags_errors()
     try:
         with _open_anyreader(path, ros1) as reader:
@@ -671,5 +708,4 @@ def scan_with_rosbags(path: str, *, ros1: bool) -> list[TopicScan]:
                 out.append(TopicScan(info, np.asarray(stamps, dtype=np.int64)))
             return out
     except errors as err:
-        raise LogReadError(path, f"cannot read this {'ROS 1' if ros1 else 'ROS 2'} bag: "
-                                 f"{err}") from err
+        raise _bag_error(path, ros1, err) from err
