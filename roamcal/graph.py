@@ -26,7 +26,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from roamcal.config import Config, Datum, SensorConfig
 from roamcal.errors import SolveError
-from roamcal.models import SPECS, ackermann, diff_drive, gnss, imu, odometry, pose
+from roamcal.models import SPECS, ackermann, diff_drive, gnss, imu, magnetometer, odometry, pose
 from roamcal.models import factors as fx
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 
@@ -71,7 +71,8 @@ class CalibLayout:
         e = CalibEntry(sensor, param, self.dim, int(np.size(value)))
         self.entries.append(e)
         self.initial.extend(np.ravel(value).tolist())
-        self.prior_sigma.extend(np.ravel(np.broadcast_to(sigma, np.shape(value))).tolist())
+        sig = np.ravel(np.asarray(sigma, dtype=float))
+        self.prior_sigma.extend((np.full(e.size, sig[0]) if sig.size == 1 else sig).tolist())
         return e
 
     def find(self, sensor: str, param: str) -> CalibEntry | None:
@@ -142,6 +143,70 @@ class TwistSensor:
                              self.sigma)
 
 
+@dataclass
+class MagSensor:
+    """A magnetometer: z = M·R_Sᵀ·h + s per reading, R_S interpolated at the reading's time.
+
+    Rows are grouped by keyframe interval (three per reading); M, s and h are read from c0
+    where estimated, else the fixed values.
+    """
+
+    name: str
+    kind: SensorKind
+    t_s: np.ndarray
+    z: np.ndarray
+    interval: np.ndarray
+    frac: np.ndarray
+    r_bs: np.ndarray
+    sigma: float
+    unit: str
+    fixed: dict[str, np.ndarray]
+    slots: dict[str, CalibEntry | None]
+    n_calib: int
+
+    def params(self, cvec: np.ndarray) -> dict[str, np.ndarray]:
+        """Return hard_iron (3), soft_iron (3, 3), field (3) at c0."""
+        out = {}
+        for name, val in self.fixed.items():
+            e = self.slots.get(name)
+            out[name] = cvec[e.start:e.start + e.size].reshape(val.shape) if e else val
+        return out
+
+    def predict(self, rot: np.ndarray, cvec: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading."""
+        p = self.params(cvec)
+        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval, self.frac)
+        u = np.einsum("ji,nkj,k->ni", self.r_bs, rt, p["field"])
+        return u @ p["soft_iron"].T + p["hard_iron"], rt, d0, d1, u
+
+    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray) -> fx.IntervalRows:
+        """Return whitened rows (3 per reading) with Jacobians on the poses and c0."""
+        p = self.params(cvec)
+        pred, rt, d0, d1, u = self.predict(rot, cvec)
+        w = 1.0 / self.sigma
+        e = (pred - self.z) * w
+        n = len(e)
+        rth = np.einsum("nji,j->ni", rt, p["field"])
+        dde = (p["soft_iron"] @ self.r_bs.T) @ fx.hat(rth) * w
+        jx0 = np.zeros((n, 3, 6))
+        jx1 = np.zeros((n, 3, 6))
+        jx0[:, :, :3] = dde @ d0
+        jx1[:, :, :3] = dde @ d1
+        jc = np.zeros((n, 3, self.n_calib))
+        if self.slots.get("hard_iron"):
+            st = self.slots["hard_iron"].start
+            jc[:, :, st:st + 3] = np.eye(3) * w
+        if self.slots.get("soft_iron"):
+            st = self.slots["soft_iron"].start
+            for a in range(3):
+                jc[:, a, st + 3 * a:st + 3 * a + 3] = u * w
+        if self.slots.get("field"):
+            st = self.slots["field"].start
+            rs = rt @ self.r_bs
+            jc[:, :, st:st + 3] = p["soft_iron"] @ np.swapaxes(rs, 1, 2) * w
+        return fx.IntervalRows(self.interval, e, jx0, jx1, jc)
+
+
 def _twist_inputs(data: SensorData, cfg: SensorConfig) -> tuple[np.ndarray, ...]:
     """Return the reading columns a twist model takes."""
     if cfg.kind == SensorKind.ACKERMANN:
@@ -202,6 +267,7 @@ class Inputs:
     poses: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, SensorConfig]]
     twist: list[tuple[SensorData, SensorConfig]]
     notes: list[str] = field(default_factory=list)
+    mags: list[tuple[SensorData, SensorConfig]] = field(default_factory=list)
 
 
 def gnss_enu(data: SensorData, datum: Datum) -> np.ndarray:
@@ -321,6 +387,8 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
         inside = (ts >= t_imu[0]) & (ts <= t_imu[-1]) & np.all(np.isfinite(vals), axis=1)
         poses.append((n, ts[inside], vals[inside], sig[inside], c))
     twist = [(_sensor(stream, n, cfgs[n]), cfgs[n]) for n in twist_names]
+    mags = [(_sensor(stream, n, c), c) for n, c in cfgs.items()
+            if c.kind == SensorKind.MAGNETOMETER]
     fix_t = [g.t_s for g in gins]
     for _, ts, *_ in poses:
         fix_t.append(_decimate(ts, config.keyframe_rate))
@@ -335,7 +403,7 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
                    np.asarray(ic.position, float), inoise,
                    np.asarray(ic.param("gyro_bias"), float),
                    np.asarray(ic.param("accel_bias"), float), ic.estimate)
-    return Inputs(t0, datum, t_key, iin, gins, poses, twist, notes)
+    return Inputs(t0, datum, t_key, iin, gins, poses, twist, notes, mags)
 
 
 def _decimate(ts: np.ndarray, rate: float) -> np.ndarray:
@@ -368,6 +436,36 @@ class VehicleGraph:
     def n_keyframes(self) -> int:
         """Number of keyframes."""
         return len(self.inputs.t_key)
+
+
+def _mag_initial(inp: Inputs, data: SensorData, c: SensorConfig, rot: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Return a magnetometer's readings in the keyframe span, initial s, M, h and priors.
+
+    An all-zero configured field is initialised from the data: the mean of R(t)·R_bs·M⁻¹(z − s)
+    over the readings, with the initial attitude.
+    """
+    t_key = inp.t_key
+    t_s = (data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9
+    z = data.values("mag_x", "mag_y", "mag_z")
+    ok = np.all(np.isfinite(z), axis=1) & (t_s >= t_key[0]) & (t_s < t_key[-1])
+    t_s, z = t_s[ok], z[ok]
+    if len(z) < 10:
+        raise SolveError(f"magnetometer {c.name!r} ({c.source_label}) has {len(z)} finite "
+                         f"readings within the IMU's time span: check its topic or drop it")
+    init = {"hard_iron": np.asarray(c.param("hard_iron"), float).reshape(3),
+            "soft_iron": np.asarray(c.param("soft_iron"), float).reshape(3, 3),
+            "field": np.asarray(c.param("field"), float).reshape(3)}
+    if not np.any(init["field"]):
+        k = np.clip(np.searchsorted(t_key, t_s, side="right") - 1, 0, len(t_key) - 2)
+        frac = (t_s - t_key[k]) / (t_key[k + 1] - t_key[k])
+        rt, _, _ = fx.interpolate_rotation(rot, k, frac)
+        r_bs = fx.rpy_to_matrix(np.asarray(c.rotation_rpy, float))
+        local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
+        init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
+    prior = magnetometer.prior_sigmas(float(np.linalg.norm(init["field"])))
+    prior["soft_iron"] = prior["soft_iron"].reshape(9)
+    return t_s, z, init, prior
 
 
 def key_index(t_key: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -435,7 +533,12 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
             if p.name in c.estimate:
                 layout.add(c.name, p.name, np.asarray(c.param(p.name), float),
                            np.asarray(p.prior_sigma, float))
-    py: list[TwistSensor] = []
+    mag_init = [_mag_initial(inp, data, c, rot) for data, c in inp.mags]
+    for (_data, c), (_t, _z, init, prior) in zip(inp.mags, mag_init, strict=True):
+        for name in ("hard_iron", "soft_iron", "field"):
+            if name in c.estimate:
+                layout.add(c.name, name, init[name], prior[name])
+    py: list[TwistSensor | MagSensor] = []
     for data, c in inp.twist:
         spec = SPECS[c.kind]
         noise = {**spec.noise_defaults, **c.noise}
@@ -452,6 +555,15 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
             sigma=np.array([noise["speed"], noise["lateral"], noise["vertical"],
                             noise["yaw_rate"]]),
             pieces=fx.twist_pieces(t_s[ok], t_key), n_calib=layout.dim))
+    for (data, c), (t_s, z, init, _prior) in zip(inp.mags, mag_init, strict=True):
+        k = np.clip(np.searchsorted(t_key, t_s, side="right") - 1, 0, n - 2)
+        unit = data.units.get("mag", c.units.get("mag", "T"))
+        py.append(MagSensor(
+            name=c.name, kind=c.kind, t_s=t_s, z=z, interval=k,
+            frac=(t_s - t_key[k]) / (t_key[k + 1] - t_key[k]),
+            r_bs=fx.rpy_to_matrix(np.asarray(c.rotation_rpy, float)),
+            sigma=magnetometer.default_sigma(unit, c.noise.get("mag")), unit=unit, fixed=init,
+            slots={nm: layout.find(c.name, nm) for nm in init}, n_calib=layout.dim))
     if layout.dim:
         c0 = np.asarray(layout.initial)
         values.insert(C_KEY, c0)

@@ -346,6 +346,19 @@ def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
     csig = np.sqrt(np.diag(cov["c"])) if "c" in cov else None
     for s in vg.py_sensors:
         spec = SPECS[s.kind]
+        if isinstance(s, gr.MagSensor):
+            mp = s.params(c)
+            for p in spec.params:
+                slot = s.slots.get(p.name)
+                sig = (np.sqrt(np.diag(cov["c"]))[slot.start:slot.start + slot.size]
+                       .reshape(np.shape(mp[p.name])) if slot is not None and "c" in cov
+                       else None)
+                prior = np.asarray(vg.layout.prior_sigma[slot.start:slot.start + slot.size]
+                                   ).reshape(np.shape(mp[p.name])) if slot else None
+                out.append(ParamEstimate(s.name, p.name, np.asarray(mp[p.name]), sig,
+                                         s.unit if p.unit == "field unit" else p.unit,
+                                         slot is not None, prior))
+            continue
         th = s.params(c)
         for i, p in enumerate(spec.params):
             slot = s.slots[i]
@@ -353,7 +366,7 @@ def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
             out.append(ParamEstimate(s.name, p.name, np.array(th[i]), sig, p.unit,
                                      slot is not None, np.asarray(p.prior_sigma, float)))
     for pe in out:
-        if pe.estimated:
+        if pe.estimated and pe.prior_sigma is not None:
             pe.observable = _observable(pe.sigma, pe.prior_sigma)
     return out
 
@@ -386,6 +399,17 @@ def _twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sen
     c = _cvec(vg, values)
     out = {}
     for s in vg.py_sensors:
+        if isinstance(s, gr.MagSensor):
+            pred = s.predict(rot, c)[0]
+            r = pred - s.z
+            wr = r / s.sigma
+            tab = pd.DataFrame({"t_ns": vg.inputs.t0_ns + np.round(s.t_s * 1e9).astype(np.int64),
+                                "x": r[:, 0], "y": r[:, 1], "z": r[:, 2], "w_x": wr[:, 0],
+                                "w_y": wr[:, 1], "w_z": wr[:, 2],
+                                "downweighted": np.zeros(len(r), bool)})
+            out[s.name] = SensorResiduals(s.name, "magnetometer", ("x", "y", "z"),
+                                          (s.unit,) * 3, tab, 0)
+            continue
         ok = (s.t_s >= t_key[0]) & (s.t_s < t_key[-1])
         t = s.t_s[ok]
         k = np.clip(np.searchsorted(t_key, t, side="right") - 1, 0, len(t_key) - 2)

@@ -48,15 +48,16 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
                  bias: gtsam.imuBias.ConstantBias) -> list[gtsam.PreintegratedCombinedMeasurements]:
     """Preintegrate every sample between consecutive keyframes (times in float seconds).
 
-    Each sample holds from its stamp to the next one; pieces are cut exactly at keyframe times,
-    so no sample is dropped and none is snapped to a keyframe.
+    Each sample holds from halfway after the previous stamp to halfway before the next one
+    (a sample is the instantaneous rate at its stamp, so a forward hold would lag by half a
+    period); pieces are cut exactly at keyframe times, so no sample is dropped or snapped.
     """
-    hold_end = np.r_[t_imu[1:], t_imu[-1] + (t_imu[-1] - t_imu[-2] if len(t_imu) > 1 else 0.01)]
-    edges = np.unique(np.concatenate([t_imu, hold_end, t_key]))
+    mids = 0.5 * (t_imu[1:] + t_imu[:-1])
+    edges = np.unique(np.concatenate([mids, t_key]))
     edges = edges[(edges >= t_key[0]) & (edges <= t_key[-1])]
     mid = 0.5 * (edges[:-1] + edges[1:])
     tau = np.diff(edges)
-    r = np.clip(np.searchsorted(t_imu, mid, side="right") - 1, 0, len(t_imu) - 1)
+    r = np.searchsorted(mids, mid)
     k = np.searchsorted(t_key, mid, side="right") - 1
     ok = tau > 1e-9
     r, k, tau = r[ok], k[ok], tau[ok]
