@@ -6,11 +6,11 @@ import math
 import sys
 from pathlib import Path
 
+import logfactory as lf
 import numpy as np
 import pandas as pd
 import pytest
 
-import logfactory as lf
 from roamcal.cli import main
 from roamcal.config import parse_config
 from roamcal.errors import LogReadError
@@ -294,7 +294,7 @@ def _corrupt(src: Path, dst: Path, at: float) -> Path:
 def test_corrupt_chunk(logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                        capsys: pytest.CaptureFixture[str], fmt: str) -> None:
     bad = _corrupt(logs[fmt], tmp_path / f"bad{lf.suffix(fmt)}", 0.4)
-    with pytest.raises(LogReadError, match="corrupt|Invalid data|decompress"):
+    with pytest.raises(LogReadError, match=r"corrupt|Invalid data|decompress"):
         load_stream([bad], config())
     code, _, err = run_cli(monkeypatch, capsys, "inspect", bad, "-c", _cfg_file(tmp_path))
     assert code == 2 and bad.name in err and "Traceback" not in err
