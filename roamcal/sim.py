@@ -717,7 +717,8 @@ def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str
     """Simulate a drive and write its log(s), truth.yaml, truth.csv and config.yaml into out_dir.
 
     Logs: ``<name>.mcap``, ``<name>.bag``, ``<name>_ros2/`` (sqlite3) and ``<name>_csv/`` (one
-    CSV per sensor plus its own config.yaml). Every file is written atomically.
+    CSV per sensor plus its own config.yaml). config.yaml reads the bag/MCAP logs by topic (or,
+    when CSV is the only format, the CSV files). Every file is written atomically.
     """
     from roamcal.io import writer
 
@@ -743,8 +744,13 @@ def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str
         written.append(target)
     atomic_write_text(out / "truth.yaml", _yaml(result.calibration, "true calibration, " + header))
     write_truth_csv(out / "truth.csv", result.truth)
-    atomic_write_text(out / "config.yaml", _yaml(result.config, "config for the log(s) of this "
-                                                 "folder, " + header))
+    if set(formats) == {"csv"}:  # only CSV: the top-level config reads the CSV files too
+        from roamcal.io.writer import csv_config
+
+        top, what = csv_config(result.config, result.stream), f"the CSV files of {name}_csv/"
+    else:
+        top, what = result.config, "the bag/MCAP log(s) of this folder"
+    atomic_write_text(out / "config.yaml", _yaml(top, f"config for {what}, {header}"))
     written += [out / "truth.yaml", out / "truth.csv", out / "config.yaml"]
     return written
 

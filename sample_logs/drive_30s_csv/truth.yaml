@@ -1,0 +1,83 @@
+# true calibration, made by roamcal 0.1.0 simulate: duration 30 s, seed 2
+sensors:
+  imu:
+    gyro_bias:
+      value: [0.003999753993126312, -0.002996618736895836, 0.0019964512082197637]
+      sigma: 0.0
+      unit: rad/s
+    accel_bias:
+      value: [0.05005840538198362, -0.08001084384550301, 0.03006820840703136]
+      sigma: 0.0
+      unit: m/s^2
+    rotation_rpy:
+      value: [0.0, 0.0, 0.0]
+      sigma: 0.0
+      unit: rad
+  gnss:
+    lever_arm:
+      value: [0.7, -0.4, 1.2]
+      sigma: 0.0
+      unit: m
+  mag:
+    hard_iron:
+      value: [3.0e-06, -2.0e-06, 1.5e-06]
+      sigma: 0.0
+      unit: T
+    soft_iron:
+      value:
+      - [1.02, 0.03, -0.02]
+      - [0.03, 0.97, 0.04]
+      - [-0.02, 0.04, 1.01]
+      sigma: 0.0
+      unit: '1'
+    field:
+      value: [0.0, 2.2e-05, -4.0e-05]
+      sigma: 0.0
+      unit: T
+  wheels:
+    k_speed: {value: 0.0584, sigma: 0.0, unit: m/s per raw unit}
+    k_steer: {value: -0.5622, sigma: 0.0, unit: rad per raw unit}
+    steer_offset: {value: -0.006, sigma: 0.0, unit: rad}
+    wheelbase: {value: 1.25, sigma: 0.0, unit: m}
+datum: {lat: 45.47, lon: 9.23, alt: 120.0}
+units: {mag: T}
+simulation:
+  roamcal: 0.1.0
+  duration_s: 30.0
+  seed: 2
+  diff_drive: false
+  gnss_outage_s: null
+  gnss_sigma_m: 0.3
+  still_s: 5.0
+  stop_every_s: 150.0
+  stop_s: 3.0
+  terrain_scale: 1.0
+  axle_height_m: 0.3
+  start_time_ns: 1700000000000000000
+  imu_rate_hz: 100.0
+  gnss_rate_hz: 5.0
+  mag_rate_hz: 50.0
+  wheels_rate_hz: 50.0
+  diff_rate_hz: 50.0
+  truth_rate_hz: 20.0
+  truth_init: false
+  init_error: 0.1
+  noiseless: false
+  k_speed: 0.0584
+  k_steer: -0.5622
+  steer_offset: -0.006
+  wheelbase: 1.25
+  wheel_radius_left: 0.165
+  wheel_radius_right: 0.167
+  track_width: 0.55
+  gyro_noise: 0.0002
+  accel_noise: 0.002
+  gyro_bias_walk: 1.0e-06
+  accel_bias_walk: 1.0e-05
+  mag_noise_t: 1.0e-07
+  speed_noise: 0.02
+  steer_noise: 0.002
+  wheel_rate_noise: 0.02
+  messages: {imu: 3000, gnss: 150, mag: 1500, wheels: 1500}
+  note: gyro_bias and accel_bias are the time means of the drifting biases; truth.csv holds their series
+    (bg_*, ba_*)
