@@ -20,7 +20,8 @@ Sensors (names, topics and message types match the generated config):
   α×r + ω×(ω×r) for an IMU at r ≠ 0 (default: at the base origin, no mounting rotation);
   biases are constant plus a random walk; truth.yaml holds their time mean.
 * ``gnss`` (/gnss/fix, sensor_msgs/msg/NavSatFix) 5 Hz: antenna p + R·lever_arm to lat/lon/alt
-  around the datum (pymap3d), white noise σ horizontal and 1.5σ vertical, covariance given.
+  around the datum (pymap3d), white noise σ horizontal and 1.5σ vertical, covariance given;
+  optionally an outage window and a few gross outliers (jumps of ``gnss_outlier_m``).
 * ``mag`` (/imu/mag, sensor_msgs/msg/MagneticField, tesla) 50 Hz: M·R_WSᵀ·h + s + noise.
 * ``wheels`` (/quadrivio/odometry, quadrivio/msg/QuadOdometry) 50 Hz: raw
   speed = v/k_speed, steer = (atan(ω_z·L/v) − steer_offset)/k_steer (at v ≈ 0 the steering angle
@@ -84,6 +85,8 @@ class SimOptions:
     diff_drive: bool = False
     gnss_outage_s: tuple[float, float] | None = None  # seconds from the start, no fixes
     gnss_sigma_m: float = 0.3  # horizontal; vertical is 1.5x
+    gnss_outliers: int = 0  # this many fixes (after the standing start) jump far away
+    gnss_outlier_m: float = 1000.0  # size of each jump, metres, random horizontal direction
     # motion
     still_s: float = 5.0  # standing still at the start (gravity / bias initialisation)
     stop_every_s: float = 150.0  # a smooth stop this often (0: never)
@@ -459,6 +462,13 @@ def _gnss(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData
     sigmas = np.array([sig, sig, 1.5 * sig])
     ant = ant + rng.standard_normal(ant.shape) * sigmas
     t_ns = _stamps(path, idx)
+    if opts.gnss_outliers > 0:
+        moving = np.flatnonzero((t_ns - opts.start_time_ns) * 1e-9 > opts.still_s)
+        pick = np.sort(rng.choice(moving, size=min(opts.gnss_outliers, len(moving)),
+                                  replace=False))
+        angle = rng.uniform(0.0, 2 * np.pi, len(pick))
+        ant[pick, 0] += opts.gnss_outlier_m * np.cos(angle)
+        ant[pick, 1] += opts.gnss_outlier_m * np.sin(angle)
     if opts.gnss_outage_s is not None:
         t0, t1 = opts.gnss_outage_s
         tau = (t_ns - opts.start_time_ns) * 1e-9

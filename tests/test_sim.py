@@ -311,3 +311,47 @@ def test_truth_yaml_is_the_calibration_schema(tmp_path: Path) -> None:
                                s["imu"]["gyro_bias"]["value"], atol=1e-9)
     cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
     parse_config(cfg, "config.yaml")
+
+
+def test_gnss_outliers_jump_far_and_leave_the_rest_alone() -> None:
+    base = sim.simulate(sim.SimOptions(duration_s=30.0, seed=9))
+    jumpy = sim.simulate(sim.SimOptions(duration_s=30.0, seed=9, gnss_outliers=4,
+                                        gnss_outlier_m=2000.0))
+    datum = base.options.datum
+    a = np.stack(pymap3d.geodetic2enu(*base.stream["gnss"].values("lat", "lon", "alt").T,
+                                      *datum), axis=1)
+    b = np.stack(pymap3d.geodetic2enu(*jumpy.stream["gnss"].values("lat", "lon", "alt").T,
+                                      *datum), axis=1)
+    jump = np.linalg.norm(b - a, axis=1)
+    assert np.sum(jump > 1900.0) == 4 and np.sum(jump > 1e-6) == 4
+    tau = (jumpy.stream["gnss"].t_ns - jumpy.stream.t0_ns) * 1e-9
+    assert tau[jump > 1.0].min() > jumpy.options.still_s
+    pd.testing.assert_frame_equal(base.stream["imu"].table, jumpy.stream["imu"].table)
+
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+
+
+def test_sample_logs_are_what_their_readme_commands_make() -> None:
+    """sample_logs/drive_60s is `roamcal simulate --duration 60 --seed 0`, and small."""
+    from roamcal.config import load_config
+    from roamcal.io import load_stream
+
+    folder = SAMPLES / "drive_60s"
+    if not folder.exists():
+        pytest.skip("sample_logs/drive_60s not present")
+    assert "--out sample_logs/drive_60s --duration 60 --seed 0`" in \
+        (SAMPLES / "README.md").read_text()
+    res = sim.simulate(sim.SimOptions(duration_s=60.0, seed=0))
+    cfg = load_config(folder / "config.yaml")
+    got = load_stream([folder / "drive.mcap"], cfg)
+    for name, data in res.stream.items():
+        pd.testing.assert_frame_equal(got[name].table.loc[:, list(data.table.columns)],
+                                      data.table, check_exact=True, obj=name)
+    truth = pd.read_csv(folder / "truth.csv")
+    np.testing.assert_array_equal(truth["t_ns"], res.truth["t_ns"])
+    np.testing.assert_allclose(truth.drop(columns="t_ns"), res.truth.drop(columns="t_ns"),
+                               rtol=1e-9, atol=1e-12)
+    assert yaml.safe_load((folder / "config.yaml").read_text()) == res.config
+    big = [p for p in SAMPLES.rglob("*") if p.is_file() and p.stat().st_size >= 2_000_000]
+    assert not big, f"sample files of 2 MB or more: {big}"
