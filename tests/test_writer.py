@@ -221,3 +221,15 @@ def test_roamcal_importers_read_back_the_simulated_stream(fmt: str, result: sim.
         assert sorted(back.table.columns) == sorted(data.table.columns), name
         pd.testing.assert_frame_equal(back.table.loc[:, list(data.table.columns)], data.table,
                                       check_exact=True, obj=name)
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_compressed_ros1_bags_read_back(compression: str, result: sim.SimResult,
+                                        tmp_path: Path) -> None:
+    path = writer.write_log(tmp_path / "c.bag", result.stream, "ros1", compression=compression)
+    got = read_any(path)
+    np.testing.assert_array_equal([[m.speed, m.steer] for _, m, _, _ in
+                                   got["/quadrivio/odometry"]],
+                                  result.stream["wheels"].values("speed", "steer"))
+    plain = writer.write_log(tmp_path / "p.bag", result.stream, "ros1")
+    assert path.stat().st_size < 0.8 * plain.stat().st_size

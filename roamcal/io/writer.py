@@ -341,27 +341,45 @@ class _LogWriter:
         self.frame_ids = dict(frame_ids or {})
         self.datum = datum
         self._tmp: Path | None = None
+        self._holder: Path | None = None  # temporary parent folder of folder-shaped logs
         self.count = 0
 
     def __enter__(self) -> Self:
-        self._tmp = self._open()
+        try:
+            self._tmp = self._open()
+        except BaseException:
+            self._cleanup()
+            raise
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         assert self._tmp is not None
-        if exc_type is None:
-            self._close()
-            self._commit(self._tmp)
-        else:
+        if exc_type is not None:
             with contextlib.suppress(Exception):
                 self._abort()
-            if self._tmp.is_dir():
-                shutil.rmtree(self._tmp.parent if self._tmp.parent.name.startswith(".")
-                              else self._tmp, ignore_errors=True)
-            else:
-                with contextlib.suppress(FileNotFoundError):
-                    self._tmp.unlink()
+            self._cleanup()
+            return
+        try:
+            self._close()
+            self._commit(self._tmp)
+        finally:
+            self._cleanup()
+
+    def _cleanup(self) -> None:
+        """Remove whatever temporary file or folder is left (none after a commit)."""
+        if self._holder is not None:
+            shutil.rmtree(self._holder, ignore_errors=True)
+        elif self._tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self._tmp.unlink()
+
+    def _holder_dir(self) -> Path:
+        """Make the temporary parent folder beside the target; return target's temp path."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._holder = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.",
+                                             dir=self.path.parent))
+        return self._holder / self.path.name
 
     # subclasses implement these
     def _open(self) -> Path:
@@ -387,7 +405,7 @@ class McapLogWriter(_LogWriter):
     def _open(self) -> Path:
         from mcap.writer import CompressionType, Writer
 
-        tmp = _temp_file(self.path)
+        tmp = self._tmp = _temp_file(self.path)
         self._fh = tmp.open("wb")
         self._writer = Writer(self._fh, compression=CompressionType.ZSTD)
         self._writer.start(profile="ros2", library=f"roamcal {__version__}")
@@ -434,7 +452,7 @@ class Ros1LogWriter(_LogWriter):
     def _open(self) -> Path:
         from rosbags.rosbag1 import Writer
 
-        tmp = _temp_file(self.path)
+        tmp = self._tmp = _temp_file(self.path)
         self._writer = Writer(tmp)
         if self.compression:
             self._writer.set_compression(Writer.CompressionFormat[self.compression.upper()])
@@ -462,9 +480,7 @@ class Ros2LogWriter(_LogWriter):
     def _open(self) -> Path:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        holder = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
-        tmp = holder / self.path.name
+        tmp = self._holder_dir()
         self._writer = Writer(tmp, version=9, storage_plugin=StoragePlugin.SQLITE3)
         self._writer.open()
         return tmp
@@ -483,9 +499,11 @@ class Ros2LogWriter(_LogWriter):
     def _close(self) -> None:
         self._writer.close()
 
+    def _abort(self) -> None:
+        self._writer.abort()
+
     def _commit(self, tmp: Path) -> None:
         _replace_dir(tmp, self.path)
-        shutil.rmtree(tmp.parent, ignore_errors=True)
 
 
 # ---------------------------------------------------------------- CSV
@@ -540,9 +558,7 @@ class CsvLogWriter(_LogWriter):
         self.header = header
 
     def _open(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        holder = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
-        tmp = holder / self.path.name
+        tmp = self._holder_dir()
         tmp.mkdir()
         return tmp
 
@@ -562,7 +578,6 @@ class CsvLogWriter(_LogWriter):
 
     def _commit(self, tmp: Path) -> None:
         _replace_dir(tmp, self.path)
-        shutil.rmtree(tmp.parent, ignore_errors=True)
 
 
 WRITERS: dict[str, type[_LogWriter]] = {
