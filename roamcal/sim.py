@@ -604,10 +604,10 @@ def _calibration(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
     }
 
 
-def _offset(value: Any, rel: float) -> list[Any]:
+def _offset(value: Any, rel: float, first: int = 0) -> list[Any]:
     """Return ``value`` with each element off by ±rel (alternating sign), as plain lists."""
     arr = np.asarray(value, dtype=float)
-    signs = np.where(np.arange(arr.size) % 2 == 0, 1.0, -1.0).reshape(arr.shape)
+    signs = np.where((np.arange(arr.size) + first) % 2 == 0, 1.0, -1.0).reshape(arr.shape)
     return _round(arr * (1.0 + rel * signs))
 
 
@@ -658,7 +658,8 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
         entry: dict[str, Any] = {"kind": _KINDS[name], "topic": _TOPICS[name]}
         if name in _FIELDS:
             entry["fields"] = dict(_FIELDS[name])
-        init = {p: _offset(v, rel) for p, (v, _) in ps.items() if p in _ESTIMATE[name]}
+        estimated = [p for p in ps if p in _ESTIMATE[name]]
+        init = {p: _offset(ps[p][0], rel, first=k) for k, p in enumerate(estimated)}
         fixed = {p: np.asarray(v, float).tolist() for p, (v, _) in ps.items()
                  if p not in _ESTIMATE[name] and p != "rotation_rpy"}
         if name == "imu":

@@ -14,7 +14,7 @@ sensors:
     noise: {gyro: 0.0002, accel: 0.002, gyro_bias_walk: 1.0e-06, accel_bias_walk: 1.0e-05}
     params:
       gyro_bias: [0.004399729392, -0.002696956863, 0.002196096329]
-      accel_bias: [0.05506424592, -0.07200975946, 0.03307502925]
+      accel_bias: [0.04505256484, -0.08801192823, 0.02706138757]
     estimate: [gyro_bias, accel_bias]
   gnss:
     kind: gnss
@@ -37,9 +37,9 @@ sensors:
     params:
       hard_iron: [3.3e-06, -1.8e-06, 1.65e-06]
       soft_iron:
-      - [1.122, 0.027, -0.022]
-      - [0.027, 1.067, 0.036]
-      - [-0.022, 0.036, 1.111]
+      - [0.918, 0.033, -0.018]
+      - [0.033, 0.873, 0.044]
+      - [-0.018, 0.044, 0.909]
       field: [0.0, 2.2e-05, -4.0e-05]
     estimate: [hard_iron, soft_iron]
   wheels:
@@ -48,5 +48,5 @@ sensors:
     columns: {t: t_ns, speed: speed, steer: steer}
     units: {t: ns}
     noise: {speed: 0.02, yaw_rate: 0.0144}
-    params: {k_speed: 0.06424, k_steer: -0.61842, steer_offset: -0.0066, wheelbase: 1.25}
+    params: {k_speed: 0.06424, k_steer: -0.50598, steer_offset: -0.0066, wheelbase: 1.25}
     estimate: [k_speed, k_steer, steer_offset]

@@ -48,6 +48,8 @@ simulation:
   diff_drive: false
   gnss_outage_s: null
   gnss_sigma_m: 0.3
+  gnss_outliers: 0
+  gnss_outlier_m: 1000.0
   still_s: 5.0
   stop_every_s: 150.0
   stop_s: 3.0

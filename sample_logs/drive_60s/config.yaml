@@ -1,4 +1,4 @@
-# config for the log(s) of this folder, made by roamcal 0.1.0 simulate: duration 60 s, seed 0
+# config for the bag/MCAP log(s) of this folder, made by roamcal 0.1.0 simulate: duration 60 s, seed 0
 datum: {lat: 45.47, lon: 9.23, alt: 120.0}
 keyframe_rate: 10.0
 sensors:
@@ -10,7 +10,7 @@ sensors:
     noise: {gyro: 0.0002, accel: 0.002, gyro_bias_walk: 1.0e-06, accel_bias_walk: 1.0e-05}
     params:
       gyro_bias: [0.004403840286, -0.002703870921, 0.002198599003]
-      accel_bias: [0.05498507292, -0.07198626625, 0.0329995038]
+      accel_bias: [0.04498778694, -0.0879832143, 0.02699959402]
     estimate: [gyro_bias, accel_bias]
   gnss:
     kind: gnss
@@ -28,9 +28,9 @@ sensors:
     params:
       hard_iron: [3.3e-06, -1.8e-06, 1.65e-06]
       soft_iron:
-      - [1.122, 0.027, -0.022]
-      - [0.027, 1.067, 0.036]
-      - [-0.022, 0.036, 1.111]
+      - [0.918, 0.033, -0.018]
+      - [0.033, 0.873, 0.044]
+      - [-0.018, 0.044, 0.909]
       field: [0.0, 2.2e-05, -4.0e-05]
     estimate: [hard_iron, soft_iron]
   wheels:
@@ -38,5 +38,5 @@ sensors:
     topic: /quadrivio/odometry
     fields: {speed: speed, steer: steer}
     noise: {speed: 0.02, yaw_rate: 0.0144}
-    params: {k_speed: 0.06424, k_steer: -0.61842, steer_offset: -0.0066, wheelbase: 1.25}
+    params: {k_speed: 0.06424, k_steer: -0.50598, steer_offset: -0.0066, wheelbase: 1.25}
     estimate: [k_speed, k_steer, steer_offset]

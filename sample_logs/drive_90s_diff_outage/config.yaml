@@ -1,4 +1,4 @@
-# config for the log(s) of this folder, made by roamcal 0.1.0 simulate: duration 90 s, seed 1
+# config for the bag/MCAP log(s) of this folder, made by roamcal 0.1.0 simulate: duration 90 s, seed 1
 datum: {lat: 45.47, lon: 9.23, alt: 120.0}
 keyframe_rate: 10.0
 sensors:
@@ -10,7 +10,7 @@ sensors:
     noise: {gyro: 0.0002, accel: 0.002, gyro_bias_walk: 1.0e-06, accel_bias_walk: 1.0e-05}
     params:
       gyro_bias: [0.004409956901, -0.00270765482, 0.002198501462]
-      accel_bias: [0.05481573324, -0.0719151432, 0.03295006565]
+      accel_bias: [0.04484923629, -0.08789628614, 0.02695914463]
     estimate: [gyro_bias, accel_bias]
   gnss:
     kind: gnss
@@ -28,9 +28,9 @@ sensors:
     params:
       hard_iron: [3.3e-06, -1.8e-06, 1.65e-06]
       soft_iron:
-      - [1.122, 0.027, -0.022]
-      - [0.027, 1.067, 0.036]
-      - [-0.022, 0.036, 1.111]
+      - [0.918, 0.033, -0.018]
+      - [0.033, 0.873, 0.044]
+      - [-0.018, 0.044, 0.909]
       field: [0.0, 2.2e-05, -4.0e-05]
     estimate: [hard_iron, soft_iron]
   wheels:
@@ -38,12 +38,12 @@ sensors:
     topic: /quadrivio/odometry
     fields: {speed: speed, steer: steer}
     noise: {speed: 0.02, yaw_rate: 0.0144}
-    params: {k_speed: 0.06424, k_steer: -0.61842, steer_offset: -0.0066, wheelbase: 1.25}
+    params: {k_speed: 0.06424, k_steer: -0.50598, steer_offset: -0.0066, wheelbase: 1.25}
     estimate: [k_speed, k_steer, steer_offset]
   diff:
     kind: diff_drive
     topic: /joint_states
     fields: {wheel_left: 'velocity[0]', wheel_right: 'velocity[1]'}
     noise: {speed: 0.00332, yaw_rate: 0.012073}
-    params: {wheel_radius_left: 0.1815, wheel_radius_right: 0.1837, track_width: 0.605}
+    params: {wheel_radius_left: 0.1815, wheel_radius_right: 0.1503, track_width: 0.605}
     estimate: [wheel_radius_left, wheel_radius_right, track_width]
