@@ -97,33 +97,71 @@ def _decompress(path: str, chunk: Any, offset: int) -> bytes:
     return data
 
 
+def _run_length(data: bytes, start: int, end: int, stride: int, length: int, cid: int) -> int:
+    """Count the message records of one channel and length that follow evenly from ``start``.
+
+    Checked in growing windows through zero-copy strided views of the opcode, length and
+    channel fields, so a chunk of one topic is walked in a few numpy calls, not a Python loop.
+    """
+    total, window = 0, 64
+    while True:
+        first = start + total * stride
+        room = (end - first - _DATA_OFFSET) // stride + 1 if end - first >= _DATA_OFFSET else 0
+        k = min(window, room)
+        if k <= 0:
+            return total
+        ops = np.ndarray((k,), np.uint8, data, first, (stride,))
+        lens = np.ndarray((k,), "<u8", data, first + 1, (stride,))
+        chans = np.ndarray((k,), "<u2", data, first + 9, (stride,))
+        good = (ops == _OP_MESSAGE) & (lens == length) & (chans == cid)
+        ok = int(k if good.all() else np.argmin(good))
+        total += ok
+        if ok < k or k < window:
+            return total
+        window *= 4
+
+
 def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
                 wanted: set[int] | None, keep_data: bool) -> None:
     """Collect the message offsets of each wanted channel in one chunk's records."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    per: dict[int, tuple[list[int], list[int], list[int]]] = {}
+    per: dict[int, tuple[list[Any], list[Any]]] = {}  # channel -> (offsets, lengths) pieces
     schemas: dict[int, Any] = {}
     pos, end = 0, len(data)
     unpack_msg, unpack_rec = _MSG_HEAD.unpack_from, _REC_HEAD.unpack_from
+    prev, misses = (-1, -1, -1), 0  # last message record (offset, length, channel)
     try:
         while pos < end:
             if end - pos >= 31:
-                op, length, cid, _, t = unpack_msg(data, pos)
+                op, length, cid, _, _ = unpack_msg(data, pos)
             else:
                 op, length = unpack_rec(data, pos)
             nxt = pos + 9 + length
             if nxt > end:
                 raise ValueError("record runs past the end of the chunk")
             if op == _OP_MESSAGE:
-                if wanted is None or cid in wanted:
+                keep = wanted is None or cid in wanted
+                if keep:
                     lists = per.get(cid)
                     if lists is None:
-                        lists = per[cid] = ([], [], [])
+                        lists = per[cid] = ([], [])
                     lists[0].append(pos)
                     lists[1].append(length)
-                    lists[2].append(t)
+                if misses < 8 and prev[1] == length and prev[2] == cid and \
+                        prev[0] + 9 + length == pos:
+                    run = _run_length(data, nxt, end, 9 + length, length, cid)
+                    if run:
+                        if keep:
+                            lists[0].append(nxt + (9 + length) * np.arange(run, dtype=np.int64))
+                            lists[1].append(np.full(run, length, np.int64))
+                        nxt += run * (9 + length)
+                    if run < 16:
+                        misses += 1
+                    prev = (nxt - 9 - length, length, cid)
+                else:
+                    prev = (pos, length, cid)
             elif op == _OP_SCHEMA:
                 rec = Schema.read(ReadDataStream(io.BytesIO(data[pos + 9:nxt])))
                 schemas[rec.id] = rec
@@ -134,13 +172,27 @@ def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
             pos = nxt
     except (struct.error, ValueError, UnicodeDecodeError) as err:
         raise LogReadError(path, f"chunk at byte {offset} is corrupt ({err})") from err
-    for cid, (p, lengths, t) in per.items():
+    for cid, (p, lengths) in per.items():
         ch = got.channels.get(cid)
         if ch is None:
             raise LogReadError(path, f"chunk at byte {offset} has messages of unknown "
                                      f"channel {cid}; the file is corrupt")
-        _add_blocks(ch, data, np.asarray(p, np.int64), np.asarray(lengths, np.int64) - 22,
-                    np.asarray(t, np.int64), keep_data)
+        positions = np.concatenate([np.atleast_1d(np.asarray(x, np.int64)) for x in p])
+        lens = np.concatenate([np.atleast_1d(np.asarray(x, np.int64)) for x in lengths])
+        times = _gather_u8(data, positions + 15)
+        _add_blocks(ch, data, positions, lens - 22, times, keep_data)
+
+
+def _gather_u8(data: bytes, at: np.ndarray) -> np.ndarray:
+    """Read little-endian uint64 values at byte offsets (the log times of message records)."""
+    if len(at) > 1 and (np.diff(at) == at[1] - at[0]).all() and at[1] > at[0]:
+        return np.ndarray((len(at),), "<u8", data, int(at[0]), (int(at[1] - at[0]),)).astype(
+            np.int64)
+    if len(at) == 1:
+        return np.ndarray((1,), "<u8", data, int(at[0])).astype(np.int64)
+    buf = np.frombuffer(data, np.uint8)
+    raw = buf[at[:, None] + np.arange(8)]
+    return raw.view("<u8")[:, 0].astype(np.int64)
 
 
 def _add_blocks(ch: _Channel, data: bytes, pos: np.ndarray, lengths: np.ndarray,

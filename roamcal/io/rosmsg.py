@@ -353,21 +353,29 @@ def _fallback(path: str, info: TopicInfo, block: Block, paths: list[str]
 
 
 def decode(path: str, raw: RawTopic, paths: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Decode field paths of every message into columns, in arrival order; also the log times."""
+    """Decode field paths of every message into float64 columns, in arrival order; log times.
+
+    Each block is copied out right after decoding, while its bytes are still in cache.
+    """
     plan = plan_for(path, raw.info)
-    parts: list[dict[str, np.ndarray]] = []
+    n = raw.count
+    cols = {p: np.empty(n) for p in paths}
+    start = 0
     for block in raw.blocks:
         try:
             if "?" in plan.leaves:
                 raise cdr.DecodeError(plan.leaves["?"])
-            parts.append(cdr.decode_block(plan, block.data, paths, ros1=raw.info.ros1))
+            part = cdr.decode_block(plan, block.data, paths, ros1=raw.info.ros1)
         except cdr.DecodeError:
-            parts.append(_fallback(path, raw.info, block, paths))
-    if not parts:
-        return {p: np.empty(0) for p in paths}, np.empty(0, dtype=np.int64)
+            part = _fallback(path, raw.info, block, paths)
+        stop = start + len(block.log_ns)
+        for p in paths:
+            cols[p][start:stop] = part[p]
+        start = stop
+    if not raw.blocks:
+        return cols, np.empty(0, dtype=np.int64)
     idx = np.concatenate([b.idx for b in raw.blocks])
     log_ns = np.concatenate([b.log_ns for b in raw.blocks])
-    cols = {p: np.concatenate([part[p] for part in parts]) for p in paths}
     if len(idx) > 1 and not (np.diff(idx) > 0).all():
         order = np.argsort(idx, kind="stable")
         log_ns = log_ns[order]
@@ -446,7 +454,7 @@ def build_sensor(path: str, raw: RawTopic, want: Wanted) -> SensorData:
     warnings: list[str] = []
     label = f"{want.name} ({info.topic})"
 
-    if has_header and stamp == "header":
+    if has_header and stamp == "header":  # float64 holds int32 sec and uint32 nanosec exactly
         t = (cols["header.stamp.sec"].astype(np.int64) * 1_000_000_000
              + cols["header.stamp.nanosec"].astype(np.int64))
         zero = t == 0
