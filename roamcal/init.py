@@ -20,7 +20,7 @@ from roamcal.models import factors as fx
 from roamcal.models import imu as imu_model
 from roamcal.units import G0
 
-MOVING_MPS = 1.0
+MOVING_MPS = 0.4
 
 
 @dataclass
@@ -93,7 +93,9 @@ def _screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarr
         return np.ones(n, bool)
     from scipy.ndimage import median_filter
 
-    med = median_filter(enu, size=(7, 1), mode="nearest")
+    rate = (n - 1) / max(float(t[-1] - t[0]), 1e-9)
+    size = max(7, int(10.0 * rate) | 1)  # 10 s: a jump lasting up to ~5 s is screened out
+    med = median_filter(enu, size=(size, 1), mode="nearest")
     dev = np.linalg.norm(enu - med, axis=1)
     return dev < np.maximum(5.0, 10.0 * np.linalg.norm(sigma, axis=1))
 

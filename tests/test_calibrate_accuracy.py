@@ -1,0 +1,99 @@
+"""Calibration accuracy on a simulated 150 s drive (10 % off start) and on the real Husky log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roamcal.config import parse_config
+from roamcal.sim import SimOptions, simulate
+from roamcal.solve import calibrate
+
+REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+
+
+@pytest.fixture(scope="module")
+def drive():
+    sim = simulate(SimOptions(duration_s=150.0, seed=7))
+    sol = calibrate(sim.stream, parse_config(sim.config))
+    return sim, sol
+
+
+def _truth(sim, sensor: str, name: str) -> np.ndarray:
+    return np.asarray(sim.calibration["sensors"][sensor][name]["value"], float)
+
+
+@pytest.mark.parametrize("sensor,name,tol", [
+    ("imu", "gyro_bias", 1e-4),
+    ("imu", "accel_bias", 0.03),
+    ("gnss", "lever_arm", np.array([0.05, 0.05, 0.4])),
+    ("wheels", "k_speed", 0.002 * 0.0584),
+    ("wheels", "k_steer", 0.005 * 0.5622),
+    ("wheels", "steer_offset", np.radians(0.1)),
+    ("mag", "hard_iron", 0.01 * 4.6e-5),
+    ("mag", "soft_iron", 0.01),
+])
+def test_parameter_error_within_tolerance(drive, sensor, name, tol) -> None:
+    sim, sol = drive
+    p = sol.param(sensor, name)
+    err = np.abs(p.value - _truth(sim, sensor, name))
+    assert np.all(err < tol), f"{p.key}: error {err} >= {tol}"
+
+
+@pytest.mark.parametrize("sensor,name", [
+    ("imu", "gyro_bias"), ("gnss", "lever_arm"), ("wheels", "k_speed"), ("wheels", "k_steer"),
+    ("wheels", "steer_offset"), ("mag", "hard_iron"),
+])
+def test_error_within_three_reported_sigmas(drive, sensor, name) -> None:
+    sim, sol = drive
+    p = sol.param(sensor, name)
+    err = np.abs(p.value - _truth(sim, sensor, name))
+    assert np.all(err <= 3 * p.sigma + 1e-12), f"{p.key}: error {err} vs sigma {p.sigma}"
+
+
+def test_trajectory_ate_and_solver_summary(drive) -> None:
+    sim, sol = drive
+    t = sol.trajectory
+    tr = sim.truth
+    tt = tr.t_ns.to_numpy() * 1e-9
+    err = np.column_stack([t[a] - np.interp(t.t, tt, tr[a]) for a in "xyz"])
+    assert float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) < 0.15
+    assert sol.solver.converged
+    assert sol.solver.final_error < sol.solver.initial_error
+    assert sol.bias_series is not None and len(sol.bias_series) == len(t)
+    w = sol.residuals["gnss"].table[["w_e", "w_n"]].to_numpy()
+    assert 0.7 < float(np.sqrt(np.mean(w ** 2))) < 1.3  # whitened GNSS residuals look right
+
+
+def test_steer_offset_without_turns_both_ways_is_flagged() -> None:
+    """Holding wheelbase and k_steer both estimated makes them trade off: the note says so."""
+    sim = simulate(SimOptions(duration_s=60.0, seed=3))
+    cfg = dict(sim.config)
+    cfg["sensors"] = {k: dict(v) for k, v in sim.config["sensors"].items() if k != "mag"}
+    cfg["sensors"]["wheels"]["estimate"] = ["k_speed", "k_steer", "steer_offset", "wheelbase"]
+    sol = calibrate(sim.stream, parse_config(cfg))
+    assert any("wheels.wheelbase" in n or "wheels.k_steer" in n for n in sol.notes) or any(
+        "wheelbase" in a + b for a, b, _ in sol.correlations)
+
+
+@pytest.mark.skipif(not (REAL / "husky_gps_imu_odom.bag").exists(), reason="real log absent")
+def test_real_husky_log_calibrates_with_sane_values() -> None:
+    from roamcal.io import load_stream
+
+    cfg = parse_config({"datum": "auto", "sensors": {
+        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
+                "rotation_rpy": [-1.5707963, 0, 1.5707963],
+                "estimate": ["gyro_bias", "rotation_rpy"],
+                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
+                          "accel_bias_walk": 1e-3}},
+        "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
+        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
+                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
+    stream = load_stream([REAL / "husky_gps_imu_odom.bag"], cfg)
+    sol = calibrate(stream, cfg)
+    assert any("gravity" in n for n in sol.notes)  # the configured mounting contradicts gravity
+    assert 0.8 < float(sol.param("odom", "speed_scale").value) < 1.2
+    assert 0.7 < float(sol.param("odom", "yaw_rate_scale").value) < 1.3
+    assert np.all(np.abs(sol.param("imu", "gyro_bias").value) < 0.05)

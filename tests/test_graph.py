@@ -1,0 +1,136 @@
+"""The vehicle graph: keyframes at fix times, factor counts, degenerate logs, mag Jacobians."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from roamcal import graph as gr
+from roamcal import init as initmod
+from roamcal.config import parse_config
+from roamcal.errors import SolveError
+from roamcal.models import factors as fx
+from roamcal.sim import SimOptions, simulate
+from roamcal.solve import calibrate
+from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
+
+
+@pytest.fixture(scope="module")
+def short():
+    return simulate(SimOptions(duration_s=40.0, seed=2))
+
+
+def test_keyframes_include_every_fix_and_respect_the_rate() -> None:
+    fixes = np.array([0.05, 0.45, 0.85, 3.0])
+    t = gr.keyframe_times([fixes], 0.0, 3.2, 10.0)
+    assert np.all(np.isin(fixes, t))
+    assert np.max(np.diff(t)) <= 0.1 + 1e-9
+    assert t[0] == 0.0 and t[-1] == 3.2
+
+
+def test_graph_has_one_imu_factor_per_interval_and_one_gps_factor_per_fix(short) -> None:
+    cfg = parse_config(short.config)
+    inp = gr.prepare(short.stream, cfg)
+    guess = initmod.initial_guess(inp)
+    vg = gr.build(inp, cfg, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    n = vg.n_keyframes
+    n_fix = len(inp.gnss[0].t_s)
+    # IMU factors + bias prior + GPS factors + lever prior + calibration prior
+    assert vg.nonlinear.size() == (n - 1) + 1 + n_fix + 1 + 1
+    kidx = vg.gnss_keyframes[0]
+    assert np.allclose(inp.t_key[kidx], inp.gnss[0].t_s, atol=2e-3)
+    names = {f"{e.sensor}.{e.param}" for e in vg.layout.entries}
+    assert names == {"wheels.k_speed", "wheels.k_steer", "wheels.steer_offset",
+                     "mag.hard_iron", "mag.soft_iron"}
+
+
+def test_initial_guess_is_close_to_truth(short) -> None:
+    inp = gr.prepare(short.stream, parse_config(short.config))
+    guess = initmod.initial_guess(inp)
+    tr = short.truth
+    t = (tr.t_ns.to_numpy() - inp.t0_ns) * 1e-9
+    pos = np.column_stack([np.interp(inp.t_key, t, tr[a]) for a in "xyz"])
+    assert np.median(np.linalg.norm(guess.pos - pos, axis=1)) < 1.0
+    q = np.column_stack([np.interp(inp.t_key, t, tr[a]) for a in ("qw", "qx", "qy", "qz")])
+    yaw_true = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]),
+                          1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+    yaw = fx.matrix_to_rpy(guess.rot)[:, 2]
+    err = np.angle(np.exp(1j * (yaw - yaw_true)))
+    assert np.median(np.abs(err)) < np.radians(5)
+
+
+def test_magnetometer_rows_jacobians_match_numerical(short) -> None:
+    cfg = parse_config(short.config)
+    inp = gr.prepare(short.stream, cfg)
+    guess = initmod.initial_guess(inp)
+    vg = gr.build(inp, cfg, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    mag = next(s for s in vg.py_sensors if isinstance(s, gr.MagSensor))
+    sel = slice(0, 40)
+    sub = gr.MagSensor(mag.name, mag.kind, mag.t_s[sel], mag.z[sel], mag.interval[sel],
+                       mag.frac[sel], fx.rpy_to_matrix(np.array([0.1, 0.2, -0.3])), mag.sigma,
+                       mag.unit, mag.fixed, mag.slots, mag.n_calib)
+    c = np.asarray(vg.layout.initial)
+    rot, pos = guess.rot, guess.pos
+    rows = sub.rows(rot, pos, c)
+    h = 1e-7
+    for j in range(len(c)):
+        dc = np.zeros_like(c)
+        dc[j] = h * max(1.0, abs(c[j]))
+        num = (sub.rows(rot, pos, c + dc).e - sub.rows(rot, pos, c - dc).e) / (2 * dc[j])
+        assert np.allclose(rows.jc[:, :, j], num, rtol=1e-5, atol=1e-3 * np.abs(num).max())
+    k = int(sub.interval[5])
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = 1e-6
+        rp, rm = rot.copy(), rot.copy()
+        rp[k] = rot[k] @ fx.so3_exp(d)
+        rm[k] = rot[k] @ fx.so3_exp(-d)
+        num = (sub.rows(rp, pos, c).e - sub.rows(rm, pos, c).e) / 2e-6
+        at = sub.interval == k
+        assert np.allclose(rows.jx0[at, :, i], num[at], rtol=1e-4, atol=1e-3)
+
+
+def _cut(stream: MeasurementStream, keep: dict[str, slice | None]) -> MeasurementStream:
+    out = MeasurementStream()
+    for name, d in stream.items():
+        if name in keep and keep[name] is None:
+            continue
+        tab = d.table.iloc[keep[name]] if name in keep else d.table
+        out.add(SensorData(name, d.kind, tab.reset_index(drop=True), d.source, units=d.units))
+    return out
+
+
+def test_degenerate_logs_end_with_a_clear_solve_error(short) -> None:
+    cfg = parse_config(short.config)
+    with pytest.raises(SolveError, match="at least 10 s"):
+        calibrate(_cut(short.stream, {n: slice(0, 300) for n in short.stream}), cfg)
+    with pytest.raises(SolveError, match=r"no fixes left|no usable readings"):
+        calibrate(_cut(short.stream, {"gnss": slice(0, 0)}), cfg)
+    only = {"sensors": {"gnss": short.config["sensors"]["gnss"]}}
+    with pytest.raises(SolveError, match="no IMU"):
+        calibrate(short.stream, parse_config(only))
+    # the vehicle standing still for the whole log (first seconds of the simulation)
+    still = simulate(SimOptions(duration_s=30.0, still_s=28.5, seed=4))
+    with pytest.raises(SolveError, match="barely moves"):
+        calibrate(still.stream, parse_config(still.config))
+
+
+def test_gnss_jump_is_downweighted_not_followed(short) -> None:
+    stream = _cut(short.stream, {})
+    tab = stream["gnss"].table.copy()
+    tab.loc[100:104, "lat"] += 0.02  # ~2 km north for one second
+    stream.sensors["gnss"] = SensorData("gnss", SensorKind.GNSS, tab, Source("test"),
+                                        units=stream["gnss"].units)
+    cfg = dict(short.config)
+    cfg["sensors"] = {k: v for k, v in short.config["sensors"].items() if k != "mag"}
+    sol = calibrate(stream, parse_config(cfg))
+    res = sol.residuals["gnss"]
+    assert res.downweighted >= 5
+    assert bool(res.table["downweighted"].iloc[100:105].all())
+    t = sol.trajectory
+    truth = short.truth
+    tt = truth.t_ns.to_numpy() * 1e-9
+    err = np.hypot(t.x - np.interp(t.t, tt, truth.x), t.y - np.interp(t.t, tt, truth.y))
+    assert float(np.max(err)) < 1.0
+    assert isinstance(sol.trajectory, pd.DataFrame)
