@@ -96,7 +96,7 @@ def rosbags_loop(path: Path) -> list[object]:
     with AnyReader([path]) as reader:
         for conn, _, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
-            out.append(msg.angular_velocity)  # type: ignore[attr-defined]
+            out.append(getattr(msg, "angular_velocity", None))
     return out
 
 

@@ -19,6 +19,10 @@ LOG_DELAY_NS = 1_000_000  # log time = header stamp + 1 ms
 QUAD = "quadrivio/msg/QuadOdometry"
 QUAD_DEF = "std_msgs/Header header\nfloat64 speed\nfloat64 steer\nfloat64 brake\n"
 
+ACKERMANN_DEF = ("float32 steering_angle\nfloat32 steering_angle_velocity\nfloat32 speed\n"
+                 "float32 acceleration\nfloat32 jerk\n")
+ACKERMANN_STAMPED_DEF = "std_msgs/Header header\nackermann_msgs/AckermannDrive drive\n"
+
 FORMATS = ("mcap", "mcap-ros1", "ros1", "ros1-bz2", "ros1-lz4", "ros2-sqlite3", "ros2-mcap")
 
 
@@ -28,6 +32,9 @@ def store(ros1: bool) -> Any:
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(QUAD_DEF, QUAD))
+    ts.register(get_types_from_msg(ACKERMANN_DEF, "ackermann_msgs/msg/AckermannDrive"))
+    ts.register(get_types_from_msg(ACKERMANN_STAMPED_DEF,
+                                   "ackermann_msgs/msg/AckermannDriveStamped"))
     return ts
 
 

@@ -382,3 +382,107 @@ def test_nan_everywhere_drops_all(tmp_path: Path) -> None:
                     (lf.Spec("/imu/data", "sensor_msgs/msg/Imu", 10, nan_imu),))
     imu = load_stream([path])["imu_data"]
     assert len(imu) == 0 and imu.drops.nonfinite == 10
+
+
+# --- every standard message type ---------------------------------------------------------------
+
+
+def _stamped(msgtype: str, make: object) -> lf.Spec:
+    """A 10-message topic of a standard type built by make(ts, i, header)."""
+    def build(ts: object, i: int, ros1: bool) -> tuple[int, object]:
+        t = lf.T0 + i * 100_000_000
+        return t + lf.LOG_DELAY_NS, make(ts, i, lf.header(ts, t, "f" * (i % 3), ros1))
+
+    return lf.Spec("/" + msgtype.rsplit("/", 1)[-1].lower(), msgtype, 10, build)
+
+
+def _v(ts: object, i: int, k: float) -> object:
+    return ts.types["geometry_msgs/msg/Vector3"](k * i, k + i, -k)
+
+
+def _pose(ts: object, i: int) -> object:
+    t = ts.types
+    return t["geometry_msgs/msg/Pose"](t["geometry_msgs/msg/Point"](1.0 * i, 2.0, 3.0),
+                                       t["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.6, 0.8))
+
+
+def _twist(ts: object, i: int) -> object:
+    return ts.types["geometry_msgs/msg/Twist"](_v(ts, i, 0.5), _v(ts, i, 0.1))
+
+
+COV6 = np.diag([0.1, 0.2, 0.3, 0.4, 0.5, 0.6]).ravel()
+
+TYPES = {
+    "nav_msgs/msg/Odometry": (SensorKind.ODOMETRY, lambda ts, i, h: ts.types[
+        "nav_msgs/msg/Odometry"](h, "base" * (i % 2), ts.types[
+            "geometry_msgs/msg/PoseWithCovariance"](_pose(ts, i), COV6), ts.types[
+            "geometry_msgs/msg/TwistWithCovariance"](_twist(ts, i), COV6))),
+    "geometry_msgs/msg/TwistStamped": (SensorKind.ODOMETRY, lambda ts, i, h: ts.types[
+        "geometry_msgs/msg/TwistStamped"](h, _twist(ts, i))),
+    "geometry_msgs/msg/TwistWithCovarianceStamped": (SensorKind.ODOMETRY, lambda ts, i, h:
+        ts.types["geometry_msgs/msg/TwistWithCovarianceStamped"](h, ts.types[
+            "geometry_msgs/msg/TwistWithCovariance"](_twist(ts, i), COV6))),
+    "geometry_msgs/msg/PoseStamped": (SensorKind.POSE, lambda ts, i, h: ts.types[
+        "geometry_msgs/msg/PoseStamped"](h, _pose(ts, i))),
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (SensorKind.POSE, lambda ts, i, h: ts.types[
+        "geometry_msgs/msg/PoseWithCovarianceStamped"](h, ts.types[
+            "geometry_msgs/msg/PoseWithCovariance"](_pose(ts, i), COV6))),
+    "geometry_msgs/msg/Vector3Stamped": (SensorKind.MAGNETOMETER, lambda ts, i, h: ts.types[
+        "geometry_msgs/msg/Vector3Stamped"](h, _v(ts, i, 2e-5))),
+    "ackermann_msgs/msg/AckermannDriveStamped": (SensorKind.ACKERMANN, lambda ts, i, h:
+        ts.types["ackermann_msgs/msg/AckermannDriveStamped"](h, ts.types[
+            "ackermann_msgs/msg/AckermannDrive"](0.25 * i, 0.0, 1.5 + i, 0.0, 0.0))),
+}
+
+EXPECT = {
+    SensorKind.ODOMETRY: lambda i: {"vx": 0.5 * i, "vy": 0.5 + i, "vz": -0.5, "wx": 0.1 * i,
+                                    "wy": 0.1 + i, "wz": -0.1},
+    SensorKind.POSE: lambda i: {"x": 1.0 * i, "y": 2.0, "z": 3.0, "qw": 0.8, "qz": 0.6},
+    SensorKind.MAGNETOMETER: lambda i: {"mag_x": 2e-5 * i, "mag_y": 2e-5 + i, "mag_z": -2e-5},
+    SensorKind.ACKERMANN: lambda i: {"speed": 1.5 + i, "steer": 0.25 * i},
+}
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-ros1", "ros1", "ros2-sqlite3"])
+@pytest.mark.parametrize("msgtype", sorted(TYPES))
+def test_standard_types(tmp_path: Path, fmt: str, msgtype: str) -> None:
+    kind, make = TYPES[msgtype]
+    spec = _stamped(msgtype, make)
+    path = lf.write(tmp_path / f"t{lf.suffix(fmt)}", fmt, (spec,))
+    cfg = parse_config({"sensors": {"s": {"kind": kind.value, "topic": spec.topic}}})
+    data = load_stream([path], cfg)["s"]
+    assert len(data) == 10 and data.kind == kind
+    assert data.t_ns.tolist() == [lf.T0 + i * 100_000_000 for i in range(10)]
+    for i in range(10):
+        for col, value in EXPECT[kind](i).items():
+            assert data.values(col)[i, 0] == pytest.approx(value, rel=1e-6), (col, i)
+    if "Covariance" in msgtype or msgtype == "nav_msgs/msg/Odometry":
+        first = "var_vx" if kind == SensorKind.ODOMETRY else "var_x"
+        assert data.values(first)[0, 0] == pytest.approx(0.1)
+    if msgtype != "geometry_msgs/msg/Vector3Stamped":  # mapped by type without a config
+        assert [d.kind for d in load_stream([path]).values()] == [kind]
+
+
+def test_odometry_as_pose(tmp_path: Path) -> None:
+    spec = _stamped("nav_msgs/msg/Odometry", TYPES["nav_msgs/msg/Odometry"][1])
+    path = lf.write(tmp_path / "o.mcap", "mcap", (spec,))
+    cfg = parse_config({"sensors": {"p": {"kind": "pose", "topic": spec.topic}}})
+    pose = load_stream([path], cfg)["p"]
+    np.testing.assert_allclose(pose.values("x", "var_yaw")[3], [3.0, 0.6])
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1"])
+def test_varying_frame_ids_in_one_block(tmp_path: Path, fmt: str) -> None:
+    """NavSatFix with frame ids of 3 and 4 chars: equal lengths, shifted fields (CDR padding)."""
+    def build(ts: object, i: int, ros1: bool) -> tuple[int, object]:
+        log, msg = lf.SPECS[1].build(ts, i, ros1)
+        msg.header.frame_id = "gpsx" if i % 2 else "gps"
+        msg.status.status = 2 if i % 2 else 1
+        return log, msg
+
+    path = lf.write(tmp_path / f"f{lf.suffix(fmt)}", fmt,
+                    (lf.Spec("/gnss/fix", "sensor_msgs/msg/NavSatFix", 10, build),))
+    gps = load_stream([path])["gnss_fix"]
+    np.testing.assert_array_equal(gps.values("lat", "lon", "alt"),
+                                  [lf.fix_values(i) for i in range(10)])
+    assert gps.values("status")[:, 0].tolist() == [2.0 if i % 2 else 1.0 for i in range(10)]
