@@ -121,13 +121,42 @@ def _run_length(data: bytes, start: int, end: int, stride: int, length: int, cid
         window *= 4
 
 
+class _Offsets:
+    """Record offsets and lengths of one channel's messages in a chunk: single ints and runs."""
+
+    __slots__ = ("lengths", "pieces", "pos")
+
+    def __init__(self) -> None:
+        self.pos: list[int] = []
+        self.lengths: list[int] = []
+        self.pieces: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add_run(self, start: int, stride: int, count: int, length: int) -> None:
+        self.flush()
+        self.pieces.append((start + stride * np.arange(count, dtype=np.int64),
+                            np.full(count, length, np.int64)))
+
+    def flush(self) -> None:
+        if self.pos:
+            self.pieces.append((np.asarray(self.pos, np.int64),
+                                np.asarray(self.lengths, np.int64)))
+            self.pos, self.lengths = [], []
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        self.flush()
+        if len(self.pieces) == 1:
+            return self.pieces[0]
+        return (np.concatenate([p for p, _ in self.pieces]),
+                np.concatenate([n for _, n in self.pieces]))
+
+
 def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
                 wanted: set[int] | None, keep_data: bool) -> None:
     """Collect the message offsets of each wanted channel in one chunk's records."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    per: dict[int, tuple[list[Any], list[Any]]] = {}  # channel -> (offsets, lengths) pieces
+    per: dict[int, _Offsets] = {}
     schemas: dict[int, Any] = {}
     pos, end = 0, len(data)
     unpack_msg, unpack_rec = _MSG_HEAD.unpack_from, _REC_HEAD.unpack_from
@@ -144,18 +173,17 @@ def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
             if op == _OP_MESSAGE:
                 keep = wanted is None or cid in wanted
                 if keep:
-                    lists = per.get(cid)
-                    if lists is None:
-                        lists = per[cid] = ([], [])
-                    lists[0].append(pos)
-                    lists[1].append(length)
+                    offs = per.get(cid)
+                    if offs is None:
+                        offs = per[cid] = _Offsets()
+                    offs.pos.append(pos)
+                    offs.lengths.append(length)
                 if misses < 8 and prev[1] == length and prev[2] == cid and \
                         prev[0] + 9 + length == pos:
                     run = _run_length(data, nxt, end, 9 + length, length, cid)
                     if run:
                         if keep:
-                            lists[0].append(nxt + (9 + length) * np.arange(run, dtype=np.int64))
-                            lists[1].append(np.full(run, length, np.int64))
+                            offs.add_run(nxt, 9 + length, run, length)
                         nxt += run * (9 + length)
                     if run < 16:
                         misses += 1
@@ -172,15 +200,13 @@ def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
             pos = nxt
     except (struct.error, ValueError, UnicodeDecodeError) as err:
         raise LogReadError(path, f"chunk at byte {offset} is corrupt ({err})") from err
-    for cid, (p, lengths) in per.items():
+    for cid, offs in per.items():
         ch = got.channels.get(cid)
         if ch is None:
             raise LogReadError(path, f"chunk at byte {offset} has messages of unknown "
                                      f"channel {cid}; the file is corrupt")
-        positions = np.concatenate([np.atleast_1d(np.asarray(x, np.int64)) for x in p])
-        lens = np.concatenate([np.atleast_1d(np.asarray(x, np.int64)) for x in lengths])
-        times = _gather_u8(data, positions + 15)
-        _add_blocks(ch, data, positions, lens - 22, times, keep_data)
+        positions, lens = offs.arrays()
+        _add_blocks(ch, data, positions, lens - 22, _gather_u8(data, positions + 15), keep_data)
 
 
 def _gather_u8(data: bytes, at: np.ndarray) -> np.ndarray:
