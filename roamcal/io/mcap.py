@@ -394,6 +394,12 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
     chosen: dict[str, Any] = {}
 
     def select(channels: dict[int, _Channel]) -> set[int]:
+        if config is not None:
+            configured = {s.topic for s in config.sensors.values() if s.topic}
+            for ch in channels.values():
+                if ch.topic in configured and ch.encoding not in ("cdr", "ros1"):
+                    raise LogReadError(spath, f"messages are encoded as {ch.encoding!r}; roamcal "
+                                              f"reads ROS 2 (cdr) and ROS 1 messages", ch.topic)
         topics = _topics(spath, channels, defs_needed=False)
         infos = {t: info for t, (info, _) in topics.items()}
         wanted = select_topics(spath, infos, config)

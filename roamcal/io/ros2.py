@@ -1,14 +1,20 @@
 """ROS 2 bag folders (metadata.yaml with sqlite3 .db3 or .mcap storage) into sensors.
 
-rosbags reads both storage back ends and the definitions the bag carries; bags recorded without
-definitions fall back to the standard ROS 2 types.
+Uncompressed MCAP storage files are plain MCAP, so they go through the fast chunk reader of
+:mod:`roamcal.io.mcap`; sqlite3 storage (and compressed bags) go through rosbags, which reads the
+definitions the bag carries and falls back to the standard ROS 2 types for bags without them.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import yaml
+
 from roamcal.config import Config
+from roamcal.io import mcap
 from roamcal.io.rosmsg import TopicScan, read_with_rosbags, scan_with_rosbags
 from roamcal.stream import SensorData
 
@@ -18,11 +24,47 @@ def _folder(path: Path) -> Path:
     return path if path.is_dir() else path.parent
 
 
+def mcap_files(folder: Path) -> list[Path] | None:
+    """Return the storage files of an uncompressed MCAP-storage bag (None: use rosbags)."""
+    try:
+        meta = yaml.safe_load((folder / "metadata.yaml").read_text())
+        info = meta["rosbag2_bagfile_information"]
+        if info.get("storage_identifier") != "mcap" or info.get("compression_mode") not in (
+                None, "", "none", "NONE"):
+            return None
+        files = [folder / name for name in info["relative_file_paths"]]
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return None
+    return files if files and all(f.is_file() for f in files) else None
+
+
 def read(path: Path, config: Config | None) -> list[SensorData]:
     """Read the configured (or all recognised) topics of a ROS 2 bag folder."""
-    return read_with_rosbags(str(_folder(path)), config, ros1=False)
+    folder = _folder(path)
+    files = mcap_files(folder)
+    if files is None:
+        return read_with_rosbags(str(folder), config, ros1=False)
+    out: list[SensorData] = []
+    for file in files:
+        for data in mcap.read(file, config):
+            data.source = replace(data.source, file=str(folder))
+            out.append(data)
+    return out
 
 
 def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 2 bag's topics with their log times."""
-    return scan_with_rosbags(str(_folder(path)), ros1=False)
+    folder = _folder(path)
+    files = mcap_files(folder)
+    if files is None:
+        return scan_with_rosbags(str(folder), ros1=False)
+    merged: dict[str, TopicScan] = {}
+    for file in files:
+        for s in mcap.scan(file, warnings):
+            old = merged.get(s.info.topic)
+            if old is None:
+                merged[s.info.topic] = s
+            else:
+                t = np.sort(np.concatenate([old.log_ns, s.log_ns]))
+                merged[s.info.topic] = TopicScan(replace(old.info, count=len(t)), t)
+    return list(merged.values())
