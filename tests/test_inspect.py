@@ -121,3 +121,12 @@ def test_drop_summary_table(tmp_path: Path) -> None:
     imu = next(r for r in rows if r[0] == "imu_data")
     assert imu == ["imu_data", "imu", "/imu/data", "50", "49", "1", "0", "1/0", "0", "1"]
     assert "NO_FIX" in text  # and the warnings follow the table
+
+
+@pytest.mark.parametrize("fmt", lf.FORMATS)
+def test_inspect_every_format(tmp_path: Path, fmt: str) -> None:
+    path = lf.write(tmp_path / f"drive{lf.suffix(fmt)}", fmt)
+    reports = {r.topic: r for r in inspect_logs([path])}
+    assert {t: r.count for t, r in reports.items()} == {s.topic: s.count for s in lf.SPECS}
+    assert reports["/imu/data"].rate_hz == pytest.approx(100.0)
+    assert reports["/imu/mag"].kind == "magnetometer"

@@ -486,3 +486,24 @@ def test_varying_frame_ids_in_one_block(tmp_path: Path, fmt: str) -> None:
     np.testing.assert_array_equal(gps.values("lat", "lon", "alt"),
                                   [lf.fix_values(i) for i in range(10)])
     assert gps.values("status")[:, 0].tolist() == [2.0 if i % 2 else 1.0 for i in range(10)]
+
+
+def test_ros2_mcap_storage_names_the_bag_folder(logs: dict[str, Path]) -> None:
+    s = load_stream([logs["ros2-mcap"]])
+    assert {d.source.file for d in s.values()} == {str(logs["ros2-mcap"])}
+
+
+def test_non_ros_mcap_topic(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start("", "test")
+        sid = w.register_schema("Imu", "jsonschema", b"{}")
+        cid = w.register_channel("/imu/data", "json", sid)
+        w.add_message(cid, log_time=1, publish_time=1, data=b'{"x": 1}')
+        w.finish()
+    assert len(load_stream([path])) == 0  # nothing roamcal reads without a config
+    with pytest.raises(LogReadError, match=r"\[/imu/data\]: messages are encoded as 'json'"):
+        load_stream([path], config())
