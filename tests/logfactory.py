@@ -181,6 +181,7 @@ def write(path: Path, fmt: str, specs: tuple[Spec, ...] = SPECS) -> Path:
         from rosbags.rosbag1 import Writer as Writer1
 
         w1 = Writer1(path)
+        w1.chunk_threshold = 4096  # several chunks, as in real bags
         if fmt == "ros1-bz2":
             w1.set_compression(Writer1.CompressionFormat.BZ2)
         elif fmt == "ros1-lz4":

@@ -327,13 +327,44 @@ def test_truncated_mcap_imports_what_precedes(logs: dict[str, Path], tmp_path: P
     assert code == 0 and "ends early" in err and "/imu/data" in out
 
 
-def test_truncated_ros1_bag_says_so(logs: dict[str, Path], tmp_path: Path,
-                                    monkeypatch: pytest.MonkeyPatch,
-                                    capsys: pytest.CaptureFixture[str]) -> None:
-    data = logs["ros1-bz2"].read_bytes()
+@pytest.mark.parametrize("fmt", ["ros1", "ros1-bz2"])
+def test_truncated_ros1_bag_imports_what_precedes(logs: dict[str, Path], tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str],
+                                                  fmt: str) -> None:
+    data = logs[fmt].read_bytes()
+    cut = _bytes(tmp_path / "cut.bag", data[: int(len(data) * 0.6)])
+    s = load_stream([cut])
+    full = load_stream([logs[fmt]])
+    n = len(s["imu_data"])
+    assert 0 < n < len(full["imu_data"])
+    pd.testing.assert_frame_equal(s["imu_data"].table, full["imu_data"].table.iloc[:n])
+    warning = " ".join(w for d in s.values() for w in d.warnings)
+    assert "index is missing or damaged" in warning and "cut.bag" in warning
+    assert "byte" in warning and "recovered" in warning
+    code, out, err = run_cli(monkeypatch, capsys, "inspect", cut)
+    assert code == 0 and "recovered" in err and "/imu/data" in out
+
+
+def test_bag_cut_inside_its_only_chunk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    full = lf.write(tmp_path / "one.bag", "ros1-bz2", lf.SPECS[1:2])  # one small chunk
+    data = full.read_bytes()
     cut = _bytes(tmp_path / "cut.bag", data[: int(len(data) * 0.6)])
     code, _, err = run_cli(monkeypatch, capsys, "inspect", cut)
-    assert code == 2 and "cut.bag" in err and "reindex" in err
+    assert code == 2 and "cut.bag" in err and "no messages could be recovered" in err
+    assert "Traceback" not in err
+
+
+def test_real_husky_bag_cut_short(tmp_path: Path) -> None:
+    path = real("husky_gps_imu_odom.bag")
+    cut = _bytes(tmp_path / "husky_cut.bag", path.read_bytes()[:900_000])
+    s = load_stream([cut])
+    full = load_stream([path])
+    for name in full:
+        n = len(s[name])
+        assert 0.4 * len(full[name]) < n < len(full[name])
+        pd.testing.assert_frame_equal(s[name].table, full[name].table.iloc[:n])
 
 
 def test_configured_topic_not_in_log(logs: dict[str, Path], tmp_path: Path,

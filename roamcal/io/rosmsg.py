@@ -668,9 +668,11 @@ def _bag_error(path: str, ros1: bool, err: BaseException) -> LogReadError:
     """Translate a rosbags failure into one line naming the file and what to do."""
     text = " ".join(str(err).split()) or type(err).__name__
     if ros1:
-        hint = ("; if the recording was cut short, `rosbag reindex` rebuilds the index"
-                if "index" in text.lower() or "header" in text.lower() else "")
-        return LogReadError(path, f"cannot read this ROS 1 bag: {text}{hint}")
+        damaged = "index" in text.lower()
+        hint = "; if the recording was cut short, `rosbag reindex` rebuilds the index"
+        out = LogReadError(path, f"cannot read this ROS 1 bag: {text}{hint if damaged else ''}")
+        out.index_damaged = damaged  # type: ignore[attr-defined]  # ros1.read recovers these
+        return out
     return LogReadError(path, f"cannot read this ROS 2 bag folder: {text}")
 
 
