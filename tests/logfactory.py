@@ -23,7 +23,8 @@ ACKERMANN_DEF = ("float32 steering_angle\nfloat32 steering_angle_velocity\nfloat
                  "float32 acceleration\nfloat32 jerk\n")
 ACKERMANN_STAMPED_DEF = "std_msgs/Header header\nackermann_msgs/AckermannDrive drive\n"
 
-FORMATS = ("mcap", "mcap-ros1", "ros1", "ros1-bz2", "ros1-lz4", "ros2-sqlite3", "ros2-mcap")
+FORMATS = ("mcap", "mcap-none", "mcap-unchunked", "mcap-ros1", "ros1", "ros1-bz2", "ros1-lz4",
+           "ros2-sqlite3", "ros2-mcap")
 
 
 def store(ros1: bool) -> Any:
@@ -161,10 +162,15 @@ def write(path: Path, fmt: str, specs: tuple[Spec, ...] = SPECS) -> Path:
     msgs = messages(ros1, specs)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     if fmt.startswith("mcap"):
-        from mcap.writer import Writer
+        from mcap.writer import CompressionType, Writer
 
         with path.open("wb") as fh:
-            w = Writer(fh, chunk_size=2048)
+            if fmt == "mcap-none":  # uncompressed chunks: the zero-copy path
+                w = Writer(fh, compression=CompressionType.NONE, chunk_size=8192)
+            elif fmt == "mcap-unchunked":
+                w = Writer(fh, use_chunking=False)
+            else:
+                w = Writer(fh, chunk_size=2048)
             w.start("ros1" if ros1 else "ros2", "roamcal-tests")
             ids = {}
             for spec in specs:

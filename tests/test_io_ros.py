@@ -290,7 +290,7 @@ def _corrupt(src: Path, dst: Path, at: float) -> Path:
     return _bytes(dst, bytes(data))
 
 
-@pytest.mark.parametrize("fmt", ["mcap", "ros1-bz2", "ros1-lz4"])
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-none", "ros1-bz2", "ros1-lz4"])
 def test_corrupt_chunk(logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                        capsys: pytest.CaptureFixture[str], fmt: str) -> None:
     bad = _corrupt(logs[fmt], tmp_path / f"bad{lf.suffix(fmt)}", 0.4)
@@ -311,13 +311,15 @@ def _cfg_file(tmp_path: Path, **changes: dict) -> Path:
     return path
 
 
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-none", "mcap-unchunked"])
 def test_truncated_mcap_imports_what_precedes(logs: dict[str, Path], tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
-    data = logs["mcap"].read_bytes()
+                                              capsys: pytest.CaptureFixture[str],
+                                              fmt: str) -> None:
+    data = logs[fmt].read_bytes()
     cut = _bytes(tmp_path / "cut.mcap", data[: int(len(data) * 0.6)])
     s = load_stream([cut])
-    full = load_stream([logs["mcap"]])
+    full = load_stream([logs[fmt]])
     assert 0 < len(s["imu_data"]) < len(full["imu_data"])
     pd.testing.assert_frame_equal(s["imu_data"].table,
                                   full["imu_data"].table.iloc[:len(s["imu_data"])])
@@ -538,3 +540,11 @@ def test_non_ros_mcap_topic(tmp_path: Path) -> None:
     assert len(load_stream([path])) == 0  # nothing roamcal reads without a config
     with pytest.raises(LogReadError, match=r"\[/imu/data\]: messages are encoded as 'json'"):
         load_stream([path], config())
+
+
+def test_mcap_cut_inside_its_first_chunk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    full = lf.write(tmp_path / "one.mcap", "mcap-none", lf.SPECS[1:2])  # a single chunk
+    cut = _bytes(tmp_path / "cut.mcap", full.read_bytes()[:600])
+    code, _, err = run_cli(monkeypatch, capsys, "inspect", cut)
+    assert code == 2 and "cut.mcap" in err and "no messages can be read" in err

@@ -58,6 +58,7 @@ class _Gathered:
 
     channels: dict[int, _Channel] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    stopped: str = ""  # where and why a linear read stopped early
 
 
 def _channel(schema: Any, channel: Any) -> _Channel:
@@ -285,7 +286,11 @@ def _gather(path: str, select: Any, keep_data: bool = True) -> _Gathered:
         if summary is not None:
             return _gather_indexed(path, fh, summary, select, keep_data)
         fh.seek(0)
-        return _gather_linear(path, fh, select, keep_data)
+        got = _gather_linear(path, fh, select, keep_data)
+    if got.warnings and not any(ch.count for ch in got.channels.values()):
+        raise LogReadError(path, f"no messages can be read: the file is {got.stopped}, "
+                                 f"before its first complete chunk")
+    return got
 
 
 def _gather_indexed(path: str, fh: Any, summary: Any, select: Any, keep_data: bool) -> _Gathered:
@@ -350,9 +355,10 @@ def _gather_linear(path: str, fh: Any, select: Any, keep_data: bool) -> _Gathere
     except (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError) as err:
         at = fh.tell()
         when = f" (up to log time {last_t * 1e-9:.3f} s)" if last_t is not None else ""
-        got.warnings.append(f"{path}: the file ends early (cut off or damaged at byte {at} of "
-                            f"{size}: {' '.join(str(err).split()) or type(err).__name__}); "
-                            f"imported the messages before that point{when}")
+        got.stopped = (f"cut off or damaged at byte {at} of {size}: "
+                       f"{' '.join(str(err).split()) or type(err).__name__}")
+        got.warnings.append(f"{path}: the file ends early ({got.stopped}); imported the "
+                            f"messages before that point{when}")
     from roamcal.io.rosmsg import blocks_from_bytes
 
     for cid, (datas, stamps) in loose.items():
