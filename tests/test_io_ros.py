@@ -548,3 +548,42 @@ def test_mcap_cut_inside_its_first_chunk(tmp_path: Path, monkeypatch: pytest.Mon
     cut = _bytes(tmp_path / "cut.mcap", full.read_bytes()[:600])
     code, _, err = run_cli(monkeypatch, capsys, "inspect", cut)
     assert code == 2 and "cut.mcap" in err and "no messages can be read" in err
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1"])
+def test_per_message_fallback_gives_the_same_stream(logs: dict[str, Path], fmt: str,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    from roamcal.io import cdr
+
+    fast = load_stream([logs[fmt]], config())
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise cdr.DecodeError("forced")
+
+    monkeypatch.setattr(cdr, "decode_block", refuse)
+    slow = load_stream([logs[fmt]], config())
+    for name in fast:
+        pd.testing.assert_frame_equal(slow[name].table, fast[name].table, check_exact=True)
+
+
+def test_big_endian_cdr(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    ts = lf.store(False)
+    path = tmp_path / "be.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start("ros2", "test")
+        text = ts.generate_msgdef("sensor_msgs/msg/Imu", ros_version=2)[0]
+        cid = w.register_channel("/imu/data", "cdr",
+                                 w.register_schema("sensor_msgs/msg/Imu", "ros2msg", text.encode()))
+        for i in range(12):
+            log, msg = lf.SPECS[0].build(ts, i, False)
+            w.add_message(cid, log_time=log, publish_time=log, data=bytes(
+                ts.serialize_cdr(msg, "sensor_msgs/msg/Imu", little_endian=False)))
+        w.finish()
+    imu = load_stream([path])["imu_data"]
+    want = np.array([lf.imu_values(i) for i in range(12) if i != 7])  # 7 is NaN
+    got = imu.values("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
+    np.testing.assert_array_equal(got, want)
+    assert imu.t_ns[0] == lf.T0 and imu.drops.log_time_used == 1

@@ -42,7 +42,8 @@ class DecodeError(Exception):
 class Op:
     """One step of a compiled message layout."""
 
-    kind: str  # p primitive, s string, a fixed array, q sequence, qs string seq, qm message seq
+    kind: str  # p primitive, s string, a fixed array, q sequence, qs/qm string/message
+    #            sequence, x unsupported (the caller falls back to per-message decoding)
     path: str
     dtype: str = ""
     count: int = 0
@@ -89,7 +90,7 @@ def _compile(defs: dict[str, Any], msgtype: str, prefix: str, leaves: dict[str, 
                 ops.append(Op("p", path, PRIMITIVES[base]))
                 leaves[path] = PRIMITIVES[base]
             else:
-                raise DecodeError(f"{msgtype}.{name}: type {base} not supported")
+                ops.append(Op("x", path))  # e.g. wstring: only the per-message path reads it
         elif node == 2:  # NAME
             ops.extend(_compile(defs, detail, f"{path}.", leaves, depth + 1))
         elif node == 3:  # ARRAY
@@ -103,7 +104,7 @@ def _compile(defs: dict[str, Any], msgtype: str, prefix: str, leaves: dict[str, 
                 for i in range(int(length)):
                     ops.extend(_compile(defs, sdetail, f"{path}[{i}].", leaves, depth + 1))
             else:
-                raise DecodeError(f"{msgtype}.{name}: array type not supported")
+                ops.append(Op("x", path))
         elif node == 4:  # SEQUENCE
             snode, sdetail = detail[0]
             if int(snode) == 1 and sdetail[0] in PRIMITIVES:
@@ -115,9 +116,9 @@ def _compile(defs: dict[str, Any], msgtype: str, prefix: str, leaves: dict[str, 
                 sub = tuple(_compile(defs, sdetail, f"{path}[].", {}, depth + 1))
                 ops.append(Op("qm", path, sub=sub))
             else:
-                raise DecodeError(f"{msgtype}.{name}: sequence type not supported")
+                ops.append(Op("x", path))
         else:
-            raise DecodeError(f"{msgtype}.{name}: node type {node} not supported")
+            ops.append(Op("x", path))
     return ops
 
 
@@ -175,6 +176,9 @@ class _Walker:
         for op in ops:
             pos = getattr(self, f"op_{op.kind}")(op, pos, active)
         return pos
+
+    def op_x(self, op: Op, pos: Pos, active: np.ndarray | None) -> Pos:
+        raise DecodeError(f"field {op.path} has a type the column decoder does not read")
 
     def op_p(self, op: Op, pos: Pos, active: np.ndarray | None) -> Pos:
         size = int(op.dtype[1])

@@ -290,24 +290,16 @@ def missing_topics_hint(topics: dict[str, TopicInfo]) -> str:
 # --- decoding -------------------------------------------------------------------------------
 
 
-_PLANS: dict[tuple[int, str], cdr.Plan] = {}
-
-
 def plan_for(path: str, info: TopicInfo) -> cdr.Plan:
-    """Compile (once) the column-wise layout of a topic's type from the log's definitions."""
+    """Compile the column-wise layout of a topic's type from the log's definitions."""
     defs = info.fielddefs or {}
-    key = (id(defs), info.msgtype)
-    if key not in _PLANS:
-        if info.msgtype not in defs:
-            raise LogReadError(path, f"the log carries no definition of message type "
-                                     f"{info.msgtype}, and it is not a standard ROS type; "
-                                     f"record with definitions (MCAP, ROS 2 bag >= Iron)",
-                               info.topic)
-        try:
-            _PLANS[key] = cdr.compile_plan(defs, info.msgtype)
-        except cdr.DecodeError as err:
-            _PLANS[key] = cdr.Plan(info.msgtype, (), {"?": str(err)})
-    return _PLANS[key]
+    try:
+        return cdr.compile_plan(defs, info.msgtype)
+    except cdr.DecodeError as err:
+        raise LogReadError(path, f"the log carries no complete definition of message type "
+                                 f"{info.msgtype} ({err}), and it is not a standard ROS type; "
+                                 f"record with definitions (MCAP, ROS 2 bag >= Iron)",
+                           info.topic) from err
 
 
 def _typestore(info: TopicInfo) -> Any:
@@ -332,12 +324,11 @@ def _get(obj: Any, path: str) -> float:
     return float(obj)
 
 
-def _fallback(path: str, info: TopicInfo, block: Block, paths: list[str]
+def _fallback(path: str, info: TopicInfo, block: Block, paths: list[str], store: Any
               ) -> dict[str, np.ndarray]:
     """Decode a block message by message with rosbags (types the column decoder cannot do)."""
     from rosbags.serde import SerdeError
 
-    store = _typestore(info)
     deser = store.deserialize_ros1 if info.ros1 else store.deserialize_cdr
     out = {p: np.empty(len(block.log_ns)) for p in paths}
     for i, row in enumerate(block.data):
@@ -352,22 +343,22 @@ def _fallback(path: str, info: TopicInfo, block: Block, paths: list[str]
     return out
 
 
-def decode(path: str, raw: RawTopic, paths: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def decode(path: str, raw: RawTopic, paths: list[str], plan: cdr.Plan
+           ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Decode field paths of every message into float64 columns, in arrival order; log times.
 
     Each block is copied out right after decoding, while its bytes are still in cache.
     """
-    plan = plan_for(path, raw.info)
     n = raw.count
     cols = {p: np.empty(n) for p in paths}
     start = 0
+    store = None
     for block in raw.blocks:
         try:
-            if "?" in plan.leaves:
-                raise cdr.DecodeError(plan.leaves["?"])
             part = cdr.decode_block(plan, block.data, paths, ros1=raw.info.ros1)
         except cdr.DecodeError:
-            part = _fallback(path, raw.info, block, paths)
+            store = store or _typestore(raw.info)
+            part = _fallback(path, raw.info, block, paths, store)
         stop = start + len(block.log_ns)
         for p in paths:
             cols[p][start:stop] = part[p]
@@ -399,7 +390,7 @@ def _extractor(path: str, info: TopicInfo, want: Wanted, plan: cdr.Plan) -> tupl
                                      f"{', '.join(names)})", info.topic)
         return std, False
     for col, fpath in fields.items():
-        if "?" not in plan.leaves and not plan.has(fpath):
+        if not plan.has(fpath):
             names = sorted(p for p, d in plan.leaves.items() if d != "string")[:20]
             raise LogReadError(path, f"sensors.{want.name}.fields.{col}: {info.msgtype} has no "
                                      f"numeric field {fpath!r}; fields are {', '.join(names)}",
@@ -448,7 +439,7 @@ def build_sensor(path: str, raw: RawTopic, want: Wanted) -> SensorData:
         *([ext.no_fix] if ext.no_fix else []),
         *(["header.stamp.sec", "header.stamp.nanosec"] if has_header else []),
     ]))
-    cols, log_ns = decode(path, raw, paths)
+    cols, log_ns = decode(path, raw, paths, plan)
     n = len(log_ns)
     drops = DropCounts(read=n)
     warnings: list[str] = []
