@@ -111,6 +111,56 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
         (err_console if as_json else console).print(f"wrote {config_out}")
 
 
+@cli.command("batch")
+@LOGS
+@click.option("--config", "-c", "config_path", type=click.Path(path_type=Path), required=True,
+              help="YAML config used for every log.")
+@click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), required=True,
+              help="Folder for DIR/<log-stem>/ outputs, summary.json and summary.csv.")
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
+              help="Logs run at once (processes); default: the machine's cores.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Run on this Dask distributed scheduler instead of local processes.")
+@click.option("--fail-on", "fail_on", multiple=True, metavar="RULE",
+              help="Fail when RULE holds, e.g. gnss.whitened_rms>2 or wheels.k_speed.sigma>0.001;"
+                   " repeat for several.")
+@click.option("--reference", type=click.Path(path_type=Path), default=None,
+              help="Reference calibration.yaml for --max-drift.")
+@click.option("--max-drift", "max_drift", multiple=True, metavar="PARAM=LIMIT",
+              help="Fail when a parameter drifts from --reference by more than LIMIT "
+                   "(a number, N% or Nsigma), e.g. wheels.k_speed=0.5%; repeat for several.")
+@click.option("--junit", "junit_path", type=click.Path(path_type=Path), default=None,
+              help="Write a JUnit XML report (one test case per log and gate).")
+def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: int | None,
+              scheduler: str | None, fail_on: tuple[str, ...], reference: Path | None,
+              max_drift: tuple[str, ...], junit_path: Path | None) -> None:
+    """Calibrate many logs in parallel, check quality gates, write summaries (and JUnit).
+
+    Exit code 0 when every log ran and every gate passed, 1 when a gate failed, 2 when a log
+    could not be calibrated (the others still run) or the options are wrong.
+    """
+    from roamcal import batch as bt
+    from roamcal.gates import parse_gates
+
+    config = _load_config(config_path)
+    rules = parse_gates(fail_on, max_drift, reference, config)
+    opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
+                           jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path)
+    with bt.RichProgress(err_console) as progress:
+        outcome = bt.run_batch(opts, progress)
+    for gate in outcome.gate_failures:
+        err_console.print(f"gate failed: {gate.log}: {gate.message}", markup=False,
+                          soft_wrap=True)
+    verdict = bt.describe(outcome)
+    console.print(f"wrote {out_dir / 'summary.json'}, {out_dir / 'summary.csv'}"
+                  + (f", {junit_path}" if junit_path else ""), markup=False)
+    if outcome.exit_code == 2:
+        raise bt.BatchError(verdict)
+    if outcome.exit_code == 1:
+        raise GateFailed(verdict)
+    console.print(verdict, markup=False)
+
+
 def main() -> None:
     """Entry point: run the CLI, turning known errors into one line and an exit code."""
     debug = "--debug" in sys.argv[1:]

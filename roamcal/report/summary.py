@@ -1,0 +1,175 @@
+"""Batch summary: ``summary.json`` (everything) and ``summary.csv`` (one row per log).
+
+Values come from each log's output files (calibration.yaml, residuals.json). Column names of the
+CSV are the gate spellings (``wheels.k_speed``, ``wheels.k_speed.sigma``, ``imu.gyro_bias[2]``,
+``gnss.whitened_rms``), so a number seen in the summary can be gated on as it is written.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections import Counter
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from roamcal.fsutil import atomic_write_text
+from roamcal.gates import residual_sensors
+
+if TYPE_CHECKING:
+    from roamcal.batch import BatchOutcome, LogRecord
+
+#: Residual statistics carried into the summary (per sensor).
+SUMMARY_STATS = ("count", "rms", "whitened_rms", "downweighted")
+FIXED_COLUMNS = ("log", "stem", "status", "exit_code", "duration_s", "messages", "gates_failed",
+                 "error")
+
+
+def _num(value: Any) -> float | int | None:
+    """Return a JSON-safe number (None for missing or non-finite)."""
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, int):
+        return value
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _nested(value: Any) -> Any:
+    """Return a scalar, vector or matrix as JSON-safe nested lists."""
+    if isinstance(value, list | tuple):
+        return [_nested(v) for v in value]
+    return _num(value)
+
+
+def status(record: LogRecord) -> str:
+    """Return ``ok``, ``gate_failed`` or ``failed``."""
+    if not record.result.ok:
+        return "failed"
+    return "gate_failed" if record.gates_failed else "ok"
+
+
+def exit_code(record: LogRecord) -> int:
+    """Return the log's own exit status (0 ok, 1 a gate failed, 2 the run failed)."""
+    return {"ok": 0, "gate_failed": 1, "failed": 2}[status(record)]
+
+
+def key_params(outputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Return every estimated parameter (one with a sigma) as ``sensor.param`` → value/sigma."""
+    out: dict[str, dict[str, Any]] = {}
+    sensors = (outputs.get("calibration") or {}).get("sensors") or {}
+    for sensor, params in sensors.items():
+        if not isinstance(params, dict):
+            continue
+        for name, entry in params.items():
+            if isinstance(entry, dict) and entry.get("sigma") is not None:
+                out[f"{sensor}.{name}"] = {"value": _nested(entry.get("value")),
+                                           "sigma": _nested(entry.get("sigma")),
+                                           "unit": entry.get("unit", "")}
+    return out
+
+
+def residual_stats(outputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Return per sensor the summary's residual statistics (those the file has)."""
+    out: dict[str, dict[str, Any]] = {}
+    for sensor, stats in residual_sensors(outputs.get("residuals") or {}).items():
+        picked = {k: _num(stats[k]) for k in SUMMARY_STATS if k in stats}
+        if picked:
+            out[sensor] = picked
+    return out
+
+
+def log_entry(record: LogRecord) -> dict[str, Any]:
+    """Return one log's summary.json entry."""
+    r = record.result
+    return {
+        "log": r.log, "stem": r.stem, "status": status(record), "exit_code": exit_code(record),
+        "duration_s": round(r.duration_s, 3), "messages": r.messages, "host": r.host,
+        "error": r.error or None, "error_type": r.error_type or None,
+        "detail": r.detail or None,
+        "params": key_params(record.outputs), "residuals": residual_stats(record.outputs),
+        "gates": [{"gate": g.gate, "passed": g.passed, "value": _num(g.value),
+                   "message": g.message} for g in record.gates],
+    }
+
+
+def summary_doc(outcome: BatchOutcome) -> dict[str, Any]:
+    """Return the whole summary.json document."""
+    from roamcal.batch import metadata
+
+    entries = [log_entry(r) for r in outcome.records]
+    counts = Counter(e["status"] for e in entries)
+    return {
+        **metadata(),
+        "started": outcome.started.isoformat(timespec="seconds"),
+        "duration_s": round(outcome.duration_s, 3),
+        "jobs": outcome.jobs,
+        "scheduler": outcome.scheduler,
+        "exit_code": outcome.exit_code,
+        "counts": {"logs": len(entries), "ok": counts.get("ok", 0),
+                   "gate_failed": counts.get("gate_failed", 0),
+                   "failed": counts.get("failed", 0)},
+        "gates": list(outcome.gate_names),
+        "logs": entries,
+    }
+
+
+def _flatten(prefix: str, value: Any, suffix: str = "") -> dict[str, Any]:
+    """Return ``{prefix[i][j]suffix: x}`` for a vector or matrix, ``{prefix+suffix: x}`` else."""
+    arr = np.asarray(value if value is not None else np.nan, dtype=object)
+    if arr.ndim == 0:
+        return {prefix + suffix: _num(value)}
+    return {prefix + "".join(f"[{i}]" for i in idx) + suffix: _num(arr[idx])
+            for idx in np.ndindex(arr.shape)}
+
+
+def csv_row(entry: dict[str, Any]) -> dict[str, Any]:
+    """Return one log's summary.csv row (gate spellings as column names)."""
+    row = {k: entry.get(k) for k in FIXED_COLUMNS}
+    row["gates_failed"] = sum(not g["passed"] for g in entry["gates"])
+    for key, p in entry["params"].items():
+        row.update(_flatten(key, p["value"]))
+        row.update(_flatten(key, p["sigma"], ".sigma"))
+    for sensor, stats in entry["residuals"].items():
+        for stat, value in stats.items():
+            row[f"{sensor}.{stat}"] = value
+    return row
+
+
+def _cell(value: Any) -> str:
+    """Format a CSV cell (floats with 10 significant digits, missing as empty)."""
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.10g}"
+    return str(value)
+
+
+def summary_csv(entries: list[dict[str, Any]]) -> str:
+    """Return summary.csv: fixed columns, then every parameter and statistic seen, in order."""
+    rows = [csv_row(e) for e in entries]
+    columns = list(FIXED_COLUMNS)
+    for row in rows:
+        columns += [k for k in row if k not in columns]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_cell(row.get(c)) for c in columns])
+    return buf.getvalue()
+
+
+def write_summary(out_dir: Path, outcome: BatchOutcome) -> tuple[Path, Path]:
+    """Write DIR/summary.json and DIR/summary.csv atomically; return their paths."""
+    doc = summary_doc(outcome)
+    js, cs = out_dir / "summary.json", out_dir / "summary.csv"
+    atomic_write_text(js, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(cs, summary_csv(doc["logs"]))
+    return js, cs
