@@ -109,7 +109,7 @@ def roamcal_import(path: Path) -> object:
 
 def bench_file(path: Path, runs: int, baseline_runs: int, n_imu: int | None = None) -> None:
     """Time all readers on one file and print the comparison."""
-    roamcal_import(path)  # warm imports and caches for every contender alike
+    t_cold, _ = median_time(lambda: roamcal_import(path), 1)  # first call: imports, page cache
     t_read, _ = median_time(lambda: read_bytes(path), runs)
     t_mcap, n_msgs = median_time(lambda: mcap_iterate(path), baseline_runs)
     t_ros, ros = median_time(lambda: rosbags_loop(path), baseline_runs)
@@ -122,6 +122,7 @@ def bench_file(path: Path, runs: int, baseline_runs: int, n_imu: int | None = No
             ("rosbags deserialize loop", t_ros), ("roamcal load_stream", t_ours)]
     for label, t in rows:
         print(f"  {label:32s} {t:8.3f} s  {n_total / t / 1e3:9.0f} k msgs/s")
+    print(f"  (roamcal's first call in a fresh process, imports included: {t_cold:.3f} s)")
     print(f"  roamcal vs rosbags loop: {t_ros / t_ours:.1f}x faster; "
           f"vs reading the bytes: {t_ours / t_read:.1f}x the time")
     if n_imu is not None:
