@@ -23,13 +23,17 @@ from roamcal.config import Config
 from roamcal.errors import LogReadError
 from roamcal.io.rosmsg import (
     Block,
+    BlockDecoder,
+    Part,
     RawTopic,
     TopicInfo,
     TopicScan,
     build_all,
     fielddefs_from_text,
     normalize_msgtype,
+    prepare,
     select_topics,
+    topic_paths,
 )
 from roamcal.stream import SensorData
 
@@ -50,6 +54,15 @@ class _Channel:
     schema_text: str
     blocks: list[Block] = field(default_factory=list)
     count: int = 0
+    decoder: BlockDecoder | None = None  # set when blocks are decoded as soon as read
+    parts: list[Part] = field(default_factory=list)
+
+    def add(self, block: Block) -> None:
+        """Keep a block, or its decoded columns (freeing the chunk bytes early)."""
+        if self.decoder is None:
+            self.blocks.append(block)
+        else:
+            self.parts.append(self.decoder(block))
 
 
 @dataclass
@@ -236,14 +249,14 @@ def _add_blocks(ch: _Channel, data: bytes, pos: np.ndarray, lengths: np.ndarray,
         stride = int(pos[1] - pos[0]) if n > 1 else first + _DATA_OFFSET
         view = np.ndarray((n, first), dtype=np.uint8, buffer=data,
                           offset=int(pos[0]) + _DATA_OFFSET, strides=(stride, 1))
-        ch.blocks.append(Block(view, t, idx))
+        ch.add(Block(view, t, idx))
         return
     for length in np.unique(lengths):
         sel = np.flatnonzero(lengths == length)
         m = int(length)
         joined = b"".join([data[p + _DATA_OFFSET:p + _DATA_OFFSET + m] for p in pos[sel].tolist()])
         rows = np.frombuffer(joined, dtype=np.uint8).reshape(len(sel), m)
-        ch.blocks.append(Block(rows, t[sel], idx[sel]))
+        ch.add(Block(rows, t[sel], idx[sel]))
 
 
 def _open(path: str) -> Any:
@@ -395,7 +408,11 @@ def _topics(path: str, channels: dict[int, _Channel], defs_needed: bool
 
 
 def read(path: Path, config: Config | None) -> list[SensorData]:
-    """Read the configured (or all recognised) topics of an MCAP file into sensors."""
+    """Read the configured (or all recognised) topics of an MCAP file into sensors.
+
+    With a summary, the topics are chosen before any chunk is read, so each chunk's messages
+    are decoded into columns right away and the chunk's bytes freed.
+    """
     spath = str(path)
     chosen: dict[str, Any] = {}
 
@@ -407,39 +424,49 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
                     raise LogReadError(spath, f"messages are encoded as {ch.encoding!r}; roamcal "
                                               f"reads ROS 2 (cdr) and ROS 1 messages", ch.topic)
         topics = _topics(spath, channels, defs_needed=False)
-        infos = {t: info for t, (info, _) in topics.items()}
-        wanted = select_topics(spath, infos, config)
-        chosen["wanted"] = wanted
-        return {cid for w in wanted for cid in topics[w.topic][1]}
+        wanted = select_topics(spath, {t: info for t, (info, _) in topics.items()}, config)
+        ids = {cid for w in wanted for cid in topics[w.topic][1]}
+        full = _topics(spath, {cid: channels[cid] for cid in ids}, defs_needed=True)
+        preps = [prepare(spath, full[w.topic][0], w) for w in wanted]
+        for topic, (info, cids) in full.items():
+            plan = next(p.plan for p in preps if p.want.topic == topic)
+            decoder = BlockDecoder(spath, info, plan, topic_paths(preps, topic))
+            for cid in cids:
+                channels[cid].decoder = decoder
+        chosen.update(wanted=wanted, preps=preps, topics=full)
+        return ids
 
     got = _gather(spath, select)
-    wanted = chosen["wanted"]
-    topics = _topics(spath, {cid: ch for cid, ch in got.channels.items()
-                             if any(ch.topic == w.topic for w in wanted)}, defs_needed=True)
     raws = {}
-    for topic, (info, ids) in topics.items():
-        blocks = [b for cid in ids for b in got.channels[cid].blocks]
+    for topic, (info, ids) in chosen["topics"].items():
+        chans = [got.channels[cid] for cid in ids]
+        blocks = [b for ch in chans for b in ch.blocks]
+        parts = [p for ch in chans for p in ch.parts]
         if len(ids) > 1:  # renumber arrival order across channels by log time
-            blocks = _merge_channels(blocks)
-        raws[topic] = RawTopic(info, blocks)
-    sensors = build_all(spath, raws, wanted)
+            blocks, parts = _merge_channels(blocks, parts)
+        raws[topic] = RawTopic(info, blocks, parts)
+    sensors = build_all(spath, raws, chosen["wanted"], chosen["preps"])
     if sensors:
         sensors[0].warnings.extend(got.warnings)
     return sensors
 
 
-def _merge_channels(blocks: list[Block]) -> list[Block]:
+def _merge_channels(blocks: list[Block], parts: list[Part]) -> tuple[list[Block], list[Part]]:
     """Order the messages of several channels of one topic by log time."""
-    t = np.concatenate([b.log_ns for b in blocks])
+    items = [*blocks, *parts]
+    t = np.concatenate([b.log_ns for b in items])
     order = np.argsort(t, kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    out, start = [], 0
-    for b in blocks:
+    out_b, out_p, start = [], [], 0
+    for b in items:
         n = len(b.log_ns)
-        out.append(Block(b.data, b.log_ns, rank[start:start + n]))
+        if isinstance(b, Block):
+            out_b.append(Block(b.data, b.log_ns, rank[start:start + n]))
+        else:
+            out_p.append(Part(b.cols, b.log_ns, rank[start:start + n]))
         start += n
-    return out
+    return out_b, out_p
 
 
 def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:

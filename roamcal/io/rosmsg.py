@@ -67,17 +67,27 @@ class Block:
     idx: np.ndarray  # (n,) int64 arrival index within the topic
 
 
+@dataclass(frozen=True)
+class Part:
+    """Messages of one block already decoded into columns (readers that stream decode early)."""
+
+    cols: dict[str, np.ndarray]
+    log_ns: np.ndarray
+    idx: np.ndarray
+
+
 @dataclass
 class RawTopic:
-    """A topic's serialized messages as gathered by a reader, not yet decoded."""
+    """A topic's messages as gathered by a reader: serialized blocks and/or decoded parts."""
 
     info: TopicInfo
     blocks: list[Block] = field(default_factory=list)
+    parts: list[Part] = field(default_factory=list)
 
     @property
     def count(self) -> int:
         """Number of messages gathered."""
-        return sum(len(b.log_ns) for b in self.blocks)
+        return sum(len(b.log_ns) for b in (*self.blocks, *self.parts))
 
 
 def blocks_from_bytes(datas: list[bytes], log_ns: Iterable[int], start: int = 0) -> list[Block]:
@@ -343,30 +353,36 @@ def _fallback(path: str, info: TopicInfo, block: Block, paths: list[str], store:
     return out
 
 
+class BlockDecoder:
+    """Decode blocks of one topic into columns: column-wise, else message by message."""
+
+    def __init__(self, path: str, info: TopicInfo, plan: cdr.Plan, paths: list[str]) -> None:
+        self.path, self.info, self.plan, self.paths = path, info, plan, paths
+        self.store: Any = None
+
+    def __call__(self, block: Block) -> Part:
+        try:
+            cols = cdr.decode_block(self.plan, block.data, self.paths, ros1=self.info.ros1)
+            cols = {p: np.array(c, dtype=np.float64) for p, c in cols.items()}
+        except cdr.DecodeError:
+            self.store = self.store or _typestore(self.info)
+            cols = _fallback(self.path, self.info, block, self.paths, self.store)
+        return Part(cols, block.log_ns, block.idx)
+
+
 def decode(path: str, raw: RawTopic, paths: list[str], plan: cdr.Plan
            ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Decode field paths of every message into float64 columns, in arrival order; log times.
 
     Each block is copied out right after decoding, while its bytes are still in cache.
     """
-    n = raw.count
-    cols = {p: np.empty(n) for p in paths}
-    start = 0
-    store = None
-    for block in raw.blocks:
-        try:
-            part = cdr.decode_block(plan, block.data, paths, ros1=raw.info.ros1)
-        except cdr.DecodeError:
-            store = store or _typestore(raw.info)
-            part = _fallback(path, raw.info, block, paths, store)
-        stop = start + len(block.log_ns)
-        for p in paths:
-            cols[p][start:stop] = part[p]
-        start = stop
-    if not raw.blocks:
-        return cols, np.empty(0, dtype=np.int64)
-    idx = np.concatenate([b.idx for b in raw.blocks])
-    log_ns = np.concatenate([b.log_ns for b in raw.blocks])
+    decoder = BlockDecoder(path, raw.info, plan, paths)
+    parts = [*raw.parts, *(decoder(b) for b in raw.blocks)]
+    if not parts:
+        return {p: np.empty(0) for p in paths}, np.empty(0, dtype=np.int64)
+    cols = {p: np.concatenate([part.cols[p] for part in parts]) for p in paths}
+    idx = np.concatenate([part.idx for part in parts])
+    log_ns = np.concatenate([part.log_ns for part in parts])
     if len(idx) > 1 and not (np.diff(idx) > 0).all():
         order = np.argsort(idx, kind="stable")
         log_ns = log_ns[order]
@@ -425,21 +441,45 @@ def _group_valid(cols: dict[str, np.ndarray], group: Group, variance: bool) -> n
     return ok
 
 
-def build_sensor(path: str, raw: RawTopic, want: Wanted) -> SensorData:
-    """Decode a topic into one sensor's table, counting and fixing what is wrong with it."""
-    info = raw.info
+@dataclass(frozen=True)
+class Prepared:
+    """What reading one sensor from its topic needs: layout, extractor, field paths."""
+
+    want: Wanted
+    plan: cdr.Plan
+    ext: Extractor
+    custom: bool  # values came from fields: of a non-standard type (units: apply)
+    has_header: bool
+    paths: tuple[str, ...]
+
+
+def prepare(path: str, info: TopicInfo, want: Wanted) -> Prepared:
+    """Work out which fields a sensor reads from its topic (errors name the config key)."""
     plan = plan_for(path, info)
     ext, custom = _extractor(path, info, want, plan)
-    stamp = want.sensor.stamp if want.sensor else "header"
     has_header = plan.has("header.stamp.sec") and plan.has("header.stamp.nanosec")
-    paths = list(dict.fromkeys([
+    paths = tuple(dict.fromkeys([
         *ext.values.values(),
         *(p for g in (*ext.optional, *ext.covariances) for p in g.columns.values()),
         *(g.flag for g in (*ext.optional, *ext.covariances) if g.flag),
         *([ext.no_fix] if ext.no_fix else []),
         *(["header.stamp.sec", "header.stamp.nanosec"] if has_header else []),
     ]))
-    cols, log_ns = decode(path, raw, paths, plan)
+    return Prepared(want, plan, ext, custom, has_header, paths)
+
+
+def topic_paths(preps: list[Prepared], topic: str) -> list[str]:
+    """Union of the field paths every sensor of one topic reads."""
+    return list(dict.fromkeys(p for prep in preps if prep.want.topic == topic
+                              for p in prep.paths))
+
+
+def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.ndarray],
+                 log_ns: np.ndarray) -> SensorData:
+    """Turn a topic's decoded columns into one sensor's table, counting and fixing problems."""
+    want, ext, custom = prep.want, prep.ext, prep.custom
+    stamp = want.sensor.stamp if want.sensor else "header"
+    has_header = prep.has_header
     n = len(log_ns)
     drops = DropCounts(read=n)
     warnings: list[str] = []
@@ -539,9 +579,17 @@ def _apply_units(table: dict[str, np.ndarray], info: TopicInfo, want: Wanted,
     return units
 
 
-def build_all(path: str, raws: dict[str, RawTopic], wanted: list[Wanted]) -> list[SensorData]:
-    """Build every selected sensor of one log."""
-    return [build_sensor(path, raws[w.topic], w) for w in wanted]
+def build_all(path: str, raws: dict[str, RawTopic], wanted: list[Wanted],
+              preps: list[Prepared] | None = None) -> list[SensorData]:
+    """Build every selected sensor of one log, decoding each topic once."""
+    if preps is None:
+        preps = [prepare(path, raws[w.topic].info, w) for w in wanted]
+    decoded = {}
+    for topic, raw in raws.items():
+        plan = next(p.plan for p in preps if p.want.topic == topic)
+        decoded[topic] = decode(path, raw, topic_paths(preps, topic), plan)
+    return [build_sensor(path, raws[p.want.topic].info, p, *decoded[p.want.topic])
+            for p in preps]
 
 
 # --- definitions ---------------------------------------------------------------------------
