@@ -553,7 +553,7 @@ class RichProgress:
             SpinnerColumn(), TextColumn("calibrating"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[running]} running, {task.fields[failed]} failed"),
             TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
-            console=console, transient=True)
+            console=console, transient=True, disable=not console.is_terminal)
         self.task = self.progress.add_task("batch", total=0, running=0, failed=0)
 
     def __enter__(self) -> RichProgress:

@@ -177,7 +177,7 @@ def main() -> None:
     except GateFailed as exc:
         if debug:
             raise
-        err_console.print(f"roamcal: quality gate failed: {exc}", markup=False)
+        err_console.print(f"roamcal: quality gate failed: {exc}", soft_wrap=True, markup=False)
         sys.exit(1)
     except RoamcalError as exc:
         if debug:
