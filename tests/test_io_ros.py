@@ -587,3 +587,39 @@ def test_big_endian_cdr(tmp_path: Path) -> None:
     got = imu.values("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
     np.testing.assert_array_equal(got, want)
     assert imu.t_ns[0] == lf.T0 and imu.drops.log_time_used == 1
+
+
+@pytest.mark.parametrize("ros1", [False, True])
+def test_column_decoder_walks_nested_sequences_and_arrays(ros1: bool) -> None:
+    """Fields after sequences of messages with strings, and inside fixed arrays of messages."""
+    from rosbags.typesys import get_types_from_msg
+
+    from roamcal.io import cdr
+
+    ts = lf.store(ros1)
+    ts.register(get_types_from_msg("string name\nfloat32 v\nint16[] codes\n", "foo/msg/Item"))
+    ts.register(get_types_from_msg(
+        "std_msgs/Header header\nfoo/Item[] items\nfloat64 after\nfoo/Item[2] pair\n"
+        "uint8 flag\nfloat64[] tail\n", "foo/msg/Bag"))
+    item, bag = ts.types["foo/msg/Item"], ts.types["foo/msg/Bag"]
+    msgs = []
+    for i in range(6):
+        items = [item("x" * (i + k), 0.5 * k, np.arange(k, dtype=np.int16)) for k in range(i % 3)]
+        pair = [item("p", 1.0 + i, np.zeros(0, np.int16)), item("qq" * i, 2.0 + i,
+                                                                np.array([i], np.int16))]
+        msgs.append(bag(lf.header(ts, lf.T0 + i, "f" * i, ros1), items, 10.0 * i, pair, i % 2,
+                        np.arange(i % 3, dtype=np.float64)))
+    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    raw = [bytes(ser(m, "foo/msg/Bag")) for m in msgs]
+    plan = cdr.compile_plan(ts.fielddefs, "foo/msg/Bag")
+    paths = ["header.stamp.nanosec", "after", "pair[1].v", "pair[0].v", "flag", "tail[1]"]
+    assert all(plan.has(p) for p in paths) and not plan.has("items[0].v")
+    from roamcal.io.rosmsg import blocks_from_bytes
+
+    for block in blocks_from_bytes(raw, range(len(raw))):  # rows of one length per block
+        got = cdr.decode_block(plan, block.data, paths, ros1=ros1)
+        for row, i in enumerate(block.idx):
+            msg = msgs[int(i)]
+            want = [msg.header.stamp.nanosec, msg.after, msg.pair[1].v, msg.pair[0].v,
+                    msg.flag, msg.tail[1] if len(msg.tail) > 1 else np.nan]
+            np.testing.assert_array_equal([float(got[p][row]) for p in paths], want)

@@ -60,7 +60,8 @@ class Plan:
 
     def has(self, path: str) -> bool:
         """Tell whether a field path (``a.b``, ``velocity[0]``) names a numeric leaf."""
-        return self.leaves.get(_INDEX.sub("[]", path), "string") != "string"
+        kind = self.leaves.get(path) or self.leaves.get(re.sub(r"\[\d+\]$", "[]", path))
+        return kind is not None and kind != "string"
 
 
 def compile_plan(fielddefs: dict[str, Any], msgtype: str) -> Plan:
