@@ -293,11 +293,21 @@ def _gnss_sigma(data: SensorData, cfg: SensorConfig) -> np.ndarray:
 
 def keyframe_times(fix_times: list[np.ndarray], t_start: float, t_end: float,
                    rate: float) -> np.ndarray:
-    """Return keyframe times: every fix (merged within 2 ms), filled so gaps are ≤ 1/rate."""
-    ts = np.concatenate([*fix_times, [t_start, t_end]]) if fix_times else np.array([t_start, t_end])
+    """Return keyframe times: every fix, filled so no gap exceeds 1/rate.
+
+    Fixes closer than a tenth of the keyframe period share one keyframe, and the span's ends
+    are added only when no fix lies near them: very short intervals make the IMU factor's
+    information matrix ill-conditioned.
+    """
+    near = 0.1 / rate
+    ts = np.concatenate(fix_times) if fix_times else np.zeros(0)
     ts = np.unique(ts[(ts >= t_start) & (ts <= t_end)])
-    keep = np.r_[True, np.diff(ts) > 2e-3]
-    ts = ts[keep]
+    if len(ts):
+        ts = ts[np.r_[True, np.diff(ts) > near]]
+    if not len(ts) or ts[0] - t_start > 0.5 / rate:
+        ts = np.r_[t_start, ts]
+    if t_end - ts[-1] > 0.5 / rate:
+        ts = np.r_[ts, t_end]
     gaps = np.diff(ts)
     nfill = np.maximum(np.ceil(gaps * rate - 1e-6).astype(int) - 1, 0)
     out = [ts[-1:]]
@@ -468,6 +478,27 @@ def _mag_initial(inp: Inputs, data: SensorData, c: SensorConfig, rot: np.ndarray
     return t_s, z, init, prior
 
 
+def block_ordering(n: int, block: int = 200, skip: int | None = None) -> list[int]:
+    """Return the keyframe keys in a two-level nested-dissection order (calibration not included).
+
+    Each block of ``block`` keyframes is eliminated in time order, then the block boundaries.
+    A plain time order makes GTSAM's elimination tree one long chain, whose cost grew faster
+    than linearly (30 min: 2.0 s per solve vs 0.7 s with blocks). ``skip`` leaves out B(skip).
+    """
+    inner: list[int] = []
+    bounds: list[int] = []
+    for s in range(0, n, block):
+        e = min(n, s + block)
+        last = e if e == n else e - 1
+        for k in range(s, last):
+            inner.extend((X(k), V(k)) if k == skip else (X(k), V(k), B(k)))
+        if e < n:
+            bounds.append(e - 1)
+    for k in bounds:
+        inner.extend((X(k), V(k)) if k == skip else (X(k), V(k), B(k)))
+    return inner
+
+
 def key_index(t_key: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Return the keyframe index of each time that is a keyframe time (within 2 ms)."""
     i = np.clip(np.searchsorted(t_key, t), 1, len(t_key) - 1)
@@ -569,9 +600,7 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
         values.insert(C_KEY, c0)
         g.add(gtsam.PriorFactorVector(C_KEY, c0, gtsam.noiseModel.Diagonal.Sigmas(
             np.asarray(layout.prior_sigma))))
-    keys: list[int] = []
-    for k in range(n):
-        keys.extend((X(k), V(k), B(k)))
+    keys = block_ordering(n)
     keys.extend(lever_keys.values())
     if layout.dim:
         keys.append(C_KEY)

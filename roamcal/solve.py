@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 import pandas as pd
 import pymap3d
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, X
 
 from roamcal import graph as gr
 from roamcal import init as initmod
@@ -79,53 +79,55 @@ def _py_error(rows: list[fx.IntervalRows]) -> float:
 
 @dataclass
 class _Stacked:
-    """All Python rows stacked per interval (damping rows appended per interval)."""
+    """All Python rows stacked per interval (damping rows appended per interval).
+
+    ``buf`` columns: [A on X_k (6) | A on X_k+1 (6) | A on c0 (nc) | b (1)].
+    """
 
     starts: np.ndarray
-    a0: np.ndarray
-    a1: np.ndarray
-    ac: np.ndarray
-    b: np.ndarray
+    buf: np.ndarray
+
+
+_BUFFER: list[np.ndarray] = []
+
+
+def _buffer(rows: int, cols: int) -> np.ndarray:
+    """Return a reused (rows, cols) work array: fresh 100 MB arrays cost page faults per call."""
+    if _BUFFER and _BUFFER[0].shape == (rows, cols):
+        return _BUFFER[0]
+    _BUFFER.clear()
+    _BUFFER.append(np.empty((rows, cols)))
+    return _BUFFER[0]
 
 
 def _stack(rows: list[fx.IntervalRows], n_int: int, nc: int, lam: float) -> _Stacked:
     """Lay out every interval's rows, plus √λ·I on X_k, contiguously (vectorised)."""
-    ks, es, j0s, j1s, jcs = [], [], [], [], []
-    for r in rows:
-        if len(r.interval) == 0:
-            continue
-        m = r.e.shape[1]
-        ks.append(np.repeat(r.interval, m))
-        es.append(r.e.reshape(-1))
-        j0s.append(r.jx0.reshape(-1, 6))
-        j1s.append(r.jx1.reshape(-1, 6))
-        jcs.append(r.jc.reshape(-1, nc) if nc else np.zeros((len(ks[-1]), 0)))
+    parts = [r for r in rows if len(r.interval)]
     damp = 6 if lam > 0 else 0
+    ks = [np.repeat(r.interval, r.e.shape[1]) for r in parts]
     k = np.concatenate(ks) if ks else np.zeros(0, np.int64)
     order = np.argsort(k, kind="stable")
     k = k[order]
     cnt = np.bincount(k, minlength=n_int) + damp
     starts = np.r_[0, np.cumsum(cnt)]
-    total = int(starts[-1])
-    a0 = np.zeros((total, 6))
-    a1 = np.zeros((total, 6))
-    ac = np.zeros((total, nc))
-    b = np.zeros(total)
+    buf = _buffer(int(starts[-1]), 13 + nc)
     if len(k):
         first = np.searchsorted(k, np.arange(n_int))
-        rank = np.arange(len(k)) - first[k]
-        dest = starts[k] + rank
-        a0[dest] = np.concatenate(j0s)[order]
-        a1[dest] = np.concatenate(j1s)[order]
-        if nc:
-            ac[dest] = np.concatenate(jcs)[order]
-        b[dest] = -np.concatenate(es)[order]
+        dest = starts[k] + (np.arange(len(k)) - first[k])
+        for lo, hi, blocks in ((0, 6, [r.jx0.reshape(-1, 6) for r in parts]),
+                               (6, 12, [r.jx1.reshape(-1, 6) for r in parts]),
+                               (12, 12 + nc, [r.jc.reshape(-1, nc) for r in parts]),
+                               (12 + nc, 13 + nc, [-r.e.reshape(-1, 1) for r in parts])):
+            if hi > lo:
+                buf[dest, lo:hi] = np.concatenate(blocks)[order]
     if damp:
-        sq = math.sqrt(lam)
         base = starts[1:] - 6
+        drows = (base[:, None] + np.arange(6)[None, :]).ravel()
+        buf[drows] = 0.0
+        sq = math.sqrt(lam)
         for i in range(6):
-            a0[base + i, i] = sq
-    return _Stacked(starts, a0, a1, ac, b)
+            buf[base + i, i] = sq
+    return _Stacked(starts, buf)
 
 
 _UNIT: dict[int, gtsam.noiseModel.Unit] = {}
@@ -145,33 +147,42 @@ def _py_factors(vg: gr.VehicleGraph, rows: list[fx.IntervalRows],
     nc = vg.layout.dim
     out = gtsam.GaussianFactorGraph()
     st = _stack(rows, n - 1, nc, lam)
-    s = st.starts
+    s = st.starts.tolist()
+    buf = st.buf
     for k in range(n - 1):
-        a, e = int(s[k]), int(s[k + 1])
+        a, e = s[k], s[k + 1]
         if e == a:
             continue
+        blk = buf[a:e]
         model = _unit(e - a)
         if nc:
-            out.push_back(gtsam.JacobianFactor(X(k), st.a0[a:e], X(k + 1), st.a1[a:e], gr.C_KEY,
-                                               st.ac[a:e], st.b[a:e], model))
+            out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12], gr.C_KEY,
+                                               blk[:, 12:12 + nc], blk[:, 12 + nc], model))
         else:
-            out.push_back(gtsam.JacobianFactor(X(k), st.a0[a:e], X(k + 1), st.a1[a:e], st.b[a:e],
-                                               model))
+            out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12],
+                                               blk[:, 12], model))
     if lam > 0:
         sq = math.sqrt(lam)
         out.push_back(gtsam.JacobianFactor(X(n - 1), sq * np.eye(6), np.zeros(6), _unit(6)))
         for key in vg.lever_keys.values():
             out.push_back(gtsam.JacobianFactor(key, sq * np.eye(3), np.zeros(3), _unit(3)))
         if nc:
-            out.push_back(gtsam.JacobianFactor(gr.C_KEY, sq * np.eye(nc), np.zeros(nc),
-                                               _unit(nc)))
+            # Marquardt scaling on c0: its entries span 1e-6 T to 1 and can be nearly collinear
+            # (e.g. hard iron vs. the soft-iron column of a field that never tilts)
+            diag = 1.0 / np.asarray(vg.layout.prior_sigma) ** 2
+            for r in rows:
+                if r.jc is not None and len(r.interval):
+                    diag = diag + np.einsum("nmc,nmc->c", r.jc, r.jc)
+            lam_c = max(lam, 1e-6)
+            out.push_back(gtsam.JacobianFactor(gr.C_KEY, np.diag(np.sqrt(lam_c * diag)),
+                                               np.zeros(nc), _unit(nc)))
     return out
 
 
 def _explain(err: RuntimeError, vg: gr.VehicleGraph) -> SolveError:
     """Turn GTSAM's indeterminant-system error into a one-line explanation."""
     text = str(err)
-    m = re.search(r"variable\s+(\w)(\d+)", text)
+    m = re.search(r"Symbol: ([a-z])(\d+)", text)
     where = ""
     if m:
         sym, idx = m.group(1), int(m.group(2))
@@ -200,6 +211,7 @@ class LMResult:
     final_error: float
     converged: bool
     linear: gtsam.GaussianFactorGraph
+    trace: list[tuple[int, float, float, bool]]  # iteration, error tried, lambda, accepted
 
 
 def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
@@ -212,6 +224,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
     lam = 1e-4
     converged = False
     it = 0
+    trace: list[tuple[int, float, float, bool]] = []
     for it in range(1, max_iterations + 1):
         lin = vg.nonlinear.linearize(values)
         accepted = False
@@ -229,7 +242,9 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
             new = values.retract(delta)
             new_rows = _py_rows(vg, new)
             new_err = vg.nonlinear.error(new) + _py_error(new_rows)
-            if np.isfinite(new_err) and new_err <= err:
+            ok = bool(np.isfinite(new_err) and new_err <= err)
+            trace.append((it, float(new_err), lam, ok))
+            if ok:
                 accepted = True
                 break
             lam *= 10.0
@@ -247,7 +262,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
     final = gtsam.GaussianFactorGraph()
     final.push_back(vg.nonlinear.linearize(values))
     final.push_back(_py_factors(vg, rows, 0.0))
-    return LMResult(values, it, err0, err, converged, final)
+    return LMResult(values, it, err0, err, converged, final, trace)
 
 
 # ----------------------------------------------------------------------------- extraction
@@ -456,9 +471,7 @@ def _covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
     """
     n = vg.n_keyframes
     mid = n // 2
-    elim: list[int] = []
-    for k in range(n):
-        elim.extend((X(k), V(k)) if k == mid else (X(k), V(k), B(k)))
+    elim = gr.block_ordering(n, skip=mid)
     _, rem = linear.eliminatePartialMultifrontal(gtsam.Ordering(elim))
     keys, labels = [], []
     for gi in vg.inputs.gnss:
@@ -477,10 +490,10 @@ def _covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
     labels.extend((f"{im}.gyro_bias[{i}]", 0) for i in range(3))
     aug = rem.augmentedHessian(gtsam.Ordering(keys))
     info = aug[:-1, :-1]
-    try:
-        joint = np.linalg.inv(info)
-    except np.linalg.LinAlgError:
-        joint = np.linalg.pinv(info)
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(info), 1e-300))
+    w, vec = np.linalg.eigh(info * np.outer(scale, scale))
+    w = np.maximum(w, 1e-12 * w.max())
+    joint = (vec / w) @ vec.T * np.outer(scale, scale)
     cov: dict[str, np.ndarray] = {"bias": joint[-6:, -6:]}
     off = 0
     for gi in vg.inputs.gnss:

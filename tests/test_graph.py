@@ -26,7 +26,7 @@ def test_keyframes_include_every_fix_and_respect_the_rate() -> None:
     t = gr.keyframe_times([fixes], 0.0, 3.2, 10.0)
     assert np.all(np.isin(fixes, t))
     assert np.max(np.diff(t)) <= 0.1 + 1e-9
-    assert t[0] == 0.0 and t[-1] == 3.2
+    assert t[0] <= 0.05 and t[-1] == 3.2  # span ends are keyframes unless a fix is near
 
 
 def test_graph_has_one_imu_factor_per_interval_and_one_gps_factor_per_fix(short) -> None:

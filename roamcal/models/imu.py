@@ -9,6 +9,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from roamcal.models.factors import so3_exp
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import G0
 
@@ -61,14 +62,18 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
     k = np.searchsorted(t_key, mid, side="right") - 1
     ok = tau > 1e-9
     r, k, tau = r[ok], k[ok], tau[ok]
-    acc_rows, gyr_rows = list(accel), list(gyro)
+    # GTSAM adds ΔR_start·a·dt to Δv: over a piece the frame turns by ω·dt, so a lateral force
+    # v·ω leaks v·ω²·dt/2 into the forward axis (a 2e-3 m/s² bias at 100 Hz in tight turns).
+    # Rotating each piece's specific force by half its own turn makes the step a midpoint rule.
+    w = gyro[r] - bias.gyroscope()
+    acc = np.einsum("nij,nj->ni", so3_exp(w * (0.5 * tau)[:, None]), accel[r])
+    acc_rows, gyr_rows, taus = list(acc), list(gyro[r]), tau.tolist()
     out = []
     bounds = np.searchsorted(k, np.arange(len(t_key)))
     for i in range(len(t_key) - 1):
         pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
         for j in range(bounds[i], bounds[i + 1]):
-            ri = r[j]
-            pim.integrateMeasurement(acc_rows[ri], gyr_rows[ri], tau[j])
+            pim.integrateMeasurement(acc_rows[j], gyr_rows[j], taus[j])
         out.append(pim)
     return out
 
