@@ -724,20 +724,21 @@ def read_with_rosbags(path: str, config: Config | None, *, ros1: bool) -> list[S
             topics = _rosbags_topics(reader, ros1)
             infos = {t: info for t, (info, _) in topics.items()}
             wanted = select_topics(path, infos, config)
-            raws: dict[str, RawTopic] = {}
-            for topic in dict.fromkeys(w.topic for w in wanted):
-                info, conns = topics[topic]
-                datas: list[bytes] = []
-                stamps: list[int] = []
-                try:
-                    for _, t, data in reader.messages(conns):
-                        datas.append(data)
-                        stamps.append(t)
-                except errors as err:
-                    text = " ".join(str(err).split()) or type(err).__name__
-                    raise LogReadError(path, f"a chunk is corrupt or cut off after "
-                                             f"{len(datas)} messages ({text})", topic) from err
-                raws[topic] = RawTopic(info, blocks_from_bytes(datas, stamps))
+            chosen = list(dict.fromkeys(w.topic for w in wanted))
+            got: dict[str, tuple[list[bytes], list[int]]] = {t: ([], []) for t in chosen}
+            conns = [c for t in chosen for c in topics[t][1]]
+            n = 0
+            try:  # one pass: every chunk is decompressed once, whatever the topic count
+                for conn, t, data in reader.messages(conns) if conns else ():
+                    lists = got[conn.topic]
+                    lists[0].append(data)
+                    lists[1].append(t)
+                    n += 1
+            except errors as err:
+                text = " ".join(str(err).split()) or type(err).__name__
+                raise LogReadError(path, f"a chunk is corrupt or cut off after {n} messages "
+                                         f"({text})") from err
+            raws = {t: RawTopic(topics[t][0], blocks_from_bytes(*got[t])) for t in chosen}
     except LogReadError:
         raise
     except errors as err:
@@ -751,10 +752,11 @@ def scan_with_rosbags(path: str, *, ros1: bool) -> list[TopicScan]:
     errors = _rosbags_errors()
     try:
         with _open_anyreader(path, ros1) as reader:
-            out = []
-            for info, conns in _rosbags_topics(reader, ros1).values():
-                stamps = [t for _, t, _ in reader.messages(conns)]
-                out.append(TopicScan(info, np.asarray(stamps, dtype=np.int64)))
-            return out
+            topics = _rosbags_topics(reader, ros1)
+            stamps: dict[str, list[int]] = {t: [] for t in topics}
+            for conn, t, _ in reader.messages():
+                stamps[conn.topic].append(t)
+            return [TopicScan(info, np.asarray(stamps[topic], dtype=np.int64))
+                    for topic, (info, _) in topics.items()]
     except errors as err:
         raise _bag_error(path, ros1, err) from err
