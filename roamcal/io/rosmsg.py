@@ -754,8 +754,13 @@ def scan_with_rosbags(path: str, *, ros1: bool) -> list[TopicScan]:
         with _open_anyreader(path, ros1) as reader:
             topics = _rosbags_topics(reader, ros1)
             stamps: dict[str, list[int]] = {t: [] for t in topics}
-            for conn, t, _ in reader.messages():
-                stamps[conn.topic].append(t)
+            indexes = [getattr(r, "indexes", None) for r in reader.readers] if ros1 else [None]
+            if all(isinstance(i, dict) for i in indexes):  # ROS 1: times from the bag's index
+                for conn in reader.connections:
+                    stamps[conn.topic].extend(e.time for e in conn.owner.indexes[conn.id])
+            else:
+                for conn, t, _ in reader.messages():
+                    stamps[conn.topic].append(t)
             return [TopicScan(info, np.asarray(stamps[topic], dtype=np.int64))
                     for topic, (info, _) in topics.items()]
     except errors as err:
