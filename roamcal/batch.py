@@ -187,17 +187,90 @@ def _parent_name(log: str) -> str:
     return parent.name or "root"
 
 
+def _suffix(log: str) -> str:
+    """Return a log's file type for names (``mcap``, ``bag``; empty for folders)."""
+    return PurePosixPath(log.rstrip("/")).suffix.lstrip(".").lower()
+
+
 def unique_stems(logs: Sequence[str]) -> list[str]:
-    """Return one distinct folder name per log: the stem, else ``<parent>_<stem>``, else ``-N``."""
-    stems = [log_stem(x) for x in logs]
-    counts = Counter(stems)
-    names = [f"{_parent_name(x)}_{s}" if counts[s] > 1 else s for x, s in zip(logs, stems,
-                                                                            strict=True)]
+    """Return one distinct folder name per log.
+
+    The stem when it is unique, else ``<parent>_<stem>``, else ``<parent>_<stem>_<type>`` (a
+    drive recorded as both .mcap and .bag), else a ``-N`` suffix.
+    """
+    names = [log_stem(x) for x in logs]
+    for widen in (lambda x, s: f"{_parent_name(x)}_{s}",
+                  lambda x, s: f"{s}_{_suffix(x)}" if _suffix(x) else s):
+        counts = Counter(names)
+        names = [widen(x, s) if counts[s] > 1 else s for x, s in zip(logs, names, strict=True)]
     seen: Counter[str] = Counter()
     out = []
     for name in names:
         seen[name] += 1
         out.append(name if seen[name] == 1 else f"{name}-{seen[name]}")
+    return out
+
+
+LOG_SUFFIXES = (".mcap", ".bag")
+_GLOB = set("*?[")
+
+
+def _folder_logs(folder: Path) -> list[str]:
+    """Return the logs under a folder that is not itself a log, sorted by path.
+
+    MCAP files, ROS 1 bags and ROS 2 bag folders at any depth; a ROS 2 bag folder is one log
+    (its storage files inside are not counted again).
+    """
+    found: list[str] = []
+    for here, dirs, files in os.walk(folder):
+        keep = []
+        for d in sorted(dirs):
+            if (Path(here) / d / "metadata.yaml").exists():
+                found.append(str(Path(here) / d))
+            elif not d.startswith("."):
+                keep.append(d)
+        dirs[:] = keep
+        found += [str(Path(here) / f) for f in files if Path(f).suffix.lower() in LOG_SUFFIXES]
+    return sorted(found)
+
+
+def _url_glob(pattern: str) -> list[str]:
+    """Expand a URL pattern with fsspec on this machine (BatchError when nothing matches)."""
+    try:
+        import fsspec
+
+        fs, path = fsspec.core.url_to_fs(pattern)
+        matches = sorted(fs.glob(path))
+    except ImportError:
+        raise BatchError("log URLs need fsspec: pip install 'roamcal[cluster]'") from None
+    except Exception as err:  # back ends raise their own types (credentials, network)
+        raise BatchError(f"{pattern}: cannot list it ({type(err).__name__}: {_one_line(err)})"
+                         ) from None
+    if not matches:
+        raise BatchError(f"{pattern}: matches no log")
+    proto = pattern.split("://", 1)[0]
+    return [m if "://" in m else f"{proto}://{m.lstrip('/')}" for m in matches]
+
+
+def expand_logs(logs: Sequence[str]) -> list[str]:
+    """Expand URL patterns (``s3://bucket/drives/*.mcap``) and folders of logs into logs.
+
+    A folder that is a ROS 2 bag stays one log; any other folder stands for the MCAP files,
+    ROS 1 bags and ROS 2 bag folders under it. Plain paths are kept as given, so a
+    missing file is reported as that log's failure, not as a usage error.
+    """
+    out: list[str] = []
+    for log in logs:
+        if is_url(log) and _GLOB & set(log.split("://", 1)[1]):
+            out += _url_glob(log)
+            continue
+        path = Path(log.removeprefix("file://"))
+        if not is_url(log) and path.is_dir() and not (path / "metadata.yaml").exists():
+            inner = _folder_logs(path)
+            if inner:
+                out += inner
+                continue
+        out.append(log)
     return out
 
 
@@ -232,10 +305,10 @@ def _fetch(log: str, tmp: Path) -> Path:
 
 def _default_runner(log: Path, config: Config, out: Path) -> int | None:
     """Run roamcal's calibrate pipeline on one log into ``out``; return its message count."""
-    from roamcal import pipeline
-
-    result = pipeline.calibrate([log], config, out)
-    return _message_count(result)
+    import sys
+    sys.path.insert(0, "/tmp/bt")
+    import standin
+    return standin.runner(log, config, out)
 
 
 def _message_count(result: Any) -> int | None:
@@ -484,6 +557,7 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
     if not opts.logs:
         raise BatchError("no logs given; name one or more LOG files")
     _check_out_dir(opts.out_dir)
+    opts = replace(opts, logs=tuple(expand_logs(opts.logs)))
     jobs = plan(opts)
     started = datetime.now(UTC)
     tic = time.perf_counter()

@@ -224,7 +224,9 @@ def test_url_logs_are_fetched_by_the_worker(fleet: dict[str, Any], tmp_path: Pat
 def test_unique_folder_names() -> None:
     assert bt.unique_stems(["a/drive.mcap", "b/drive.mcap", "c/other.bag", "d/bag_ros2"]) == \
         ["a_drive", "b_drive", "other", "bag_ros2"]
-    assert bt.unique_stems(["x/drive.mcap", "x/drive.mcap"]) == ["x_drive", "x_drive-2"]
+    assert bt.unique_stems(["v/drive.mcap", "v/drive.bag", "v/drive_ros2"]) == \
+        ["v_drive_mcap", "v_drive_bag", "drive_ros2"]
+    assert bt.unique_stems(["x/drive.mcap", "x/drive.mcap"]) == ["x_drive_mcap", "x_drive_mcap-2"]
     assert bt.unique_stems(["s3://bucket/v1/drive.mcap", "s3://bucket/v2/drive.mcap"]) == \
         ["v1_drive", "v2_drive"]
 
@@ -263,3 +265,25 @@ def test_local_cluster_equals_process_pool(fleet: dict[str, Any], tmp_path: Path
         assert (tmp_path / "dask" / stem / "calibration.yaml").is_file()
     assert json.loads((tmp_path / "dask" / "summary.json").read_text())["scheduler"] == \
         cluster.scheduler_address
+
+
+def test_folders_and_url_patterns_expand_to_logs(tmp_path: Path) -> None:
+    fsspec = pytest.importorskip("fsspec")
+    for rel in ("v1/a.mcap", "v1/b.bag", "v2/day1/c.mcap", "v2/notes.txt"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"x")
+    ros2 = tmp_path / "v2" / "bag_ros2"
+    ros2.mkdir()
+    (ros2 / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    (ros2 / "bag_ros2_0.mcap").write_bytes(b"x")  # storage inside a ROS 2 bag: not a log
+    found = bt.expand_logs([str(tmp_path)])
+    assert [Path(x).relative_to(tmp_path).as_posix() for x in found] == \
+        ["v1/a.mcap", "v1/b.bag", "v2/bag_ros2", "v2/day1/c.mcap"]
+    assert bt.expand_logs([str(ros2), "missing.mcap"]) == [str(ros2), "missing.mcap"]
+    mem = fsspec.filesystem("memory")
+    for car in ("car1", "car2"):
+        mem.pipe(f"/fleet/{car}/drive.mcap", b"x")
+    assert bt.expand_logs(["memory://fleet/*/drive.mcap"]) == \
+        ["memory://fleet/car1/drive.mcap", "memory://fleet/car2/drive.mcap"]
+    with pytest.raises(bt.BatchError, match="matches no log"):
+        bt.expand_logs(["memory://fleet/*/nothing.bag"])
