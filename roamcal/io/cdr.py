@@ -29,8 +29,6 @@ PRIMITIVES: dict[str, str] = {
     "int64": "i8", "uint64": "u8", "float32": "f4", "float64": "f8",
 }
 
-_INDEX = re.compile(r"\[\d+\]")
-
 Pos = int | np.ndarray
 
 

@@ -292,11 +292,6 @@ def select_topics(path: str, topics: dict[str, TopicInfo], config: Config | None
     return out
 
 
-def missing_topics_hint(topics: dict[str, TopicInfo]) -> str:
-    """List a log's topics for an error message."""
-    return ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(topics.items())) or "none"
-
-
 # --- decoding -------------------------------------------------------------------------------
 
 
