@@ -469,30 +469,28 @@ def topic_paths(preps: list[Prepared], topic: str) -> list[str]:
                               for p in prep.paths))
 
 
-def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.ndarray],
-                 log_ns: np.ndarray) -> SensorData:
-    """Turn a topic's decoded columns into one sensor's table, counting and fixing problems."""
-    want, ext, custom = prep.want, prep.ext, prep.custom
-    stamp = want.sensor.stamp if want.sensor else "header"
-    has_header = prep.has_header
+def _stamps(prep: Prepared, cols: dict[str, np.ndarray], log_ns: np.ndarray, drops: DropCounts,
+            warnings: list[str], label: str) -> np.ndarray:
+    """Header stamps, or log times where the stamp is zero, missing or not wanted."""
+    want = prep.want
     n = len(log_ns)
-    drops = DropCounts(read=n)
-    warnings: list[str] = []
-    label = f"{want.name} ({info.topic})"
-
-    if has_header and stamp == "header":  # float64 holds int32 sec and uint32 nanosec exactly
-        t = (cols["header.stamp.sec"].astype(np.int64) * 1_000_000_000
-             + cols["header.stamp.nanosec"].astype(np.int64))
-        zero = t == 0
-        t = np.where(zero, log_ns, t)
-        drops.log_time_used = int(zero.sum())
-        if zero.any():
-            warnings.append(f"{label}: {int(zero.sum())} of {n} messages have a zero header "
-                            f"stamp; used their log time")
-    else:
-        t = log_ns.copy()
+    if not prep.has_header or (want.sensor is not None and want.sensor.stamp == "log"):
         drops.log_time_used = n
+        return log_ns.copy()
+    # float64 holds int32 sec and uint32 nanosec exactly
+    t = (cols["header.stamp.sec"].astype(np.int64) * 1_000_000_000
+         + cols["header.stamp.nanosec"].astype(np.int64))
+    zero = t == 0
+    drops.log_time_used = int(zero.sum())
+    if drops.log_time_used:
+        warnings.append(f"{label}: {drops.log_time_used} of {n} messages have a zero header "
+                        f"stamp; used their log time")
+    return np.where(zero, log_ns, t)
 
+
+def _kept_rows(ext: Extractor, cols: dict[str, np.ndarray], n: int, drops: DropCounts,
+               warnings: list[str], label: str) -> np.ndarray:
+    """Rows to keep: drop NavSatFix NO_FIX and non-finite values, counting both."""
     keep = np.ones(n, dtype=bool)
     if ext.no_fix:
         no_fix = cols[ext.no_fix] < 0
@@ -502,16 +500,17 @@ def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.
     for p in ext.values.values():
         finite &= np.isfinite(cols[p])
     drops.nonfinite = int((keep & ~finite).sum())
-    keep &= finite
     if drops.nonfinite:
         warnings.append(f"{label}: dropped {drops.nonfinite} of {n} messages with NaN/inf values")
     if drops.no_fix:
         warnings.append(f"{label}: dropped {drops.no_fix} of {n} fixes with status NO_FIX")
+    return keep & finite
 
-    t = t[keep]
-    table: dict[str, np.ndarray] = {"t_ns": t}
-    for col, p in ext.values.items():
-        table[col] = cols[p][keep].astype(np.float64)
+
+def _columns(ext: Extractor, cols: dict[str, np.ndarray], keep: np.ndarray, drops: DropCounts,
+             warnings: list[str], label: str) -> dict[str, np.ndarray]:
+    """Value, optional and variance columns of the kept rows (unknown ones NaN or absent)."""
+    table = {col: cols[p][keep] for col, p in ext.values.items()}
     for group in ext.optional:
         ok = _group_valid(cols, group, variance=False)[keep]
         if ok.any():
@@ -528,16 +527,28 @@ def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.
     if ext.covariances:
         drops.default_covariance = int(default_cov.sum())
         if drops.default_covariance:
-            warnings.append(f"{label}: {drops.default_covariance} of {len(t)} messages carry no "
-                            f"usable covariance (zero or unknown); the config's or the kind's "
-                            f"default noise is used for them")
+            warnings.append(f"{label}: {drops.default_covariance} of {len(default_cov)} messages "
+                            f"carry no usable covariance (zero or unknown); the config's or the "
+                            f"kind's default noise is used for them")
+    return table
 
-    units = _apply_units(table, info, want, custom)
+
+def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.ndarray],
+                 log_ns: np.ndarray) -> SensorData:
+    """Turn a topic's decoded columns into one sensor's table, counting and fixing problems."""
+    want = prep.want
+    drops = DropCounts(read=len(log_ns))
+    warnings: list[str] = []
+    label = f"{want.name} ({info.topic})"
+    t = _stamps(prep, cols, log_ns, drops, warnings, label)
+    keep = _kept_rows(prep.ext, cols, len(log_ns), drops, warnings, label)
+    t = t[keep]
+    table = {"t_ns": t, **_columns(prep.ext, cols, keep, drops, warnings, label)}
+    units = _apply_units(table, info, want, prep.custom)
     drops.out_of_order, drops.duplicate_stamps = count_order_problems(t)
     if drops.out_of_order:
         warnings.append(f"{label}: {drops.out_of_order} stamps go back in time; sorted")
-    frame = pd.DataFrame(table)
-    return SensorData(name=want.name, kind=want.kind, table=frame,
+    return SensorData(name=want.name, kind=want.kind, table=pd.DataFrame(table),
                       source=Source(path, info.topic, info.msgtype), drops=drops,
                       warnings=warnings, units=units)
 
