@@ -16,6 +16,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import re
 import socket
 import tempfile
 import time
@@ -40,6 +41,9 @@ from roamcal.gates import Drift, GateResult, Rule, check
 #: Files a per-log folder holds that the batch reads back (written by the calibrate pipeline).
 CALIBRATION_FILE = "calibration.yaml"
 RESIDUALS_FILE = "residuals.json"
+
+#: Seconds to wait for a Dask scheduler to answer.
+SCHEDULER_TIMEOUT_S = 15.0
 
 #: Runs one log into a folder: (local log path, config, output folder) -> message count or None.
 Runner = Callable[[Path, Config, Path], "int | None"]
@@ -119,7 +123,7 @@ class BatchOutcome:
     gate_names: list[str]
     started: datetime
     duration_s: float
-    jobs: int
+    jobs: int | None  # local processes; None on a Dask cluster
     scheduler: str | None
 
     @property
@@ -305,10 +309,10 @@ def _fetch(log: str, tmp: Path) -> Path:
 
 def _default_runner(log: Path, config: Config, out: Path) -> int | None:
     """Run roamcal's calibrate pipeline on one log into ``out``; return its message count."""
-    import sys
-    sys.path.insert(0, "/tmp/bt")
-    import standin
-    return standin.runner(log, config, out)
+    from roamcal import pipeline
+
+    result = pipeline.calibrate([log], config, out)
+    return _message_count(result)
 
 
 def _message_count(result: Any) -> int | None:
@@ -452,6 +456,19 @@ def run_local(jobs: Sequence[LogJob], n_jobs: int, observer: Observer,
     return results
 
 
+_ADDRESS = re.compile(r"^(?:(?P<proto>[a-z]+)://)?(?P<host>\[[0-9a-fA-F:]+\]|[^:/\s]+):"
+                      r"(?P<port>\d{1,5})/?$")
+
+
+def scheduler_address(text: str) -> str:
+    """Return a Dask scheduler address as ``proto://host:port`` (BatchError if malformed)."""
+    m = _ADDRESS.match(text.strip())
+    if m is None or not 0 < int(m["port"]) < 65536:
+        raise BatchError(f"--scheduler {text!r}: expected tcp://HOST:PORT, e.g. "
+                         f"tcp://10.0.0.5:8786")
+    return f"{m['proto'] or 'tcp'}://{m['host']}:{int(m['port'])}"
+
+
 def _dask_client(address: str) -> Any:
     """Connect to a Dask scheduler (BatchError with what to do when that fails)."""
     try:
@@ -460,7 +477,7 @@ def _dask_client(address: str) -> Any:
         raise BatchError("--scheduler needs dask.distributed: pip install 'roamcal[cluster]'"
                          ) from None
     try:
-        return Client(address, timeout="15s", set_as_default=False)
+        return Client(address, timeout=f"{SCHEDULER_TIMEOUT_S:g}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as err:
         raise BatchError(f"cannot reach the Dask scheduler at {address} ({_one_line(err)}); "
                          f"start one with `dask scheduler` and workers with `dask worker "
@@ -556,6 +573,8 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
     obs = observer or _Quiet()
     if not opts.logs:
         raise BatchError("no logs given; name one or more LOG files")
+    if opts.scheduler:
+        opts = replace(opts, scheduler=scheduler_address(opts.scheduler))
     _check_out_dir(opts.out_dir)
     opts = replace(opts, logs=tuple(expand_logs(opts.logs)))
     jobs = plan(opts)
@@ -570,7 +589,8 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
     by_stem = {r.stem: r for r in results}
     records = [_record(by_stem[j.stem], j, opts.gates) for j in jobs]
     outcome = BatchOutcome(records, [g.name for g in opts.gates], started,
-                           time.perf_counter() - tic, n_jobs, opts.scheduler)
+                           time.perf_counter() - tic, None if opts.scheduler else n_jobs,
+                           opts.scheduler)
     summary.write_summary(opts.out_dir, outcome)
     if opts.junit is not None:
         junit.write_junit(opts.junit, outcome)

@@ -138,6 +138,7 @@ def test_gates_pass_and_fail(fleet: dict[str, Any], tmp_path: Path,
     (("--fail-on", "gnss.whitened_rms=>2"), "expected <sensor>.<field> <op> <number>"),
     (("--max-drift", "wheels.k_speed=1%"), "needs --reference"),
     (("--jobs", "0"), "--jobs"),
+    (("--scheduler", "tcp://nowhere"), "expected tcp://HOST:PORT"),
 ])
 def test_bad_options_exit_2_before_any_run(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
@@ -149,6 +150,19 @@ def test_bad_options_exit_2_before_any_run(fleet: dict[str, Any], tmp_path: Path
     assert code == 2
     assert needle in err and "Traceback" not in err
     assert not (out / "summary.json").exists()
+
+
+def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(bt, "SCHEDULER_TIMEOUT_S", 1.0)
+    code, _, err = run_cli(monkeypatch, capsys, "batch", fleet["logs"][0], "--config",
+                           fleet["config"], "--out", tmp_path / "out", "--scheduler",
+                           "tcp://127.0.0.1:9")
+    assert code == 2 and "Traceback" not in err
+    [line] = [x for x in err.splitlines() if x.strip()]
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in line
 
 
 def test_junit_validates_and_counts(fleet: dict[str, Any], tmp_path: Path) -> None:
