@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from rich.box import SIMPLE_HEAD
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
@@ -111,10 +112,12 @@ def topic_tables(reports: Sequence[TopicReport]) -> list[Table]:
     """Build the rich tables ``roamcal inspect`` prints, one per log file."""
     tables = []
     for file in dict.fromkeys(r.file for r in reports):
-        table = Table(title=escape(str(file)), title_justify="left", pad_edge=False)
-        for col in ("topic", "type", "count", "Hz", "span s", "max gap s", "gaps", "role"):
-            right = col in ("count", "Hz", "span s", "max gap s", "gaps")
-            table.add_column(col, justify="right" if right else "left", overflow="fold")
+        table = Table(title=escape(str(file)), title_justify="left", pad_edge=False,
+                      box=SIMPLE_HEAD)
+        for col in ("topic", "type", "count", "Hz", "span\ns", "max\ngap s", "gaps", "role"):
+            right = col not in ("topic", "type", "role")
+            table.add_column(col, justify="right" if right else "left", overflow="fold",
+                             no_wrap=right)
         for r in (r for r in reports if r.file == file):
             role = escape(f"{r.kind} ({r.sensor})") if r.kind else "-"
             table.add_row(escape(r.topic), r.msgtype.rsplit("/", 1)[-1], str(r.count),
@@ -168,11 +171,16 @@ def write_starter_config(reports: Sequence[TopicReport], path: str | Path) -> No
 
 def drop_table(stream: MeasurementStream) -> Table:
     """Build the per-sensor table of what the importers read, dropped and fixed."""
-    table = Table(title="import summary", title_justify="left", pad_edge=False)
-    heads = ("sensor", "kind", "source", "read", "kept", "NaN/inf", "no fix", "order/dup",
-             "default cov", "log time")
+    table = Table(title="import summary", title_justify="left", pad_edge=False, box=SIMPLE_HEAD,
+                  caption="back/dup: stamps going back in time / repeated; no cov: messages "
+                          "without usable covariance (default noise used); log time: stamps "
+                          "taken from the log", caption_justify="left")
+    heads = ("sensor", "kind", "source", "read", "kept", "NaN\ninf", "no\nfix", "back/\ndup",
+             "no\ncov", "log\ntime")
     for col in heads:
-        table.add_column(col, justify="left" if col in heads[:3] else "right", overflow="fold")
+        numeric = col not in heads[:3]
+        table.add_column(col, justify="right" if numeric else "left", overflow="fold",
+                         no_wrap=numeric)
     for name, data in stream.items():
         d = data.drops
         source = data.source.topic or Path(data.source.file).name

@@ -116,9 +116,8 @@ def test_drop_summary_table(tmp_path: Path) -> None:
     console = Console(record=True, width=200)
     print_drop_summary(stream, console)
     text = console.export_text()
-    rows = [[c.strip() for c in line.split("│")[1:-1]] for line in text.splitlines()
-            if line.startswith("│")]
-    imu = next(r for r in rows if r[0] == "imu_data")
+    rows = [line.split() for line in text.splitlines()]
+    imu = next(r for r in rows if r and r[0] == "imu_data")
     assert imu == ["imu_data", "imu", "/imu/data", "50", "49", "1", "0", "1/0", "0", "1"]
     assert "NO_FIX" in text  # and the warnings follow the table
 
