@@ -150,9 +150,17 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     course = np.arctan2(vel[:, 1], vel[:, 0])
     sign = _reverse_sign(inp, t_key)
     course = np.where(sign < 0, course + np.pi, course)
-    d = np.unwrap(course[moving] - yaw_g[moving])
-    d_all = np.interp(t_key, t_key[moving], d)
-    d_all = savgol_filter(d_all, _window(n, rate, 10.0), 1, mode="interp")
+    # the offset course − yaw_g drifts slowly (gyro bias): average it as a unit phasor, weighted
+    # by speed² (the course is noisy when slow), so neither noise nor wrapping can flip it
+    wgt = np.where(moving, hspeed ** 2, 0.0)
+    ph = wgt * np.exp(1j * (course - yaw_g))
+    win = _window(n, rate, 10.0)
+    kern = np.ones(win)
+    num = np.convolve(ph, kern, mode="same")
+    den = np.convolve(wgt, kern, mode="same")
+    have = den > 1e-9
+    d_all = np.angle(num)
+    d_all = np.interp(t_key, t_key[have], np.unwrap(d_all[have]))
     yaw = yaw_g + d_all
     # pitch from the climb rate (no side slip), roll 0: the vehicle's own geometry
     spd = np.linalg.norm(vel, axis=1)
