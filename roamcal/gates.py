@@ -49,6 +49,7 @@ _RULE = re.compile(r"^\s*(?P<path>[^<>=]+?)\s*(?P<op>>=|<=|>|<)\s*(?P<num>[^<>=\
 _DRIFT = re.compile(r"^\s*(?P<path>[^=]+?)\s*=\s*(?P<num>[^=\s%]+?)\s*(?P<unit>%|sigma)?\s*$")
 _SEGMENT = re.compile(r"\.?(?P<name>[A-Za-z_][\w-]*)(?P<idx>(?:\[\s*\d+\s*(?:,\s*\d+\s*)?\])*)")
 _INDEX = re.compile(r"\d+")
+_COMMA = re.compile(r",(?![^\[]*\])")
 
 
 class GateError(RoamcalError):
@@ -288,11 +289,16 @@ def parse_gates(fail_on: Sequence[str], max_drift: Sequence[str], reference: str
     if reference is not None and not max_drift:
         raise GateError("--reference needs at least one --max-drift rule, e.g. "
                         "--max-drift wheels.k_speed=0.5%")
-    rules: list[Rule | Drift] = [parse_rule(t, config) for t in fail_on]
+    rules: list[Rule | Drift] = [parse_rule(t, config) for t in split_rules(fail_on)]
     if reference is not None:
         ref = load_reference(reference)
-        rules += [parse_drift(t, config, ref, str(reference)) for t in max_drift]
+        rules += [parse_drift(t, config, ref, str(reference)) for t in split_rules(max_drift)]
     return rules
+
+
+def split_rules(items: Sequence[str]) -> list[str]:
+    """Split comma-separated rules (commas inside ``[..]`` indices stay), dropping blanks."""
+    return [part.strip() for item in items for part in _COMMA.split(item) if part.strip()]
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -175,3 +175,11 @@ def test_reference_and_drift_go_together(config: Config, tmp_path: Path) -> None
         parse_gates([], ["wheels.k_speed=1%"], tmp_path / "bad.yaml", config)
     rules = parse_gates(["gnss.whitened_rms>2"], ["wheels.k_speed=1%"], ref, config)
     assert [r.name for r in rules] == ["gnss.whitened_rms>2", "drift wheels.k_speed=1%"]
+
+
+def test_comma_separated_rules(config: Config) -> None:
+    rules = parse_gates(["gnss.whitened_rms>2, mag.soft_iron[0,1]>0.05", "wheels.count<10"], [],
+                        None, config)
+    assert [r.name for r in rules] == ["gnss.whitened_rms>2", "mag.soft_iron[0][1]>0.05",
+                                       "wheels.count<10"]
+    assert [res.passed for res in check(rules, "d", outputs())] == [True, True, True]
