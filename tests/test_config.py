@@ -185,10 +185,11 @@ def test_parse_config_accepts_a_calibration_entry_as_initial_value() -> None:
 
 
 def _commands_taking_a_config() -> list[str]:
+    """Commands with both --config and --out (so one call line fits them all)."""
     from roamcal.cli import cli
 
     return sorted(name for name, cmd in cli.commands.items()
-                  if any(p.name == "config_path" for p in cmd.params))
+                  if {"config_path", "out_dir"} <= {p.name for p in cmd.params})
 
 
 def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
@@ -201,7 +202,7 @@ def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
     for command in commands:
         proc = subprocess.run(
             [sys.executable, "-c", "from roamcal.cli import main; main()", command,
-             "--config", str(bad), str(log)],
+             "--config", str(bad), "--out", str(tmp_path / f"out_{command}"), str(log)],
             capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert proc.returncode == 2, (command, proc.stderr)
         assert "Traceback" not in proc.stderr
