@@ -281,6 +281,31 @@ def chunk_residuals(chunks: Sequence[MagChunk], params: MagParams, values: gtsam
     return np.concatenate(rows), np.concatenate(errs)
 
 
+def _field_gauge_error(norm: float | None, sigma: float, this: gtsam.CustomFactor,
+                       values: gtsam.Values, jacobians: list[np.ndarray] | None) -> np.ndarray:
+    h = values.atVector(this.keys()[0])
+    rows = [np.array([1.0, 0.0, 0.0])]
+    err = [h[0]]
+    if norm is not None:
+        length = float(np.linalg.norm(h))
+        rows.append(h / length if length > 0 else np.zeros(3))
+        err.append(length - norm)
+    if jacobians is not None:
+        jacobians[0] = np.array(rows) / sigma
+    return np.array(err) / sigma
+
+
+def field_gauge_factor(key: int, norm: float | None, sigma: float) -> gtsam.CustomFactor:
+    """Return a factor pinning h_east = 0 (world yaw gauge) and, if given, |h| = norm (scale).
+
+    Without a position source the world yaw is unobservable, and with both M and h estimated
+    only the product M·|h| is: these two constraints fix both gauges.
+    """
+    dim = 1 if norm is None else 2
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), gtsam.KeyVector([key]),
+                              partial(_field_gauge_error, norm, sigma))
+
+
 # --- rotations at reading times ---------------------------------------------------------------
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -368,6 +393,19 @@ def slerp_delta_rotations(t_kf: np.ndarray, rots_kf: np.ndarray,
     return idx, Rotation.from_rotvec(rel.as_rotvec() * alpha[:, None]).as_matrix()
 
 
+def fresh_mask(readings: np.ndarray) -> np.ndarray:
+    """Return a mask keeping the first of each run of identical readings.
+
+    Many IMUs sample the magnetometer slower than the gyro and repeat the last value (sample
+    and hold): a held reading carries a stale time, which at 200 deg/s is several degrees off.
+    """
+    z = np.asarray(readings, float)
+    keep = np.ones(len(z), dtype=bool)
+    if len(z) > 1:
+        keep[1:] = np.any(z[1:] != z[:-1], axis=1)
+    return keep
+
+
 # --- initial guess ----------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -379,16 +417,40 @@ class EllipsoidFit:
     field_norm: float
 
 
+def _spread_evenly(z: np.ndarray, cells: int = 40) -> np.ndarray:
+    """Return one mean reading per occupied voxel, so long still periods do not dominate a fit."""
+    lo, hi = z.min(axis=0), z.max(axis=0)
+    size = max(float((hi - lo).max()) / cells, 1e-300)
+    vox = np.floor((z - lo) / size).astype(np.int64)
+    _, inverse, counts = np.unique(vox, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.reshape(-1), z)
+    return sums / counts[:, None]
+
+
+def _sphere_centre(z: np.ndarray) -> np.ndarray:
+    """Least-squares sphere centre: |z|² = 2·zᵀc + k."""
+    design = np.column_stack([2 * z, np.ones(len(z))])
+    coef, *_ = np.linalg.lstsq(design, (z * z).sum(axis=1), rcond=None)
+    return coef[:3]
+
+
 def fit_ellipsoid(readings: np.ndarray) -> EllipsoidFit:
     """Fit (z−s)ᵀA(z−s) = 1 by linear least squares; return s and M = A^(−1/2)/|h|.
 
-    |h| is the median norm of the readings after hard-iron removal (the scale gauge), so M is
-    near the identity when the readings already lie on a sphere of that radius.
+    Readings are first thinned to one per voxel (a still sensor repeats one reading thousands
+    of times). |h| is the median norm of the readings after hard-iron removal (the scale
+    gauge), so M is near the identity when the readings lie on a sphere of that radius. When
+    the readings do not pin an ellipsoid (too few orientations), a sphere fit gives s, M = I.
     """
-    z = np.asarray(readings, float)
-    z = z[np.all(np.isfinite(z), axis=1)]
-    if len(z) < 12:
+    z_all = np.asarray(readings, float)
+    z_all = z_all[np.all(np.isfinite(z_all), axis=1)]
+    if len(z_all) < 12:
         raise ValueError("an ellipsoid fit needs at least 12 finite magnetometer readings")
+    z = _spread_evenly(z_all)
+    if len(z) < 12:
+        raise ValueError("the magnetometer readings barely change; turn the sensor through "
+                         "many orientations")
     mu = z.mean(axis=0)
     scale = float(np.median(np.linalg.norm(z - mu, axis=1))) or 1.0
     x, y, w = ((z - mu) / scale).T
@@ -397,19 +459,67 @@ def fit_ellipsoid(readings: np.ndarray) -> EllipsoidFit:
     coef, *_ = np.linalg.lstsq(design, np.ones(len(x)), rcond=None)
     a, b, c, d, e, f, g, hh, i = coef
     q = np.array([[a, d, e], [d, b, f], [e, f, c]])
-    lin = np.array([g, hh, i])
-    centre = -np.linalg.solve(q, lin)
-    k = 1.0 + centre @ q @ centre
-    a_mat = q / k  # (u−c)ᵀ A (u−c) = 1 in scaled coordinates
-    evals, evecs = np.linalg.eigh(a_mat)
-    if np.any(evals <= 0):
-        raise ValueError("magnetometer readings do not span an ellipsoid; turn the sensor "
-                         "through more orientations")
-    s = mu + scale * centre
-    off = z - s
-    a_inv_half = scale * (evecs * (1.0 / np.sqrt(evals))) @ evecs.T  # A^(-1/2) in raw units
-    norm = float(np.median(np.linalg.norm(off, axis=1)))
-    return EllipsoidFit(hard_iron=s, soft_iron=a_inv_half / norm, field_norm=norm)
+    evals = np.linalg.eigvalsh(q)
+    if np.all(evals > 0):
+        centre = -np.linalg.solve(q, np.array([g, hh, i]))
+        k = 1.0 + centre @ q @ centre
+        evals, evecs = np.linalg.eigh(q / k)  # (u−c)ᵀ A (u−c) = 1, scaled coordinates
+    if np.all(evals > 0):
+        s = mu + scale * centre
+        a_inv_half = scale * (evecs * (1.0 / np.sqrt(evals))) @ evecs.T  # A^(-1/2), raw units
+    else:
+        s = _sphere_centre(z)
+        a_inv_half = np.eye(3)
+    norm = float(np.median(np.linalg.norm(z_all - s, axis=1)))
+    soft = a_inv_half / norm if np.all(evals > 0) else np.eye(3)
+    return EllipsoidFit(hard_iron=s, soft_iron=soft, field_norm=norm)
+
+
+@dataclass(frozen=True)
+class TiltFit:
+    """Hard iron s, soft iron M and the field's norm and up component, from a tilt-aided fit."""
+
+    hard_iron: np.ndarray
+    soft_iron: np.ndarray
+    field_norm: float
+    field_up: float
+    inliers: np.ndarray  # bool per reading: residuals within the robust bound
+
+
+def fit_tilt_aided(readings: np.ndarray, up_sensor: np.ndarray, hard_iron: np.ndarray,
+                   soft_iron: np.ndarray) -> TiltFit:
+    """Fit s and M so that b = M⁻¹(z − s) has a constant norm and a constant up component.
+
+    ``up_sensor`` is the world up direction in the sensor frame at each reading (from gyro and
+    accelerometer: no yaw needed). The up component pins the orientation of the ellipsoid where
+    the readings alone cover too few directions for a plain ellipsoid fit. A soft-L1 loss keeps
+    magnetic disturbances (a magnet near the sensor for a while) from dragging the fit; the
+    scale gauge is |h| = median |z − s|.
+    """
+    from scipy.optimize import least_squares
+
+    z = np.asarray(readings, float)
+    up = np.asarray(up_sensor, float)
+    norm0 = float(np.median(np.linalg.norm(z - hard_iron, axis=1)))
+    p_inv = np.linalg.inv(np.asarray(soft_iron, float))
+    b0 = (z - hard_iron) @ p_inv.T
+    x0 = np.concatenate([hard_iron, p_inv.reshape(9), [float(np.median((b0 * up).sum(1)))]])
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        b = (z - x[:3]) @ x[3:12].reshape(3, 3).T
+        return np.concatenate([np.linalg.norm(b, axis=1) - norm0, (b * up).sum(1) - x[12]])
+
+    scale = max(0.01 * norm0, 1e-12)
+    sol = least_squares(residual, x0, loss="soft_l1", f_scale=scale, x_scale="jac")
+    s = sol.x[:3]
+    m = np.linalg.inv(sol.x[3:12].reshape(3, 3))
+    res = residual(sol.x).reshape(2, -1)
+    mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True)
+    inliers = np.all(np.abs(res) <= np.maximum(5.0 * mad, 1e-12 * norm0), axis=0)
+    norm = float(np.median(np.linalg.norm(z[inliers] - s, axis=1)))
+    ratio = norm / norm0
+    return TiltFit(hard_iron=s, soft_iron=m / ratio, field_norm=norm,
+                   field_up=float(sol.x[12] * ratio), inliers=inliers)
 
 
 def corrected_field(readings: np.ndarray, hard_iron: np.ndarray,
