@@ -111,6 +111,80 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
         (err_console if as_json else console).print(f"wrote {config_out}")
 
 
+@cli.command("calibrate")
+@LOGS
+@CONFIG
+@click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
+              help="Folder for calibration.yaml, trajectory.csv, residuals.json and "
+                   "config.used.yaml [default: ./roamcal_out/<log-stem>].")
+@click.option("--force", is_flag=True,
+              help="Replace the outputs of an earlier run in --out (each file atomically).")
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              default=None, help="Start from an earlier calibration.yaml's values.")
+def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Path | None,
+                  force: bool, calibration_path: Path | None) -> None:
+    """Calibrate the sensors of one run (one or more logs) and write the results.
+
+    Logs with GNSS or poses use the vehicle graph; an IMU with a magnetometer and no position
+    source uses the attitude-only graph. A --out folder that holds an earlier run's
+    calibration.yaml is refused (exit 2) unless --force. CSV logs need --config; ROS logs
+    without one are mapped by message type.
+    """
+    from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from roamcal import pipeline
+    from roamcal.report.calibration import terminal_table
+    from roamcal.stream import MeasurementStream
+
+    config = _load_config(config_path)
+    out = out_dir if out_dir is not None else pipeline.default_out_dir(logs)
+    pipeline.check_out_dir(out, force)
+
+    def show_stream(stream: MeasurementStream) -> None:
+        try:
+            from roamcal.inspect import print_drop_summary
+        except ImportError:
+            return
+        print_drop_summary(stream, err_console)
+
+    bar = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                   TimeElapsedColumn(), console=err_console, transient=True,
+                   disable=not err_console.is_terminal)
+    with bar:
+        task = bar.add_task("import", total=1.0)
+
+        def progress(stage: str, fraction: float | None) -> None:
+            bar.update(task, description=stage,
+                       completed=fraction if fraction is not None else None)
+
+        result = pipeline.calibrate(logs, config, out, progress=progress,
+                                    calibration=calibration_path, on_stream=show_stream)
+    sol = result.solution
+    if result.auto_config:
+        console.print("no --config: sensors mapped by message type "
+                      f"({', '.join(result.config.sensors)})", markup=False)
+    for key in result.skipped:
+        err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter of "
+                          f"this config; ignored", markup=False, soft_wrap=True)
+    console.print(terminal_table(sol))
+    spread = sol.extras.get("field_norm_spread")
+    if isinstance(spread, dict):
+        for name, s in spread.items():
+            console.print(f"{name}: field-norm spread {s['before']:.2%} before, "
+                          f"{s['after']:.2%} after ({s['rejected']} of {s['readings']} "
+                          f"readings rejected as disturbance; noise floor "
+                          f"{s['noise_floor']:.2%})", markup=False)
+    for note in sol.notes:
+        console.print(f"note: {note}", markup=False, soft_wrap=True)
+    t = result.seconds
+    console.print(f"{result.pipeline} graph: {sol.solver.iterations} iterations, "
+                  f"{'converged' if sol.solver.converged else 'NOT converged'}; "
+                  f"import {t.get('load', 0):.2f} s, solve {t.get('solve', 0):.2f} s, "
+                  f"write {t.get('write', 0):.2f} s", markup=False)
+    console.print(f"wrote {', '.join(str(f) for f in result.files)}", markup=False,
+                  soft_wrap=True)
+
+
 @cli.command("batch")
 @LOGS
 @click.option("--config", "-c", "config_path", type=click.Path(path_type=Path), required=True,

@@ -1,0 +1,248 @@
+"""calibration.yaml: the calibration a run produced, and reading one back into a config.
+
+Schema (a public contract)::
+
+    roamcal_version: 0.1.0
+    created: 2026-01-01T00:00:00Z
+    log: {files: [{name, path, bytes, sha256}], start_s, end_s, duration_s, sensors: {...}}
+    config: {path, sha256}
+    datum: {lat, lon, alt} | null
+    solver: {method, iterations, initial_error, final_error, seconds, converged, ...}
+    sensors:
+      <name>:
+        kind: imu
+        <param>: {value, sigma, unit, estimated, fixed, prior_sigma, observable, note}
+    notes: [...]
+    correlations: [{a, b, rho}]
+    extras: {...}          # pipeline-specific numbers, e.g. the field-norm spread
+
+``value`` and ``sigma`` have the parameter's shape (numbers, lists, nested rows for matrices);
+``sigma`` is null for a fixed parameter. :func:`merge_calibration` puts a file's values into a
+config as initial values (``--calibration``, chaining runs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from roamcal import __version__
+from roamcal.config import Config
+from roamcal.errors import ConfigError
+from roamcal.fsutil import atomic_write_text
+from roamcal.models import SPECS
+from roamcal.solution import ParamEstimate, Solution
+from roamcal.stream import MeasurementStream
+
+
+def plain(value: Any) -> Any:
+    """Return numpy values as plain floats / nested lists (NaN and inf as None) for YAML/JSON."""
+    if value is None:
+        return None
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple) and not isinstance(value, np.ndarray):
+        return [plain(v) for v in value]
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, str):
+        return value
+    arr = np.asarray(value)
+    if arr.dtype.kind in "fiu":
+        if arr.ndim == 0:
+            x = float(arr)
+            return x if math.isfinite(x) else None
+        return [plain(v) for v in arr]
+    return str(value)
+
+
+def file_identity(path: str | Path) -> dict[str, Any]:
+    """Return name, path, size and SHA-256 of a log (a ROS 2 bag folder: over its files)."""
+    p = Path(path)
+    digest = hashlib.sha256()
+    size = 0
+    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+    for f in files:
+        if p.is_dir():
+            digest.update(f.relative_to(p).as_posix().encode() + b"\0")
+        with f.open("rb") as fh:
+            while chunk := fh.read(1 << 20):
+                digest.update(chunk)
+                size += len(chunk)
+    return {"name": p.name, "path": str(p.resolve()), "bytes": size,
+            "sha256": digest.hexdigest()}
+
+
+def param_entry(p: ParamEstimate) -> dict[str, Any]:
+    """Return one parameter's calibration.yaml entry."""
+    entry: dict[str, Any] = {
+        "value": plain(p.value), "sigma": plain(p.sigma), "unit": p.unit,
+        "estimated": bool(p.estimated), "fixed": not p.estimated,
+    }
+    if p.prior_sigma is not None:
+        entry["prior_sigma"] = plain(p.prior_sigma)
+    entry["observable"] = plain(p.observable)
+    if p.note:
+        entry["note"] = p.note
+    return entry
+
+
+def _log_section(logs: Sequence[str | Path], stream: MeasurementStream | None) -> dict[str, Any]:
+    out: dict[str, Any] = {"files": [file_identity(x) for x in logs if Path(x).exists()]}
+    if stream is not None and len(stream):
+        t0, t1 = stream.t0_ns, stream.t1_ns
+        out.update(start_s=t0 * 1e-9, end_s=t1 * 1e-9, duration_s=(t1 - t0) * 1e-9)
+        out["sensors"] = {
+            name: {"kind": d.kind.value, "source": str(d.source), "samples": len(d),
+                   "rate_hz": round(d.rate_hz, 3), "units": dict(d.units),
+                   "dropped": {k: v for k, v in d.drops.as_dict().items() if v and k != "read"}}
+            for name, d in stream.items()}
+    return out
+
+
+def calibration_doc(solution: Solution, *, config: Config | None = None,
+                    logs: Sequence[str | Path] = (),
+                    stream: MeasurementStream | None = None) -> dict[str, Any]:
+    """Return the calibration.yaml document of a solution."""
+    sensors: dict[str, dict[str, Any]] = {}
+    for p in solution.params:
+        entry = sensors.setdefault(p.sensor, {})
+        if "kind" not in entry:
+            kind = None
+            if config is not None and p.sensor in config.sensors:
+                kind = config.sensors[p.sensor].kind.value
+            elif stream is not None and p.sensor in stream:
+                kind = stream[p.sensor].kind.value
+            if kind:
+                entry["kind"] = kind
+        entry[p.name] = param_entry(p)
+    s = solution.solver
+    doc: dict[str, Any] = {
+        "roamcal_version": __version__,
+        "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "log": _log_section(logs, stream),
+        "config": ({"path": config.path, "sha256": config.sha256 or None}
+                   if config is not None else None),
+        "datum": (None if solution.datum is None else
+                  {"lat": solution.datum.lat, "lon": solution.datum.lon,
+                   "alt": solution.datum.alt}),
+        "solver": {"method": s.method, "iterations": int(s.iterations),
+                   "initial_error": plain(s.initial_error), "final_error": plain(s.final_error),
+                   "seconds": round(float(s.seconds), 3), "converged": bool(s.converged),
+                   "keyframes": int(s.n_keyframes), "factors": int(s.n_factors)},
+        "sensors": sensors,
+        "notes": list(solution.notes),
+        "correlations": [{"a": a, "b": b, "rho": round(float(r), 4)}
+                         for a, b, r in solution.correlations],
+        "extras": plain(solution.extras),
+    }
+    return doc
+
+
+def calibration_yaml(solution: Solution, **kwargs: Any) -> str:
+    """Return calibration.yaml text."""
+    return yaml.safe_dump(calibration_doc(solution, **kwargs), sort_keys=False,
+                          allow_unicode=True, width=100)
+
+
+def write_calibration(path: str | Path, solution: Solution, **kwargs: Any) -> Path:
+    """Write calibration.yaml atomically; return its path."""
+    atomic_write_text(path, calibration_yaml(solution, **kwargs))
+    return Path(path)
+
+
+def load_calibration(path: str | Path) -> dict[str, Any]:
+    """Read a calibration.yaml (ConfigError naming the file if it is not one)."""
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(str(p), "", f"cannot read the calibration ({err.strerror})") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(str(p), "", f"not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict):
+        raise ConfigError(str(p), "sensors", "not a calibration file: expected a top-level "
+                                             "'sensors:' mapping (calibration.yaml schema)")
+    return doc
+
+
+def merge_calibration(config: Config, calibration: dict[str, Any] | str | Path,
+                      *, estimated_only: bool = False) -> tuple[Config, list[str]]:
+    """Return the config with a calibration's values as initial ``params``, and what was skipped.
+
+    Sensors the config does not name and parameters its kind does not know are skipped (listed
+    as ``sensor.param``); with ``estimated_only`` fixed parameters keep the config's values.
+    """
+    doc = calibration if isinstance(calibration, dict) else load_calibration(calibration)
+    where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
+    sensors = dict(config.sensors)
+    skipped: list[str] = []
+    for name, entries in doc["sensors"].items():
+        if not isinstance(entries, dict):
+            continue
+        params = {k: v for k, v in entries.items() if isinstance(v, dict)}
+        if name not in sensors:
+            skipped.extend(f"{name}.{k}" for k in params)
+            continue
+        sc = sensors[name]
+        spec = SPECS[sc.kind]
+        new = dict(sc.params)
+        for pname, entry in params.items():
+            if pname not in spec.param_names or "value" not in entry or entry["value"] is None:
+                skipped.append(f"{name}.{pname}")
+                continue
+            if estimated_only and not entry.get("estimated", True):
+                continue
+            try:
+                arr = spec.param(pname).as_array(entry["value"])
+            except (ValueError, TypeError) as err:
+                raise ConfigError(where, f"sensors.{name}.{pname}.value", str(err)) from None
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(where, f"sensors.{name}.{pname}.value",
+                                  "expected finite numbers")
+            new[pname] = arr.tolist()
+        sensors[name] = replace(sc, params=new)
+    return replace(config, sensors=sensors), skipped
+
+
+def _fmt(value: Any, sigma: Any) -> str:
+    """Return 'v ± s' per element, rows of a matrix separated by newlines."""
+    v = np.asarray(value, dtype=float)
+    s = None if sigma is None else np.asarray(sigma, dtype=float)
+    if v.ndim == 0:
+        return f"{v:.6g}" + ("" if s is None else f" ± {s:.2g}")
+    if v.ndim == 2:
+        return "\n".join(_fmt(v[i], None if s is None else s[i]) for i in range(len(v)))
+    parts = [f"{x:.6g}" + ("" if s is None else f"±{e:.2g}")
+             for x, e in zip(v, s if s is not None else [None] * len(v), strict=True)]
+    return "[" + ", ".join(parts) + "]"
+
+
+def terminal_table(solution: Solution) -> Any:
+    """Build a rich table of the calibration: value ± sigma, unit, estimated/fixed, notes."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title="calibration", title_justify="left", pad_edge=False)
+    for col in ("parameter", "value ± sigma", "unit", "", "note"):
+        table.add_column(col, overflow="fold")
+    for p in solution.params:
+        if not p.estimated:
+            state = "fixed"
+        elif p.observable is False:
+            state = "[yellow]weak[/]"
+        else:
+            state = "est."
+        table.add_row(escape(p.key), _fmt(p.value, p.sigma), escape(p.unit), state,
+                      escape(p.note))
+    return table

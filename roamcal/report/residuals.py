@@ -1,0 +1,100 @@
+"""residuals.json: per sensor, how well the solution explains its readings.
+
+Per sensor: ``count`` (readings), ``rms`` and ``whitened_rms`` over all components, ``p50``,
+``p95``, ``max`` of the per-reading whitened norm, ``downweighted`` (by the robust kernel) and
+``outliers`` (rejected before the solve); per component the same in the component's unit
+(``mean``, ``rms``, ``whitened_rms``, ``p50``/``p95``/``max`` of |residual|). Residual =
+prediction − reading. Rejected readings are counted as outliers and left out of the statistics.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roamcal import __version__
+from roamcal.fsutil import atomic_write_text
+from roamcal.solution import SensorResiduals, Solution
+
+
+def _num(x: float) -> float | None:
+    """Return a JSON-safe float (None for NaN or infinity)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    """Return p50, p95, max of |values| (NaN-free input)."""
+    if len(values) == 0:
+        return {"p50": None, "p95": None, "max": None}
+    a = np.abs(values)
+    return {"p50": _num(np.percentile(a, 50)), "p95": _num(np.percentile(a, 95)),
+            "max": _num(a.max())}
+
+
+def sensor_stats(res: SensorResiduals) -> dict[str, Any]:
+    """Return one sensor's residuals.json entry."""
+    table = res.table
+    outlier = (table["outlier"].to_numpy(dtype=bool) if "outlier" in table.columns
+               else np.zeros(len(table), dtype=bool))
+    used = table.loc[~outlier]
+    comps: dict[str, Any] = {}
+    raw_sq, white_sq = [], []
+    white_cols = []
+    for comp, unit in zip(res.components, res.units, strict=True):
+        v = used[comp].to_numpy(dtype=float)
+        v = v[np.isfinite(v)]
+        entry: dict[str, Any] = {"unit": unit, "count": len(v),
+                                 "mean": _num(v.mean()) if len(v) else None,
+                                 "rms": _num(np.sqrt(np.mean(v ** 2))) if len(v) else None}
+        wcol = f"w_{comp}"
+        if wcol in used.columns:
+            w = used[wcol].to_numpy(dtype=float)
+            w = w[np.isfinite(w)]
+            entry["whitened_rms"] = _num(np.sqrt(np.mean(w ** 2))) if len(w) else None
+            white_sq.append(w ** 2)
+            white_cols.append(wcol)
+        entry.update(_stats(v))
+        comps[comp] = entry
+        raw_sq.append(v ** 2)
+    allraw = np.concatenate(raw_sq) if raw_sq else np.zeros(0)
+    allwhite = np.concatenate(white_sq) if white_sq else np.zeros(0)
+    if white_cols:
+        w = used.loc[:, white_cols].to_numpy(dtype=float)
+        norms = np.sqrt(np.nansum(w ** 2, axis=1))
+        norms = norms[np.isfinite(norms)]
+    else:
+        norms = np.zeros(0)
+    down = int(res.downweighted)
+    if "downweighted" in table.columns and not down:
+        down = int(table["downweighted"].to_numpy(dtype=bool).sum())
+    return {
+        "kind": res.kind,
+        "count": len(used),
+        "rms": _num(np.sqrt(allraw.mean())) if len(allraw) else None,
+        "whitened_rms": _num(np.sqrt(allwhite.mean())) if len(allwhite) else None,
+        **_stats(norms),
+        "downweighted": down,
+        "outliers": int(outlier.sum()),
+        "components": comps,
+    }
+
+
+def residuals_doc(solution: Solution) -> dict[str, Any]:
+    """Return the residuals.json document of a solution."""
+    return {
+        "roamcal_version": __version__,
+        "note": "residual = prediction - reading; whitened by the reading's sigma; p50/p95/max "
+                "of the per-reading whitened norm (sensor) or of |residual| (component)",
+        "sensors": {name: sensor_stats(r) for name, r in solution.residuals.items()},
+    }
+
+
+def write_residuals(path: str | Path, solution: Solution) -> Path:
+    """Write residuals.json atomically; return its path."""
+    atomic_write_text(path, json.dumps(residuals_doc(solution), indent=2) + "\n")
+    return Path(path)
