@@ -1,0 +1,241 @@
+"""The attitude-only graph: gyro bias/scale and hard/soft iron from IMU + magnetometer alone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pandas as pd
+import pytest
+from gtsam.symbol_shorthand import B, R, S
+
+from roamcal import attitude as att
+from roamcal.config import parse_config
+from roamcal.errors import SolveError
+from roamcal.models import magnetometer as mag
+from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
+
+REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+HANDHELD = REAL / "imu_mag_handheld.csv"
+T0_NS = 1_700_000_000_000_000_000
+
+_AXES = {"gyro": "Gyroscope {} (deg/s)", "accel": "Accelerometer {} (g)",
+         "mag": "Magnetometer {} (uT)"}
+HANDHELD_CONFIG = {"sensors": {
+    "imu": {"kind": "imu", "file": "imu_mag_handheld.csv",
+            "columns": {"t": "Time (s)", **{f"{k}_{a.lower()}": v.format(a)
+                                            for k, v in _AXES.items() if k != "mag"
+                                            for a in "XYZ"}},
+            "units": {"gyro": "deg/s", "accel": "g"}},
+    "mag": {"kind": "magnetometer", "file": "imu_mag_handheld.csv",
+            "columns": {"t": "Time (s)", **{f"mag_{a.lower()}": _AXES["mag"].format(a)
+                                            for a in "XYZ"}},
+            "units": {"mag": "uT"}, "estimate": ["hard_iron", "soft_iron", "field"]},
+}}
+
+
+def _truth() -> dict[str, np.ndarray]:
+    return {
+        "M": np.array([[1.05, 0.03, -0.02], [0.01, 0.96, 0.04], [-0.03, 0.02, 1.01]]),
+        "s": np.array([12.0, -5.0, 8.0]),  # uT
+        "h": np.array([0.0, 20.0, -40.0]),  # uT, world ENU
+        "bias": np.array([0.004, -0.003, 0.006]),  # rad/s
+        "scale": np.array([1.01, 0.99, 1.005]),  # true rate = scale ∘ (reading − bias)
+    }
+
+
+def handheld_stream(duration: float = 60.0, seed: int = 1, mag_every: int = 4,
+                    disturbance: tuple[float, float] | None = (40.0, 45.0),
+                    with_mag: bool = True) -> tuple[MeasurementStream, dict[str, np.ndarray]]:
+    """Simulate a hand-held IMU + magnetometer turned through many orientations.
+
+    The magnetometer updates every ``mag_every`` IMU samples and holds its value in between
+    (as many IMUs do); a magnet near the sensor adds 15 uT during ``disturbance``.
+    """
+    rng = np.random.default_rng(seed)
+    truth = _truth()
+    rate = 100.0
+    t = np.arange(0, duration, 1 / rate)
+    w = np.zeros((len(t), 3))
+    for ax in range(3):
+        for _ in range(4):
+            f, ph, a = rng.uniform(0.05, 0.5), rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.0)
+            w[:, ax] += a * np.sin(2 * np.pi * f * t + ph)
+    w[t < 3] = 0.0
+    rot = mag.quat_to_matrix(mag.integrate_gyro(t, w, np.zeros(3), t))
+    gyro = w / truth["scale"] + truth["bias"] + rng.normal(scale=2e-4 * np.sqrt(rate),
+                                                            size=w.shape)
+    lin = np.zeros_like(w)
+    for ax in range(3):
+        lin[:, ax] = 0.3 * np.sin(2 * np.pi * rng.uniform(0.2, 1.0) * t + rng.uniform(0, 6))
+    lin[t < 3] = 0.0
+    accel = (np.einsum("nba,nb->na", rot, np.array([0, 0, 9.80665]) + lin)
+             + rng.normal(scale=2e-3 * np.sqrt(rate), size=w.shape))
+    z = (np.einsum("ab,nb->na", truth["M"], np.einsum("nba,b->na", rot, truth["h"]))
+         + truth["s"] + rng.normal(scale=0.3, size=w.shape))
+    if disturbance is not None:
+        z[(t >= disturbance[0]) & (t < disturbance[1])] += np.array([15.0, -8.0, 4.0])
+    z = z[(np.arange(len(t)) // mag_every) * mag_every]  # sample and hold
+    t_ns = T0_NS + np.round(t * 1e9).astype(np.int64)
+    imu = pd.DataFrame({"t_ns": t_ns, **{f"gyro_{a}": gyro[:, i] for i, a in enumerate("xyz")},
+                        **{f"accel_{a}": accel[:, i] for i, a in enumerate("xyz")}})
+    stream = MeasurementStream()
+    stream.add(SensorData("imu", SensorKind.IMU, imu, Source("handheld.csv")))
+    if with_mag:
+        table = pd.DataFrame({"t_ns": t_ns, **{f"mag_{a}": z[:, i] for i, a in enumerate("xyz")}})
+        stream.add(SensorData("mag", SensorKind.MAGNETOMETER, table, Source("handheld.csv"),
+                              units={"mag": "uT"}))
+    return stream, truth
+
+
+def _config(**mag_extra: object):
+    mag_cfg = {"kind": "magnetometer", "units": {"mag": "uT"},
+               "estimate": ["hard_iron", "soft_iron", "field"], **mag_extra}
+    return parse_config({"sensors": {"imu": {"kind": "imu"}, "mag": mag_cfg}})
+
+
+@pytest.fixture(scope="module")
+def synthetic() -> tuple[object, dict[str, np.ndarray]]:
+    stream, truth = handheld_stream()
+    return att.calibrate_attitude(stream, _config()), truth
+
+
+def _within(est: np.ndarray, sigma: np.ndarray, truth: np.ndarray, tol: float) -> None:
+    err = np.abs(np.asarray(est) - truth)
+    assert np.all(err < tol), (est, truth)
+    assert np.all(err < 3 * np.asarray(sigma) + 1e-12), (err, sigma)
+
+
+def test_synthetic_calibration_recovers_truth_within_three_sigma(synthetic) -> None:
+    sol, truth = synthetic
+    s = sol.param("mag", "hard_iron")
+    _within(s.value, s.sigma, truth["s"], 0.01 * np.linalg.norm(truth["h"]))
+    m = sol.param("mag", "soft_iron")
+    h = sol.param("mag", "field").value
+    ratio = np.linalg.norm(h) / np.linalg.norm(truth["h"])  # scale gauge: compare M·|h|
+    _within(m.value * ratio, m.sigma * ratio, truth["M"], 0.01)
+    b = sol.param("imu", "gyro_bias")
+    _within(b.value, b.sigma, truth["bias"], 3e-4)
+    k = sol.param("imu", "gyro_scale")
+    _within(k.value, k.sigma, truth["scale"], 2e-3)
+    assert h[0] == pytest.approx(0.0, abs=1e-9)  # yaw gauge: field points north
+
+
+def test_synthetic_field_norm_spread_drops_to_the_noise(synthetic) -> None:
+    sol, _ = synthetic
+    spread = sol.extras["field_norm_spread"]["mag"]
+    assert spread["before"] > 0.1
+    assert spread["after"] < 0.012  # reading noise 0.3 uT on |h| 45 uT: about 0.7 %
+    assert sol.extras["field_norm_spread_after"] == spread["after"]
+
+
+def test_disturbance_and_held_readings_are_left_out(synthetic) -> None:
+    sol, _ = synthetic
+    table = sol.residuals["mag"].table
+    t = (table["t_ns"].to_numpy() - T0_NS) * 1e-9
+    assert len(table) == pytest.approx(6000 / 4, rel=0.01)  # only fresh readings
+    inside = (t >= 40.0) & (t < 45.0)
+    assert table["outlier"].to_numpy()[inside].mean() > 0.9
+    assert table["outlier"].to_numpy()[~inside].mean() < 0.02
+    assert any("disturbance" in n for n in sol.notes)
+
+
+def test_trajectory_and_bias_series_cover_the_log(synthetic) -> None:
+    sol, _ = synthetic
+    traj = sol.trajectory
+    assert traj["t_ns"].iloc[0] == T0_NS
+    assert np.allclose(np.linalg.norm(traj[["qw", "qx", "qy", "qz"]].to_numpy(), axis=1), 1.0)
+    assert traj["x"].isna().all()  # no position source
+    assert sol.bias_series is not None and len(sol.bias_series) >= 3
+
+
+def test_imu_only_log_still_gives_gyro_bias() -> None:
+    stream, truth = handheld_stream(duration=40.0, with_mag=False)
+    sol = att.calibrate_attitude(stream, parse_config({"sensors": {"imu": {"kind": "imu"}}}))
+    b = sol.param("imu", "gyro_bias")
+    assert np.all(np.abs(b.value - truth["bias"]) < 1e-3)
+    assert any("yaw pinned" in n for n in sol.notes)
+
+
+def test_too_short_log_is_a_clear_error() -> None:
+    stream, _ = handheld_stream(duration=2.0)
+    with pytest.raises(SolveError, match="at least"):
+        att.calibrate_attitude(stream, _config())
+
+
+def test_field_neither_estimated_nor_given_is_a_clear_error() -> None:
+    stream, _ = handheld_stream(duration=20.0)
+    cfg = _config(estimate=["hard_iron", "soft_iron"])
+    with pytest.raises(SolveError, match=r"params\.field"):
+        att.calibrate_attitude(stream, cfg)
+
+
+def test_gyro_preintegration_jacobians_match_numerical_derivatives() -> None:
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.008, 0.012, 300))
+    w = rng.normal(scale=1.0, size=(300, 3))
+    t_kf = np.linspace(t[0], t[-1], 12)
+    seg = (np.arange(11) >= 6).astype(int)
+    bias = np.array([[0.01, 0.02, -0.01], [0.015, 0.02, -0.012]])
+    pre = att.preintegrate(t, w, t_kf, bias[seg], np.array([1.0, 1.05, 0.98]))
+    graph = gtsam.NonlinearFactorGraph()
+    att.add_gyro_factors(graph, pre, seg, 1e-3, S(0), chunk=5)
+    values = gtsam.Values()
+    for k in range(12):
+        values.insert(R(k), gtsam.Rot3.Expmap(rng.normal(size=3)))
+    values.insert(B(0), bias[0] + 0.001)
+    values.insert(B(1), bias[1] - 0.002)
+    values.insert(S(0), np.array([1.01, 1.04, 0.99]))
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        a_full, _ = factor.linearize(values).jacobian()
+        for j, key in enumerate(factor.keys()):
+            cols = []
+            for d in range(3):
+                errs = []
+                for sign in (1.0, -1.0):
+                    delta = np.zeros(3)
+                    delta[d] = sign * 1e-6
+                    probe = gtsam.VectorValues()
+                    probe.insert(key, delta)
+                    errs.append(factor.unwhitenedError(values.retract(probe)))
+                cols.append((errs[0] - errs[1]) / 2e-6)
+            np.testing.assert_allclose(a_full[:, 3 * j:3 * j + 3], np.column_stack(cols),
+                                       atol=1e-3 * np.abs(cols).max() + 1e-6)
+
+
+def test_preintegration_matches_sequential_rotations() -> None:
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.008, 0.012, 200))
+    w = rng.normal(size=(200, 3))
+    t_kf = np.array([t[0], t[57] + 0.003, t[-1]])  # a keyframe between samples
+    pre = att.preintegrate(t, w, t_kf, np.zeros((2, 3)), np.ones(3))
+    rot = gtsam.Rot3()
+    for j in range(57):
+        rot = rot.compose(gtsam.Rot3.Expmap(w[j] * (t[j + 1] - t[j])))
+    rot = rot.compose(gtsam.Rot3.Expmap(w[57] * 0.003))
+    np.testing.assert_allclose(pre.d_r[0], rot.matrix(), atol=1e-9)
+
+
+@pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
+def test_real_handheld_log() -> None:
+    from roamcal.io import load_stream
+
+    cfg = parse_config(HANDHELD_CONFIG)
+    stream = load_stream([HANDHELD], cfg)
+    sol = att.calibrate_attitude(stream, cfg)
+    spread = sol.extras["field_norm_spread"]["mag"]
+    assert spread["before"] == pytest.approx(0.048, abs=0.002)
+    # The still sensor's own noise spreads the norm by about 0.7 %: below that no calibration
+    # can go; the honest bound reached is about 0.9 % over the undisturbed readings.
+    assert spread["after"] < 0.0095
+    assert spread["after"] < spread["before_inliers"]
+    assert spread["noise_floor"] == pytest.approx(0.0073, abs=0.001)
+    # the magnet near the sensor from about 100 s to 116 s is rejected
+    table = sol.residuals["mag"].table
+    t = table["t_ns"].to_numpy() * 1e-9
+    assert table["outlier"].to_numpy()[(t > 101) & (t < 115)].mean() > 0.95
+    bias = sol.param("imu", "gyro_bias")
+    assert np.all(np.abs(bias.value) < 1e-3)  # still periods read ~1e-4 rad/s
+    assert np.all(np.abs(sol.param("mag", "soft_iron").value - np.eye(3)) < 0.1)
