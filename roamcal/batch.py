@@ -12,6 +12,7 @@ Exit code of a batch: 2 when any log failed (bad input), else 1 when any gate fa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -37,10 +38,9 @@ from roamcal.config import Config
 from roamcal.errors import LogReadError, RoamcalError
 from roamcal.fsutil import atomic_write_bytes
 from roamcal.gates import Drift, GateResult, Rule, check
+from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, RESIDUALS_FILE
 
-#: Files a per-log folder holds that the batch reads back (written by the calibrate pipeline).
-CALIBRATION_FILE = "calibration.yaml"
-RESIDUALS_FILE = "residuals.json"
+SUMMARY_FILE = "summary.json"
 
 #: Seconds to wait for a Dask scheduler to answer.
 SCHEDULER_TIMEOUT_S = 15.0
@@ -98,6 +98,7 @@ class BatchOptions:
     scheduler: str | None = None  # tcp://HOST:PORT of a Dask scheduler
     gates: tuple[Rule | Drift, ...] = ()
     junit: Path | None = None
+    force: bool = False  # replace an earlier batch's outputs in out_dir
     runner: Runner | None = None
 
 
@@ -311,23 +312,7 @@ def _default_runner(log: Path, config: Config, out: Path) -> int | None:
     """Run roamcal's calibrate pipeline on one log into ``out``; return its message count."""
     from roamcal import pipeline
 
-    result = pipeline.calibrate([log], config, out)
-    return _message_count(result)
-
-
-def _message_count(result: Any) -> int | None:
-    """Return the number of measurements a pipeline result read, when it says."""
-    for name in ("messages", "n_messages"):
-        value = getattr(result, name, None)
-        if isinstance(value, int):
-            return value
-    stream = getattr(result, "stream", None)
-    if stream is not None:
-        try:
-            return int(sum(len(d) for d in stream.values()))
-        except (TypeError, AttributeError):
-            return None
-    return None
+    return pipeline.calibrate([log], config, out).messages
 
 
 def _collect(folder: Path) -> dict[str, bytes]:
@@ -541,11 +526,19 @@ def _store(result: LogResult, folder: Path) -> None:
         atomic_write_bytes(target, data)
 
 
+def _clear_outputs(folder: Path) -> None:
+    """Remove a failed log's output files (an earlier run's, or a half-finished write)."""
+    for name in OUTPUT_FILES:
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError):
+            (folder / name).unlink()
+
+
 def _record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> LogRecord:
     """Store shipped files, read the outputs and check the gates of one finished log."""
-    if not result.ok:
-        return LogRecord(replace(result, files=None))
     folder = Path(job.out_dir)
+    if not result.ok:
+        _clear_outputs(folder)
+        return LogRecord(replace(result, files=None))
     try:
         _store(result, folder)
         outputs = load_outputs(folder)
@@ -556,10 +549,13 @@ def _record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> Lo
     return LogRecord(replace(result, files=None), outputs, check(rules, job.stem, outputs))
 
 
-def _check_out_dir(out_dir: Path) -> None:
-    """Make the output folder (BatchError if it is a file or cannot be made)."""
+def _check_out_dir(out_dir: Path, force: bool) -> None:
+    """Make the output folder (BatchError if a file, unmakeable, or an earlier batch's)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise BatchError(f"{out_dir}: exists and is not a folder; give --out a folder")
+    if (out_dir / SUMMARY_FILE).exists() and not force:
+        raise BatchError(f"{out_dir} already holds an earlier batch ({SUMMARY_FILE}); pass "
+                         f"--force to replace its logs' outputs, or --out a new folder")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -575,7 +571,7 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
         raise BatchError("no logs given; name one or more LOG files")
     if opts.scheduler:
         opts = replace(opts, scheduler=scheduler_address(opts.scheduler))
-    _check_out_dir(opts.out_dir)
+    _check_out_dir(opts.out_dir, opts.force)
     opts = replace(opts, logs=tuple(expand_logs(opts.logs)))
     jobs = plan(opts)
     started = datetime.now(UTC)

@@ -205,9 +205,14 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
                    "(a number, N% or Nsigma), e.g. wheels.k_speed=0.5%; repeat for several.")
 @click.option("--junit", "junit_path", type=click.Path(path_type=Path), default=None,
               help="Write a JUnit XML report (one test case per log and gate).")
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              default=None, help="Start every log from an earlier calibration.yaml's values.")
+@click.option("--force", is_flag=True,
+              help="Replace the outputs of an earlier batch in --out.")
 def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: int | None,
               scheduler: str | None, fail_on: tuple[str, ...], reference: Path | None,
-              max_drift: tuple[str, ...], junit_path: Path | None) -> None:
+              max_drift: tuple[str, ...], junit_path: Path | None,
+              calibration_path: Path | None, force: bool) -> None:
     """Calibrate many logs in parallel, check quality gates, write summaries (and JUnit).
 
     Exit code 0 when every log ran and every gate passed, 1 when a gate failed, 2 when a log
@@ -217,9 +222,17 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     from roamcal.gates import parse_gates
 
     config = _load_config(config_path)
+    if calibration_path is not None:  # merged here, so Dask workers need not see the file
+        from roamcal.report.calibration import merge_calibration
+
+        config, skipped = merge_calibration(config, calibration_path)
+        for key in skipped:
+            err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter "
+                              f"of this config; ignored", markup=False, soft_wrap=True)
     rules = parse_gates(fail_on, max_drift, reference, config)
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
-                           jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path)
+                           jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
+                           force=force)
     with bt.RichProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:

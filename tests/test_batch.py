@@ -152,6 +152,29 @@ def test_bad_options_exit_2_before_any_run(fleet: dict[str, Any], tmp_path: Path
     assert not (out / "summary.json").exists()
 
 
+def test_rerun_needs_force_and_clears_a_failed_logs_old_outputs(
+        fleet: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "drive.mcap"
+    log.write_bytes(fleet["logs"][0].read_bytes())
+    out = tmp_path / "out"
+    args = ("batch", log, "--config", fleet["config"], "--out", out, "--calibration",
+            fleet["truth"])
+    code, _, err = run_cli(monkeypatch, capsys, *args)
+    assert code == 0, err
+    used = yaml.safe_load((out / "drive" / "config.used.yaml").read_text())
+    truth = yaml.safe_load(fleet["truth"].read_text())["sensors"]
+    assert used["sensors"]["wheels"]["params"]["k_speed"] == \
+        pytest.approx(truth["wheels"]["k_speed"]["value"])  # --calibration: initial values
+    code, _, err = run_cli(monkeypatch, capsys, *args)
+    assert code == 2 and "already holds an earlier batch" in err and "--force" in err
+    log.write_bytes(b"not a log any more")
+    code, _, err = run_cli(monkeypatch, capsys, *args, "--force")
+    assert code == 2, err
+    assert entries(out)["drive"]["status"] == "failed"
+    assert not (out / "drive" / "calibration.yaml").exists()  # no stale result beside a failure
+
+
 def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:

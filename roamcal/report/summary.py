@@ -167,9 +167,9 @@ def summary_csv(entries: list[dict[str, Any]]) -> str:
 
 
 def write_summary(out_dir: Path, outcome: BatchOutcome) -> tuple[Path, Path]:
-    """Write DIR/summary.json and DIR/summary.csv atomically; return their paths."""
+    """Write DIR/summary.csv, then DIR/summary.json (it marks a finished batch), atomically."""
     doc = summary_doc(outcome)
     js, cs = out_dir / "summary.json", out_dir / "summary.csv"
-    atomic_write_text(js, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     atomic_write_text(cs, summary_csv(doc["logs"]))
+    atomic_write_text(js, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return js, cs
