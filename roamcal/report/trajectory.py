@@ -51,10 +51,11 @@ def write_trajectory(path: str | Path, trajectory: pd.DataFrame) -> Path:
 def read_trajectory(path: str | Path) -> pd.DataFrame:
     """Read a trajectory.csv back (t as float seconds, plus exact ``t_ns``)."""
     table = pd.read_csv(path, dtype={"t": str})
-    whole, _, frac = table["t"].str.partition(".")
+    parts = table["t"].str.partition(".")
+    whole, frac = parts[0], parts[2]
     neg = whole.str.startswith("-")
-    ns = whole.str.lstrip("-").astype(np.int64) * 1_000_000_000 + \
-        frac.str.ljust(9, "0").str[:9].replace("", "0").astype(np.int64)
+    ns = (whole.str.lstrip("-").astype(np.int64) * 1_000_000_000
+          + frac.str.ljust(9, "0").str[:9].astype(np.int64))
     table["t_ns"] = np.where(neg, -ns, ns)
     table["t"] = table["t_ns"] * 1e-9
     return table
