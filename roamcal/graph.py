@@ -172,19 +172,35 @@ class MagSensor:
             out[name] = cvec[e.start:e.start + e.size].reshape(val.shape) if e else val
         return out
 
-    def predict(self, rot: np.ndarray, cvec: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading."""
+    def predict(self, rot: np.ndarray, cvec: np.ndarray,
+                sel: slice = slice(None)) -> tuple[np.ndarray, ...]:
+        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading of ``sel``."""
         p = self.params(cvec)
-        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval, self.frac)
+        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval[sel], self.frac[sel])
         u = np.einsum("ji,nkj,k->ni", self.r_bs, rt, p["field"])
         return u @ p["soft_iron"].T + p["hard_iron"], rt, d0, d1, u
 
-    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray) -> fx.IntervalRows:
-        """Return whitened rows (3 per reading) with Jacobians on the poses and c0."""
+    def error(self, rot: np.ndarray, cvec: np.ndarray, chunk: int = 20000) -> float:
+        """Return ½·Σ of the squared whitened errors (in chunks: no large temporaries)."""
+        total = 0.0
+        for a in range(0, len(self.z), chunk):
+            sel = slice(a, a + chunk)
+            e = (self.predict(rot, cvec, sel)[0] - self.z[sel]) / self.sigma
+            total += 0.5 * float(np.sum(e * e))
+        return total
+
+    def readings_in(self, lo: int, hi: int) -> slice:
+        """Return the slice of readings whose interval is in [lo, hi)."""
+        return slice(int(np.searchsorted(self.interval, lo)),
+                     int(np.searchsorted(self.interval, hi)))
+
+    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray,
+             sel: slice = slice(None)) -> fx.IntervalRows:
+        """Return whitened rows (3 per reading of ``sel``) with Jacobians on the poses and c0."""
         p = self.params(cvec)
-        pred, rt, d0, d1, u = self.predict(rot, cvec)
+        pred, rt, d0, d1, u = self.predict(rot, cvec, sel)
         w = 1.0 / self.sigma
-        e = (pred - self.z) * w
+        e = (pred - self.z[sel]) * w
         n = len(e)
         rth = np.einsum("nji,j->ni", rt, p["field"])
         dde = (p["soft_iron"] @ self.r_bs.T) @ fx.hat(rth) * w
@@ -204,7 +220,7 @@ class MagSensor:
             st = self.slots["field"].start
             rs = rt @ self.r_bs
             jc[:, :, st:st + 3] = p["soft_iron"] @ np.swapaxes(rs, 1, 2) * w
-        return fx.IntervalRows(self.interval, e, jx0, jx1, jc)
+        return fx.IntervalRows(self.interval[sel], e, jx0, jx1, jc)
 
 
 def _twist_inputs(data: SensorData, cfg: SensorConfig) -> tuple[np.ndarray, ...]:

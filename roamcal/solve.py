@@ -62,72 +62,65 @@ def _cvec(vg: gr.VehicleGraph, values: gtsam.Values) -> np.ndarray:
     return values.atVector(gr.C_KEY) if vg.layout.dim else np.zeros(0)
 
 
-def _py_rows(vg: gr.VehicleGraph, values: gtsam.Values) -> list[fx.IntervalRows]:
-    """Evaluate every Python-side sensor's rows at the values."""
+def _py_error(vg: gr.VehicleGraph, values: gtsam.Values) -> float:
+    """Return ½·Σ e² of every Python-side sensor's whitened rows at the values."""
     rot, pos = _poses(values)
     c = _cvec(vg, values)
-    return [s.rows(rot, pos, c) for s in vg.py_sensors]
-
-
-def _py_error(rows: list[fx.IntervalRows]) -> float:
-    """Return ½·Σ e² of the whitened rows."""
-    return 0.5 * float(sum(np.sum(r.e * r.e) for r in rows))
+    total = 0.0
+    for s in vg.py_sensors:
+        if isinstance(s, gr.MagSensor):
+            total += s.error(rot, c)
+        else:
+            e = s.rows(rot, pos, c).e
+            total += 0.5 * float(np.sum(e * e))
+    return total
 
 
 # ----------------------------------------------------------------------------- linear system
 
 
-@dataclass
-class _Stacked:
-    """All Python rows stacked per interval (damping rows appended per interval).
+CHUNK = 2000  # keyframe intervals per batch of linear factors (keeps temporaries small)
 
-    ``buf`` columns: [A on X_k (6) | A on X_k+1 (6) | A on c0 (nc) | b (1)].
+
+def _stack(parts: list[fx.IntervalRows], lo: int, n_int: int, nc: int,
+           lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lay out the rows of intervals lo..lo+n_int (plus √λ·I on X_k) contiguously.
+
+    Returns (starts, buf) with ``buf`` columns [A on X_k (6) | A on X_k+1 (6) | A on c0 (nc) |
+    b (1)]; each part's rows are written in place, in interval order, without concatenation.
     """
-
-    starts: np.ndarray
-    buf: np.ndarray
-
-
-_BUFFER: list[np.ndarray] = []
-
-
-def _buffer(rows: int, cols: int) -> np.ndarray:
-    """Return a reused (rows, cols) work array: fresh 100 MB arrays cost page faults per call."""
-    if _BUFFER and _BUFFER[0].shape == (rows, cols):
-        return _BUFFER[0]
-    _BUFFER.clear()
-    _BUFFER.append(np.empty((rows, cols)))
-    return _BUFFER[0]
-
-
-def _stack(rows: list[fx.IntervalRows], n_int: int, nc: int, lam: float) -> _Stacked:
-    """Lay out every interval's rows, plus √λ·I on X_k, contiguously (vectorised)."""
-    parts = [r for r in rows if len(r.interval)]
     damp = 6 if lam > 0 else 0
-    ks = [np.repeat(r.interval, r.e.shape[1]) for r in parts]
-    k = np.concatenate(ks) if ks else np.zeros(0, np.int64)
-    order = np.argsort(k, kind="stable")
-    k = k[order]
-    cnt = np.bincount(k, minlength=n_int) + damp
+    krows = [np.repeat(r.interval - lo, r.e.shape[1]) for r in parts]
+    cnt = np.full(n_int, damp, dtype=np.int64)
+    for k in krows:
+        cnt += np.bincount(k, minlength=n_int)
     starts = np.r_[0, np.cumsum(cnt)]
-    buf = _buffer(int(starts[-1]), 13 + nc)
-    if len(k):
+    buf = np.empty((int(starts[-1]), 13 + nc))
+    offset = np.zeros(n_int, dtype=np.int64)
+    for r, k in zip(parts, krows, strict=True):
+        if not len(k):
+            continue
         first = np.searchsorted(k, np.arange(n_int))
-        dest = starts[k] + (np.arange(len(k)) - first[k])
-        for lo, hi, blocks in ((0, 6, [r.jx0.reshape(-1, 6) for r in parts]),
-                               (6, 12, [r.jx1.reshape(-1, 6) for r in parts]),
-                               (12, 12 + nc, [r.jc.reshape(-1, nc) for r in parts]),
-                               (12 + nc, 13 + nc, [-r.e.reshape(-1, 1) for r in parts])):
-            if hi > lo:
-                buf[dest, lo:hi] = np.concatenate(blocks)[order]
+        dest = starts[k] + offset[k] + (np.arange(len(k)) - first[k])
+        buf[dest, 0:6] = r.jx0.reshape(-1, 6)
+        buf[dest, 6:12] = r.jx1.reshape(-1, 6)
+        if nc:
+            buf[dest, 12:12 + nc] = r.jc.reshape(-1, nc)
+        buf[dest, 12 + nc] = -r.e.reshape(-1)
+        offset += np.bincount(k, minlength=n_int)
     if damp:
         base = starts[1:] - 6
-        drows = (base[:, None] + np.arange(6)[None, :]).ravel()
-        buf[drows] = 0.0
+        buf[(base[:, None] + np.arange(6)[None, :]).ravel()] = 0.0
         sq = math.sqrt(lam)
         for i in range(6):
             buf[base + i, i] = sq
-    return _Stacked(starts, buf)
+    return starts, buf
+
+
+def _slice_rows(r: fx.IntervalRows, lo: int, hi: int) -> fx.IntervalRows:
+    """Return the rows of intervals in [lo, hi) (rows sorted by interval)."""
+    a, b = np.searchsorted(r.interval, [lo, hi])
+    return fx.IntervalRows(r.interval[a:b], r.e[a:b], r.jx0[a:b], r.jx1[a:b], r.jc[a:b])
 
 
 _UNIT: dict[int, gtsam.noiseModel.Unit] = {}
@@ -140,27 +133,44 @@ def _unit(m: int) -> gtsam.noiseModel.Unit:
     return _UNIT[m]
 
 
-def _py_factors(vg: gr.VehicleGraph, rows: list[fx.IntervalRows],
+def _py_factors(vg: gr.VehicleGraph, values: gtsam.Values,
                 lam: float) -> gtsam.GaussianFactorGraph:
-    """Return the Python rows (and the damping) as GaussianFactors, one per interval."""
+    """Linearise the Python rows (plus the damping) as GaussianFactors, one per interval.
+
+    Built in chunks of :data:`CHUNK` intervals: large fresh arrays cost page faults that
+    dominated the 1-hour solve, small ones are reused from the heap.
+    """
     n = vg.n_keyframes
     nc = vg.layout.dim
+    rot, pos = _poses(values)
+    c = _cvec(vg, values)
     out = gtsam.GaussianFactorGraph()
-    st = _stack(rows, n - 1, nc, lam)
-    s = st.starts.tolist()
-    buf = st.buf
-    for k in range(n - 1):
-        a, e = s[k], s[k + 1]
-        if e == a:
-            continue
-        blk = buf[a:e]
-        model = _unit(e - a)
-        if nc:
-            out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12], gr.C_KEY,
-                                               blk[:, 12:12 + nc], blk[:, 12 + nc], model))
-        else:
-            out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12],
-                                               blk[:, 12], model))
+    whole = [None if isinstance(s, gr.MagSensor) else s.rows(rot, pos, c) for s in vg.py_sensors]
+    diag = 1.0 / np.asarray(vg.layout.prior_sigma) ** 2 if nc else np.zeros(0)
+    for lo in range(0, n - 1, CHUNK):
+        hi = min(n - 1, lo + CHUNK)
+        parts = []
+        for s, w in zip(vg.py_sensors, whole, strict=True):
+            r = s.rows(rot, pos, c, s.readings_in(lo, hi)) if w is None else \
+                _slice_rows(w, lo, hi)
+            if nc and len(r.interval):
+                diag = diag + np.einsum("nmc,nmc->c", r.jc, r.jc)
+            parts.append(r)
+        starts, buf = _stack(parts, lo, hi - lo, nc, lam)
+        s_list = starts.tolist()
+        for i in range(hi - lo):
+            a, e = s_list[i], s_list[i + 1]
+            if e == a:
+                continue
+            blk = buf[a:e]
+            k = lo + i
+            if nc:
+                out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12],
+                                                   gr.C_KEY, blk[:, 12:12 + nc],
+                                                   blk[:, 12 + nc], _unit(e - a)))
+            else:
+                out.push_back(gtsam.JacobianFactor(X(k), blk[:, :6], X(k + 1), blk[:, 6:12],
+                                                   blk[:, 12], _unit(e - a)))
     if lam > 0:
         sq = math.sqrt(lam)
         out.push_back(gtsam.JacobianFactor(X(n - 1), sq * np.eye(6), np.zeros(6), _unit(6)))
@@ -169,10 +179,6 @@ def _py_factors(vg: gr.VehicleGraph, rows: list[fx.IntervalRows],
         if nc:
             # Marquardt scaling on c0: its entries span 1e-6 T to 1 and can be nearly collinear
             # (e.g. hard iron vs. the soft-iron column of a field that never tilts)
-            diag = 1.0 / np.asarray(vg.layout.prior_sigma) ** 2
-            for r in rows:
-                if r.jc is not None and len(r.interval):
-                    diag = diag + np.einsum("nmc,nmc->c", r.jc, r.jc)
             lam_c = max(lam, 1e-6)
             out.push_back(gtsam.JacobianFactor(gr.C_KEY, np.diag(np.sqrt(lam_c * diag)),
                                                np.zeros(nc), _unit(nc)))
@@ -218,8 +224,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
                         rel_tol: float = 1e-6, progress: Progress | None = None) -> LMResult:
     """Minimise the graph's cost from ``vg.values`` (see module docstring)."""
     values = vg.values
-    rows = _py_rows(vg, values)
-    err = vg.nonlinear.error(values) + _py_error(rows)
+    err = vg.nonlinear.error(values) + _py_error(vg, values)
     err0 = err
     lam = 1e-4
     converged = False
@@ -231,7 +236,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
         while lam < 1e12:
             g = gtsam.GaussianFactorGraph()
             g.push_back(lin)
-            g.push_back(_py_factors(vg, rows, lam))
+            g.push_back(_py_factors(vg, values, lam))
             try:
                 delta = g.optimize(vg.ordering)
             except RuntimeError as e:
@@ -240,8 +245,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
                     continue
                 raise _explain(e, vg) from None
             new = values.retract(delta)
-            new_rows = _py_rows(vg, new)
-            new_err = vg.nonlinear.error(new) + _py_error(new_rows)
+            new_err = vg.nonlinear.error(new) + _py_error(vg, new)
             ok = bool(np.isfinite(new_err) and new_err <= err)
             trace.append((it, float(new_err), lam, ok))
             if ok:
@@ -252,7 +256,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
             converged = True
             break
         decrease = (err - new_err) / max(err, 1e-300)
-        values, rows, err = new, new_rows, new_err
+        values, err = new, new_err
         lam = max(lam / 10.0, 1e-9)
         if progress:
             progress("solve", min(1.0, it / max_iterations))
@@ -261,7 +265,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
             break
     final = gtsam.GaussianFactorGraph()
     final.push_back(vg.nonlinear.linearize(values))
-    final.push_back(_py_factors(vg, rows, 0.0))
+    final.push_back(_py_factors(vg, values, 0.0))
     return LMResult(values, it, err0, err, converged, final, trace)
 
 
