@@ -97,3 +97,95 @@ def test_real_husky_log_calibrates_with_sane_values() -> None:
     assert 0.8 < float(sol.param("odom", "speed_scale").value) < 1.2
     assert 0.7 < float(sol.param("odom", "yaw_rate_scale").value) < 1.3
     assert np.all(np.abs(sol.param("imu", "gyro_bias").value) < 0.05)
+
+
+def test_diff_drive_and_gnss_outage() -> None:
+    """Wheel radii and track calibrate; the trajectory bridges a 20 s GNSS outage."""
+    sim = simulate(SimOptions(duration_s=120.0, seed=3, diff_drive=True,
+                              gnss_outage_s=(60.0, 80.0)))
+    sol = calibrate(sim.stream, parse_config(sim.config))
+    for name, tol in (("wheel_radius_left", 5e-4), ("wheel_radius_right", 5e-4),
+                      ("track_width", 3e-3)):
+        p = sol.param("diff", name)
+        err = abs(float(p.value) - float(_truth(sim, "diff", name)))
+        assert err < tol and err <= 3 * float(p.sigma), f"{p.key}: {err} vs sigma {p.sigma}"
+    t = sol.trajectory
+    tr = sim.truth
+    tt = tr.t_ns.to_numpy() * 1e-9
+    rel = t.t - tt[0]
+    out = (rel > 60.0) & (rel < 80.0)
+    exy = np.hypot(t.x - np.interp(t.t, tt, tr.x), t.y - np.interp(t.t, tt, tr.y))
+    assert float(np.sqrt(np.mean(exy[out] ** 2))) < 0.5
+
+
+def test_pose_source_instead_of_gnss() -> None:
+    """An absolute pose topic (e.g. a localiser) anchors the graph like GNSS does."""
+    import pandas as pd
+
+    from roamcal.stream import SensorData, SensorKind, Source
+
+    sim = simulate(SimOptions(duration_s=60.0, seed=5))
+    tr = sim.truth.iloc[::10].reset_index(drop=True)  # 10 Hz
+    rng = np.random.default_rng(0)
+    tab = pd.DataFrame({"t_ns": tr.t_ns + 3_000_000,
+                        **{a: tr[a] + rng.normal(0, 0.05, len(tr)) for a in "xyz"},
+                        **{a: tr[a] for a in ("qw", "qx", "qy", "qz")}})
+    stream = type(sim.stream)()
+    for name, d in sim.stream.items():
+        if name != "gnss":
+            stream.add(d)
+    stream.add(SensorData("loc", SensorKind.POSE, tab, Source("test")))
+    cfg = {k: v for k, v in sim.config.items() if k != "sensors"}
+    cfg["datum"] = dict(zip(("lat", "lon", "alt"), sim.options.datum, strict=True))
+    cfg["sensors"] = {k: v for k, v in sim.config["sensors"].items() if k in ("imu", "wheels")}
+    cfg["sensors"]["loc"] = {"kind": "pose", "noise": {"position": 0.05, "rotation": 0.01}}
+    sol = calibrate(stream, parse_config(cfg))
+    t = sol.trajectory
+    tt = sim.truth.t_ns.to_numpy() * 1e-9
+    err = np.column_stack([t[a] - np.interp(t.t, tt, sim.truth[a]) for a in "xyz"])
+    assert float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) < 0.1
+    k = sol.param("wheels", "k_speed")
+    assert abs(float(k.value) - 0.0584) < 0.002 * 0.0584
+
+
+def _husky_config(estimate_lever: bool = True):
+    return parse_config({"datum": "auto", "sensors": {
+        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
+                "rotation_rpy": [-1.5707963, 0, 1.5707963],
+                "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
+                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
+                          "accel_bias_walk": 1e-3}},
+        "gps": {"kind": "gnss", "topic": "/fix",
+                "estimate": ["lever_arm"] if estimate_lever else []},
+        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
+                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
+
+
+@pytest.mark.skipif(not (REAL / "husky_gps_imu_odom.bag").exists(), reason="real log absent")
+def test_real_husky_holdout_gnss_error_is_bounded() -> None:
+    """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
+    from roamcal.graph import gnss_enu
+    from roamcal.io import load_stream
+    from roamcal.stream import SensorData
+
+    cfg = _husky_config()
+    stream = load_stream([REAL / "husky_gps_imu_odom.bag"], cfg)
+    gps = stream["gps"]
+    t = gps.t_s
+    mid = t[0] + 0.5 * (t[-1] - t[0])
+    hold = (t >= mid) & (t < mid + 60.0)
+    stream.sensors["gps"] = SensorData("gps", gps.kind, gps.table[~hold].reset_index(drop=True),
+                                       gps.source, units=gps.units)
+    sol = calibrate(stream, cfg)
+    held = SensorData("gps", gps.kind, gps.table[hold].reset_index(drop=True), gps.source)
+    enu = gnss_enu(held, sol.datum)
+    import gtsam
+
+    traj = sol.trajectory
+    lever = sol.param("gps", "lever_arm").value
+    pos = np.column_stack([np.interp(held.t_s, traj.t, traj[a]) for a in "xyz"])
+    quat = np.column_stack([np.interp(held.t_s, traj.t, traj[a]) for a in ("qw", "qx", "qy", "qz")])
+    ant = np.array([p + gtsam.Rot3.Quaternion(*(q / np.linalg.norm(q))).matrix() @ lever
+                    for p, q in zip(pos, quat, strict=True)])
+    horiz = np.hypot(*(ant[:, :2] - enu[:, :2]).T)
+    assert float(np.sqrt(np.mean(horiz ** 2))) < 3.0  # fixes are ~1 m (1 sigma) SBAS
