@@ -364,12 +364,18 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: Modules the forkserver imports once, so each worker starts with them loaded.
+PRELOAD = ("roamcal.batch", "roamcal.pipeline", "roamcal.solve", "roamcal.attitude",
+           "roamcal.io.mcap", "roamcal.io.ros1", "roamcal.io.ros2", "roamcal.report.calibration",
+           "roamcal.report.residuals", "roamcal.report.trajectory")
+
+
 def _context() -> mp.context.BaseContext:
     """Return a forkserver context with roamcal preloaded (safe with threads, cheap per task)."""
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["roamcal.batch", "roamcal.pipeline", "roamcal.solve"])
+    ctx.set_forkserver_preload(list(PRELOAD))
     return ctx
 
 
