@@ -192,7 +192,8 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
 @click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), required=True,
               help="Folder for DIR/<log-stem>/ outputs, summary.json and summary.csv.")
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
-              help="Logs run at once (processes); default: the machine's cores.")
+              help="Logs run at once (processes); default: the machine's cores. Not used "
+                   "with --scheduler.")
 @click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
               help="Run on this Dask distributed scheduler instead of local processes.")
 @click.option("--fail-on", "fail_on", multiple=True, metavar="RULE",

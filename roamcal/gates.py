@@ -200,11 +200,14 @@ def _param_target(rule: str, sensor: str, shape: tuple[int, ...], field: str,
                   estimated: bool, drift: bool) -> Target:
     """Build a parameter target, checking the index against the shape and the attribute."""
     if idx:
-        if len(idx) == 1 and len(shape) == 2:
-            idx = divmod(idx[0], shape[1]) if idx[0] < shape[0] * shape[1] else (99, 99)
-        if len(idx) != len(shape) or any(i >= n for i, n in zip(idx, shape, strict=False)):
+        flat = len(idx) == 1 and len(shape) == 2  # soft_iron[5] is row 1, column 2
+        fits = (idx[0] < shape[0] * shape[1]) if flat else (
+            len(idx) == len(shape) and all(i < n for i, n in zip(idx, shape, strict=True)))
+        if not fits:
             want = "no index (it is a number)" if not shape else f"shape {list(shape)}"
             raise _fail(rule, f"index {list(idx)} does not fit {sensor}.{field}: {want}")
+        if flat:
+            idx = divmod(idx[0], shape[1])
     attr = "value"
     if rest:
         if len(rest) > 1 or rest[0][1] or rest[0][0] not in ("value", "sigma"):

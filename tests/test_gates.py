@@ -183,3 +183,11 @@ def test_comma_separated_rules(config: Config) -> None:
     assert [r.name for r in rules] == ["gnss.whitened_rms>2", "mag.soft_iron[0][1]>0.05",
                                        "wheels.count<10"]
     assert [res.passed for res in check(rules, "d", outputs())] == [True, True, True]
+
+
+def test_matrix_elements_by_flat_index(config: Config) -> None:
+    assert parse_rule("mag.soft_iron[5]>1", config).target.index == (1, 2)
+    with pytest.raises(GateError, match=r"index \[9\] does not fit mag.soft_iron: shape \[3, 3\]"):
+        parse_rule("mag.soft_iron[9]>1", config)
+    with pytest.raises(GateError, match="does not fit"):
+        parse_rule("mag.soft_iron[0][3]>1", config)
