@@ -230,6 +230,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
     converged = False
     it = 0
     trace: list[tuple[int, float, float, bool]] = []
+    last_linear: tuple[gtsam.GaussianFactorGraph, float] | None = None
     for it in range(1, max_iterations + 1):
         lin = vg.nonlinear.linearize(values)
         accepted = False
@@ -250,6 +251,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
             trace.append((it, float(new_err), lam, ok))
             if ok:
                 accepted = True
+                last_linear = (g, decrease_of(err, new_err))
                 break
             lam *= 10.0
         if not accepted:
@@ -263,10 +265,19 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
         if decrease < rel_tol:
             converged = True
             break
-    final = gtsam.GaussianFactorGraph()
-    final.push_back(vg.nonlinear.linearize(values))
-    final.push_back(_py_factors(vg, values, 0.0))
+    if last_linear is not None and last_linear[1] < 1e-4:
+        # the last step barely moved: its (lightly damped) system serves the marginals
+        final = last_linear[0]
+    else:
+        final = gtsam.GaussianFactorGraph()
+        final.push_back(vg.nonlinear.linearize(values))
+        final.push_back(_py_factors(vg, values, 0.0))
     return LMResult(values, it, err0, err, converged, final, trace)
+
+
+def decrease_of(old: float, new: float) -> float:
+    """Return the relative decrease of the cost."""
+    return (old - new) / max(old, 1e-300)
 
 
 # ----------------------------------------------------------------------------- extraction
