@@ -9,9 +9,12 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
+import distributed  # the [test] extra installs these: a missing one fails, never skips
+import fsspec
 import numpy as np
 import pytest
 import yaml
+from lxml import etree as lxml_etree
 
 from roamcal import batch as bt
 from roamcal import sim
@@ -178,7 +181,6 @@ def test_rerun_needs_force_and_clears_a_failed_logs_old_outputs(
 def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    pytest.importorskip("distributed")
     monkeypatch.setattr(bt, "SCHEDULER_TIMEOUT_S", 1.0)
     code, _, err = run_cli(monkeypatch, capsys, "batch", fleet["logs"][0], "--config",
                            fleet["config"], "--out", tmp_path / "out", "--scheduler",
@@ -189,7 +191,6 @@ def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path
 
 
 def test_junit_validates_and_counts(fleet: dict[str, Any], tmp_path: Path) -> None:
-    lxml_etree = pytest.importorskip("lxml.etree")  # in the [test] extra; not skipped in CI
     config = load_config(fleet["config"])
     from roamcal.gates import parse_gates
 
@@ -244,7 +245,6 @@ def test_dying_worker_fails_only_its_own_log(fleet: dict[str, Any], tmp_path: Pa
 
 
 def test_url_logs_are_fetched_by_the_worker(fleet: dict[str, Any], tmp_path: Path) -> None:
-    fsspec = pytest.importorskip("fsspec")
     mem = fsspec.filesystem("memory")
     mem.pipe("/fleet/car1.mcap", fleet["logs"][0].read_bytes())
     config = load_config(fleet["config"])
@@ -271,7 +271,6 @@ def test_unique_folder_names() -> None:
 def test_local_cluster_equals_process_pool(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    distributed = pytest.importorskip("distributed")  # in the [test] extra; not skipped in CI
     logs = (*fleet["logs"][:2], fleet["corrupt"])
     common = ("--config", fleet["config"], "--fail-on", "gnss.whitened_rms>3")
     code_local, _, err = run_cli(monkeypatch, capsys, "batch", *logs, *common, "--jobs", 2,
@@ -305,7 +304,6 @@ def test_local_cluster_equals_process_pool(fleet: dict[str, Any], tmp_path: Path
 
 
 def test_folders_and_url_patterns_expand_to_logs(tmp_path: Path) -> None:
-    fsspec = pytest.importorskip("fsspec")
     for rel in ("v1/a.mcap", "v1/b.bag", "v2/day1/c.mcap", "v2/notes.txt"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"x")
