@@ -56,6 +56,7 @@ class AttitudeOptions:
     gyro_scale_prior_sigma: float = 0.05
     max_soft_iron_condition: float = 1.5  # flatter initial ellipsoids are fit artefacts
     mag_gate_sigmas: float = 4.0  # residual norms beyond this many sigmas: a disturbance
+    stale_rotation_rad: float = 2e-4  # refresh reading rotations beyond this error
     max_passes: int = 6  # full solves, re-gating readings and refreshing ΔR between them
     min_duration_s: float = 5.0
     min_samples: int = 100
@@ -346,6 +347,9 @@ class _Problem:
         self.bias_prior_sigma = np.asarray(SPECS[SensorKind.IMU].param("gyro_bias").prior_sigma)
         self.notes: list[str] = []
         self.scale = np.ones(3)
+        self.max_rate = float(np.abs(self.gyro).max())
+        self.kf_dt = float(np.max(np.diff(self.t_kf)))
+        self.pass_log: list[tuple[bool, bool]] = []  # per full pass: (ΔR stale, gates changed)
         self.estimate_scale = options.estimate_gyro_scale
         self.mags = [self._mag(s, i, stream) for i, s in
                      enumerate(stream.of_kind(SensorKind.MAGNETOMETER))]
@@ -528,8 +532,8 @@ class _Problem:
     def _init_mags(self, values: gtsam.Values, biases: np.ndarray) -> float:
         """Guess s and M, pick keys and priors; return the yaw turning the mean field north.
 
-        Candidates: the configured values, a plain ellipsoid fit and tilt-aided fits from
-        both; the one whose corrected readings turned into the world scatter least wins.
+        Candidates: the configured values and a plain ellipsoid fit; the one whose corrected
+        readings, turned into the world with the stage-one rotations, scatter least wins.
         """
         yaw = 0.0
         rots = np.array([values.atRot3(R(k)).matrix() for k in range(self.n_kf)])
@@ -548,13 +552,6 @@ class _Problem:
                                    start.soft_iron if "soft_iron" in est else m_cfg))
             except ValueError:
                 pass
-            for s0, m0 in list(candidates):
-                try:
-                    tilt = mag.fit_tilt_aided(m.z, up, s0, m0)
-                except (ValueError, np.linalg.LinAlgError):
-                    continue
-                candidates.append((tilt.hard_iron if "hard_iron" in est else s_cfg,
-                                   tilt.soft_iron if "soft_iron" in est else m_cfg))
             scores = [_world_scatter(r_s, m.z, s0, m0)
                       if np.linalg.cond(m0) <= self.opt.max_soft_iron_condition else np.inf
                       for s0, m0 in candidates]
@@ -651,7 +648,7 @@ class _Problem:
                 m.sigma = robust_sd
             bound = self.opt.mag_gate_sigmas * max(robust_sd, m.sigma)
             keep = np.linalg.norm(err, axis=1) <= bound
-            if np.count_nonzero(keep != m.keep) > max(2, 0.002 * len(keep)):
+            if np.count_nonzero(keep != m.keep) > max(2, 0.005 * len(keep)):
                 changed = True
             m.keep = keep
         return changed
@@ -673,10 +670,14 @@ class _Problem:
                 graph = self._full_graph(biases, result.atRot3(R(0)).matrix())
                 result = self._optimize(graph, result, f"full attitude graph, pass {npass + 1}")
                 new_biases = self._bias_series(result)
-                stale = np.abs(new_biases - biases).max() * (self.t_kf[1] - self.t_kf[0]) > 1e-5
-                stale |= self._take_scale(result) > 1e-4
+                # rotation error the old nominal bias and scale leave in the readings' ΔR
+                drift = (np.abs(new_biases - biases).max()
+                         + self._take_scale(result) * self.max_rate) * self.kf_dt
+                stale = drift > self.opt.stale_rotation_rad
                 biases = new_biases
-                if not self._regate(result, biases) and not stale:
+                regated = self._regate(result, biases)
+                self.pass_log.append((bool(stale), bool(regated)))
+                if not regated and not stale:
                     break
             else:
                 graph = self._full_graph(biases, result.atRot3(R(0)).matrix())

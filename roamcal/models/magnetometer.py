@@ -477,49 +477,13 @@ def fit_ellipsoid(readings: np.ndarray) -> EllipsoidFit:
 
 @dataclass(frozen=True)
 class TiltFit:
-    """Hard iron s, soft iron M and the field's norm and up component, from a tilt-aided fit."""
+    """An initial guess: hard iron s, soft iron M, the field's norm and its up component."""
 
     hard_iron: np.ndarray
     soft_iron: np.ndarray
     field_norm: float
     field_up: float
     inliers: np.ndarray  # bool per reading: residuals within the robust bound
-
-
-def fit_tilt_aided(readings: np.ndarray, up_sensor: np.ndarray, hard_iron: np.ndarray,
-                   soft_iron: np.ndarray) -> TiltFit:
-    """Fit s and M so that b = M⁻¹(z − s) has a constant norm and a constant up component.
-
-    ``up_sensor`` is the world up direction in the sensor frame at each reading (from gyro and
-    accelerometer: no yaw needed). The up component pins the orientation of the ellipsoid where
-    the readings alone cover too few directions for a plain ellipsoid fit. A soft-L1 loss keeps
-    magnetic disturbances (a magnet near the sensor for a while) from dragging the fit; the
-    scale gauge is |h| = median |z − s|.
-    """
-    from scipy.optimize import least_squares
-
-    z = np.asarray(readings, float)
-    up = np.asarray(up_sensor, float)
-    norm0 = float(np.median(np.linalg.norm(z - hard_iron, axis=1)))
-    p_inv = np.linalg.inv(np.asarray(soft_iron, float))
-    b0 = (z - hard_iron) @ p_inv.T
-    x0 = np.concatenate([hard_iron, p_inv.reshape(9), [float(np.median((b0 * up).sum(1)))]])
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        b = (z - x[:3]) @ x[3:12].reshape(3, 3).T
-        return np.concatenate([np.linalg.norm(b, axis=1) - norm0, (b * up).sum(1) - x[12]])
-
-    scale = max(0.01 * norm0, 1e-12)
-    sol = least_squares(residual, x0, loss="soft_l1", f_scale=scale, x_scale="jac")
-    s = sol.x[:3]
-    m = np.linalg.inv(sol.x[3:12].reshape(3, 3))
-    res = residual(sol.x).reshape(2, -1)
-    mad = 1.4826 * np.median(np.abs(res), axis=1, keepdims=True)
-    inliers = np.all(np.abs(res) <= np.maximum(5.0 * mad, 1e-12 * norm0), axis=0)
-    norm = float(np.median(np.linalg.norm(z[inliers] - s, axis=1)))
-    ratio = norm / norm0
-    return TiltFit(hard_iron=s, soft_iron=m / ratio, field_norm=norm,
-                   field_up=float(sol.x[12] * ratio), inliers=inliers)
 
 
 def corrected_field(readings: np.ndarray, hard_iron: np.ndarray,

@@ -1,0 +1,147 @@
+"""``roamcal calibrate`` end to end: CSV and simulated MCAP in, four files out, exit codes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from test_attitude import HANDHELD, HANDHELD_CONFIG, handheld_stream
+
+from roamcal import cli
+
+ROAMCAL = Path(sys.executable).with_name("roamcal")
+OUTPUTS = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.yaml")
+
+
+def run(args: list[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+        ) -> tuple[int, str, str]:
+    """Run roamcal.cli.main with these arguments; return (exit code, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["roamcal", *args])
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def handheld_csv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """Write a 30 s simulated hand-held log in the real file's CSV layout, and its config."""
+    folder = tmp_path_factory.mktemp("handheld")
+    stream, _ = handheld_stream(duration=30.0, disturbance=None)
+    imu, mag = stream["imu"], stream["mag"]
+    t = (imu.t_ns - imu.t_ns[0]) * 1e-9
+    gyro = np.degrees(imu.values("gyro_x", "gyro_y", "gyro_z"))
+    accel = imu.values("accel_x", "accel_y", "accel_z") / 9.80665
+    field = mag.values("mag_x", "mag_y", "mag_z")
+    header = ["Time (s)", *(f"Gyroscope {a} (deg/s)" for a in "XYZ"),
+              *(f"Accelerometer {a} (g)" for a in "XYZ"),
+              *(f"Magnetometer {a} (uT)" for a in "XYZ")]
+    log = folder / "imu_mag_handheld.csv"
+    np.savetxt(log, np.column_stack([t, gyro, accel, field]), delimiter=",", fmt="%.9g",
+               header=",".join(header), comments="")
+    config = folder / "handheld.yaml"
+    config.write_text(yaml.safe_dump(HANDHELD_CONFIG))
+    return log, config
+
+
+def test_calibrate_csv_writes_the_four_files(handheld_csv, tmp_path, monkeypatch, capsys
+                                             ) -> None:
+    log, config = handheld_csv
+    out = tmp_path / "run"
+    code, stdout, _ = run(["calibrate", str(log), "--config", str(config), "--out", str(out)],
+                          monkeypatch, capsys)
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUTS)
+    doc = yaml.safe_load((out / "calibration.yaml").read_text())
+    hard = doc["sensors"]["mag"]["hard_iron"]
+    assert hard["unit"] == "uT" and np.allclose(hard["value"], [12.0, -5.0, 8.0], atol=0.4)
+    assert doc["extras"]["pipeline"] == "attitude-only"
+    assert "field-norm spread" in stdout and "mag.hard_iron" in stdout
+    lines = (out / "trajectory.csv").read_text().splitlines()
+    assert lines[0].startswith("t,x,y,z,qw")
+    assert len(lines) > 250  # 10 Hz keyframes over 30 s
+
+
+def test_existing_run_is_refused_unless_force(handheld_csv, tmp_path, monkeypatch, capsys
+                                              ) -> None:
+    log, config = handheld_csv
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "calibration.yaml").write_text("sensors: {}\n")
+    args = ["calibrate", str(log), "--config", str(config), "--out", str(out)]
+    code, _, err = run(args, monkeypatch, capsys)
+    assert code == 2
+    assert "--force" in err and len(err.strip().splitlines()) == 1
+    assert (out / "calibration.yaml").read_text() == "sensors: {}\n"  # untouched
+    code, _, _ = run([*args, "--force"], monkeypatch, capsys)
+    assert code == 0
+    assert "mag" in yaml.safe_load((out / "calibration.yaml").read_text())["sensors"]
+
+
+def test_calibration_chains_into_the_next_run(handheld_csv, tmp_path, monkeypatch, capsys
+                                              ) -> None:
+    log, config = handheld_csv
+    first = tmp_path / "first"
+    assert run(["calibrate", str(log), "-c", str(config), "-o", str(first)],
+               monkeypatch, capsys)[0] == 0
+    second = tmp_path / "second"
+    code, _, err = run(["calibrate", str(log), "-c", str(config), "-o", str(second),
+                        "--calibration", str(first / "calibration.yaml")], monkeypatch, capsys)
+    assert code == 0
+    assert "gyro_scale is not a parameter" in err  # reported, not fatal
+    used = yaml.safe_load((second / "config.used.yaml").read_text())
+    got = yaml.safe_load((first / "calibration.yaml").read_text())
+    assert np.allclose(used["sensors"]["mag"]["params"]["hard_iron"],
+                       got["sensors"]["mag"]["hard_iron"]["value"])
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["calibrate", "no_such.mcap"], "no such file"),
+    (["calibrate", "{log}"], "config"),  # a CSV without --config
+])
+def test_bad_input_is_one_line_and_exit_2(args, needle, handheld_csv, tmp_path, monkeypatch,
+                                          capsys) -> None:
+    log, _ = handheld_csv
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run([a.format(log=log) for a in args], monkeypatch, capsys)
+    assert code == 2
+    assert needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_simulated_mcap_uses_the_vehicle_graph(tmp_path, monkeypatch, capsys) -> None:
+    pytest.importorskip("roamcal.sim")
+    sim = tmp_path / "sim"
+    code, _, _ = run(["simulate", "--out", str(sim), "--duration", "40", "--seed", "3"],
+                     monkeypatch, capsys)
+    assert code == 0
+    out = tmp_path / "run"
+    code, stdout, _ = run(["calibrate", str(sim / "drive.mcap"), "--config",
+                           str(sim / "config.yaml"), "--out", str(out)], monkeypatch, capsys)
+    assert code == 0, stdout
+    doc = yaml.safe_load((out / "calibration.yaml").read_text())
+    assert doc["datum"] is not None and "vehicle graph" in stdout
+    assert doc["sensors"]["mag"]["hard_iron"]["unit"] == "T"  # MagneticField keeps tesla
+    assert doc["log"]["files"][0]["name"] == "drive.mcap"
+
+
+@pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
+def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
+    config = tmp_path / "handheld.yaml"
+    config.write_text(yaml.safe_dump(HANDHELD_CONFIG))
+    out = tmp_path / "out"
+    proc = subprocess.run([str(ROAMCAL), "calibrate", str(HANDHELD), "--config", str(config),
+                           "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    doc = yaml.safe_load((out / "calibration.yaml").read_text())
+    spread = doc["extras"]["field_norm_spread"]["mag"]
+    assert spread["after"] < 0.0095 < spread["before"]
+    assert doc["log"]["files"][0]["sha256"]
+    assert "import summary" in proc.stderr  # the importer's drop table
