@@ -54,7 +54,9 @@ class AttitudeOptions:
     estimate_gyro_scale: bool = True  # per-axis gyro scale, from gyro + gravity (stage one)
     joint_gyro_scale: bool = True  # also free in the magnetometer stage (can trade with M)
     gyro_scale_prior_sigma: float = 0.05
+    gyro_scale_min_turn_rad: float = 4 * np.pi  # an axis turned less keeps scale 1
     max_soft_iron_condition: float = 1.5  # flatter initial ellipsoids are fit artefacts
+    min_mag_readings: int = 50
     mag_gate_sigmas: float = 4.0  # residual norms beyond this many sigmas: a disturbance
     stale_rotation_rad: float = 2e-4  # refresh reading rotations beyond this error
     max_passes: int = 6  # full solves, re-gating readings and refreshing ΔR between them
@@ -351,6 +353,9 @@ class _Problem:
         self.kf_dt = float(np.max(np.diff(self.t_kf)))
         self.pass_log: list[tuple[bool, bool]] = []  # per full pass: (ΔR stale, gates changed)
         self.estimate_scale = options.estimate_gyro_scale
+        turned = np.abs(self.gyro[:-1] * np.diff(self.t)[:, None]).sum(axis=0)  # rad per axis
+        self.scale_axes = turned >= options.gyro_scale_min_turn_rad
+        self.scale_prior = np.where(self.scale_axes, options.gyro_scale_prior_sigma, 1e-6)
         self.mags = [self._mag(s, i, stream) for i, s in
                      enumerate(stream.of_kind(SensorKind.MAGNETOMETER))]
         self.iterations = 0
@@ -405,7 +410,7 @@ class _Problem:
                          S(0) if self.estimate_scale else None)
         if self.estimate_scale:
             graph.add(gtsam.PriorFactorVector(S(0), np.ones(3), gtsam.noiseModel.Diagonal.Sigmas(
-                np.full(3, self.opt.gyro_scale_prior_sigma))))
+                self.scale_prior)))
         rots = mag.quat_to_matrix(mag.integrate_gyro(
             self.t, self._rates(biases), np.zeros(3), self.t))
         up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
@@ -458,7 +463,7 @@ class _Problem:
                                               gtsam.noiseModel.Diagonal.Sigmas(m.prior[name])))
         if m.params.field_key is not None and m.index == 0:
             norm = m.fit.field_norm if m.params.soft_iron_key is not None else None
-            graph.add(mag.field_gauge_factor(m.params.field_key, norm, 1e-6 * m.fit.field_norm))
+            graph.add(mag.field_gauge_factor(m.params.field_key, norm, 1e-3 * m.sigma))
 
     # --- stages -------------------------------------------------------------------------------
 
@@ -640,14 +645,24 @@ class _Problem:
         changed = False
         for m in self.mags:
             err = self._all_mag_errors(m, values, biases)
-            comp = err[m.keep]
+            comp = err[m.keep & np.all(np.isfinite(err), axis=1)]
+            if len(comp) < self.opt.min_mag_readings:
+                raise SolveError(f"magnetometer {m.data.name!r} ({m.data.source}): the solve "
+                                 f"lost the field (too few usable readings)")
             robust_sd = float(1.4826 * np.median(np.abs(comp - np.median(comp, axis=0))))
             if m.cfg.noise.get("mag") is None and robust_sd > 0:
                 if abs(robust_sd / m.sigma - 1.0) > 0.1:
                     changed = True
                 m.sigma = robust_sd
             bound = self.opt.mag_gate_sigmas * max(robust_sd, m.sigma)
-            keep = np.linalg.norm(err, axis=1) <= bound
+            centre = np.nanmedian(comp, axis=0)  # an unsolved offset is not a disturbance
+            keep = np.linalg.norm(err - centre, axis=1) <= bound
+            if keep.sum() < self.opt.min_mag_readings:
+                raise SolveError(
+                    f"magnetometer {m.data.name!r} ({m.data.source}): only {int(keep.sum())} "
+                    f"of {len(keep)} readings fit one field; the log may be magnetically "
+                    f"disturbed throughout, or the sensor not turned through enough "
+                    f"orientations")
             if np.count_nonzero(keep != m.keep) > max(2, 0.005 * len(keep)):
                 changed = True
             m.keep = keep
@@ -704,9 +719,10 @@ class _Problem:
         try:
             marginals = gtsam.Marginals(graph, result)
         except RuntimeError as err:
-            raise SolveError(f"attitude-only solve: covariances are singular "
-                             f"({str(err).splitlines()[0]}); the log does not observe every "
-                             f"estimated parameter") from None
+            why = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise SolveError(f"attitude-only solve: the covariances are singular ({why}); the "
+                             f"log does not observe every estimated parameter: turn the sensor "
+                             f"through more orientations or estimate fewer") from None
         params = self._imu_params(result, marginals)
         extras: dict[str, object] = {"pipeline": "attitude-only",
                                      "mag_reading_sigma": {m.data.name: m.sigma
@@ -774,12 +790,18 @@ class _Problem:
             else:
                 sig = self.scale_sigma
             prior_s = np.full(3, self.opt.gyro_scale_prior_sigma)
-            obs = bool(np.all(sig < 0.5 * prior_s))
-            fixed.insert(0, ParamEstimate(
-                name, "gyro_scale", self.scale.copy(), sig, "1", True,
-                prior_sigma=prior_s, observable=obs,
-                note="true rate = gyro_scale ∘ (reading − gyro_bias)" + (
-                    "" if obs else "; barely observable: rotate about every axis")))
+            held = ["xyz"[i] for i in range(3) if not self.scale_axes[i]]
+            sig = np.where(self.scale_axes, sig, 0.0)
+            obs = bool(np.all(sig[self.scale_axes] < 0.5 * prior_s[self.scale_axes]))
+            note = "true rate = gyro_scale ∘ (reading − gyro_bias)"
+            if held:
+                note += (f"; held at 1 on {', '.join(held)}: the log turns less than "
+                         f"{self.opt.gyro_scale_min_turn_rad / (2 * np.pi):g} full turns about "
+                         f"{'it' if len(held) == 1 else 'them'}")
+            if not obs:
+                note += "; barely observable: rotate about every axis"
+            fixed.insert(0, ParamEstimate(name, "gyro_scale", self.scale.copy(), sig, "1", True,
+                                          prior_sigma=prior_s, observable=obs, note=note))
         return [est, *fixed]
 
     def _mag_params(self, m: _Mag, result: gtsam.Values,

@@ -145,3 +145,23 @@ def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
     assert spread["after"] < 0.0095 < spread["before"]
     assert doc["log"]["files"][0]["sha256"]
     assert "import summary" in proc.stderr  # the importer's drop table
+
+
+PHIDGETS = HANDHELD.parent / "phidgets_imu_mag_nan.bag"
+
+
+@pytest.mark.skipif(not PHIDGETS.exists(), reason="real Phidgets bag absent")
+def test_ros_bag_without_config_is_auto_mapped(tmp_path, monkeypatch, capsys) -> None:
+    """A ROS 1 bag, half its MagneticField samples NaN, upside down, turned about z only."""
+    out = tmp_path / "out"
+    code, stdout, err = run(["calibrate", str(PHIDGETS), "--out", str(out)], monkeypatch, capsys)
+    assert code == 0, err
+    assert "no --config" in stdout and "import summary" in err
+    doc = yaml.safe_load((out / "calibration.yaml").read_text())
+    sensors = doc["sensors"]
+    mag_name = next(n for n, s in sensors.items() if s.get("kind") == "magnetometer")
+    assert sensors[mag_name]["hard_iron"]["unit"] == "T"  # MagneticField stays in tesla
+    spread = doc["extras"]["field_norm_spread"][mag_name]
+    assert spread["after"] < spread["before"] / 3
+    imu_name = next(n for n, s in sensors.items() if s.get("kind") == "imu")
+    assert "held at 1" in sensors[imu_name]["gyro_scale"]["note"]  # barely turned about x, y
