@@ -57,6 +57,7 @@ class AttitudeOptions:
     gyro_scale_min_turn_rad: float = 4 * np.pi  # an axis turned less keeps scale 1
     max_soft_iron_condition: float = 1.5  # flatter initial ellipsoids are fit artefacts
     min_mag_readings: int = 50
+    held_fraction: float = 0.5  # more repeated readings than this: sample and hold
     mag_gate_sigmas: float = 4.0  # residual norms beyond this many sigmas: a disturbance
     stale_rotation_rad: float = 2e-4  # refresh reading rotations beyond this error
     max_passes: int = 6  # full solves, re-gating readings and refreshing ΔR between them
@@ -368,7 +369,9 @@ class _Problem:
         z = data.values("mag_x", "mag_y", "mag_z")
         fresh = mag.fresh_mask(z)
         held = int(len(z) - fresh.sum())
-        if held:
+        if held < self.opt.held_fraction * len(z):  # coincidences, not sample and hold
+            fresh[:] = True
+        elif held:
             self.notes.append(
                 f"{data.name}: {held} of {len(z)} readings repeat the previous one (the "
                 f"magnetometer updates at about {data.rate_hz * fresh.mean():.0f} Hz and holds); "
@@ -759,6 +762,11 @@ class _Problem:
         residuals = {self.imu.name: self._imu_residuals(graph, result)}
         for m in self.mags:
             residuals[m.data.name] = self._mag_residuals(m, result)
+        for p in params:
+            if p.estimated and p.observable is False:
+                self.notes.append(f"{p.key} is barely observable in this log: its posterior "
+                                  f"sigma is not clearly below the prior; turn the sensor "
+                                  f"through more orientations")
         notes = [*self.notes,
                  "attitude-only graph (no GNSS or pose): positions are not estimated; the "
                  "world frame is gravity-aligned with y towards magnetic north"]
@@ -800,8 +808,13 @@ class _Problem:
                          f"{'it' if len(held) == 1 else 'them'}")
             if not obs:
                 note += "; barely observable: rotate about every axis"
-            fixed.insert(0, ParamEstimate(name, "gyro_scale", self.scale.copy(), sig, "1", True,
-                                          prior_sigma=prior_s, observable=obs, note=note))
+            if self.scale_axes.any():
+                fixed.insert(0, ParamEstimate(name, "gyro_scale", self.scale.copy(), sig, "1",
+                                              True, prior_sigma=prior_s, observable=obs,
+                                              note=note))
+            else:
+                fixed.insert(0, ParamEstimate(name, "gyro_scale", np.ones(3), None, "1", False,
+                                              note=note))
         return [est, *fixed]
 
     def _mag_params(self, m: _Mag, result: gtsam.Values,

@@ -216,16 +216,20 @@ def merge_calibration(config: Config, calibration: dict[str, Any] | str | Path,
 
 
 def _fmt(value: Any, sigma: Any) -> str:
-    """Return 'v ± s' per element, rows of a matrix separated by newlines."""
+    """Return 'v ± s', one element per line; matrix rows on one line each, sigmas below."""
     v = np.asarray(value, dtype=float)
     s = None if sigma is None else np.asarray(sigma, dtype=float)
     if v.ndim == 0:
         return f"{v:.6g}" + ("" if s is None else f" ± {s:.2g}")
     if v.ndim == 2:
-        return "\n".join(_fmt(v[i], None if s is None else s[i]) for i in range(len(v)))
-    parts = [f"{x:.6g}" + ("" if s is None else f"±{e:.2g}")
-             for x, e in zip(v, s if s is not None else [None] * len(v), strict=True)]
-    return "[" + ", ".join(parts) + "]"
+        rows = []
+        for i, row in enumerate(v):
+            rows.append("[" + " ".join(f"{x:.4f}" for x in row) + "]")
+            if s is not None:
+                rows.append("±" + " ".join(f"{e:.1g}" for e in s[i]))
+        return "\n".join(rows)
+    return "\n".join(f"{x:.6g}" + ("" if s is None else f" ± {e:.2g}")
+                     for x, e in zip(v, s if s is not None else [None] * len(v), strict=True))
 
 
 def terminal_table(solution: Solution) -> Any:
