@@ -80,6 +80,18 @@ def _py_error(vg: gr.VehicleGraph, values: gtsam.Values) -> float:
 
 
 CHUNK = 2000  # keyframe intervals per batch of linear factors (keeps temporaries small)
+_WORK: list[np.ndarray] = []
+
+
+def _work(rows: int, cols: int) -> np.ndarray:
+    """Return a (rows, cols) view of one reused work array (GTSAM copies what it is given).
+
+    A fresh array per chunk was trimmed and faulted back in every time: 4x slower.
+    """
+    if not _WORK or _WORK[0].shape[1] != cols or _WORK[0].shape[0] < rows:
+        _WORK.clear()
+        _WORK.append(np.empty((int(rows * 1.25) + 64, cols)))
+    return _WORK[0][:rows]
 
 
 def _stack(parts: list[fx.IntervalRows], lo: int, n_int: int, nc: int,
@@ -95,7 +107,7 @@ def _stack(parts: list[fx.IntervalRows], lo: int, n_int: int, nc: int,
     for k in krows:
         cnt += np.bincount(k, minlength=n_int)
     starts = np.r_[0, np.cumsum(cnt)]
-    buf = np.empty((int(starts[-1]), 13 + nc))
+    buf = _work(int(starts[-1]), 13 + nc)
     offset = np.zeros(n_int, dtype=np.int64)
     for r, k in zip(parts, krows, strict=True):
         if not len(k):
