@@ -1,12 +1,19 @@
 """Output writers: one module per file a run leaves in its folder.
 
 ``calibration`` (calibration.yaml, and reading one back into a config), ``trajectory``
-(trajectory.csv), ``residuals`` (residuals.json); ``summary`` and ``junit`` serve batch runs.
+(trajectory.csv), ``residuals`` (residuals.json), ``tum`` (trajectory.tum), ``kml``
+(trajectory.kml), ``geojson`` (trajectory.geojson), ``residuals_csv`` (residuals.csv),
+``plotdata`` (plotdata.npz: what the report plots), ``html`` (report.html, with ``plots``),
+``diff`` (comparing two calibrations); ``summary`` and ``junit`` serve batch runs.
 :func:`write_outputs` writes a run's files, each atomically (roamcal.fsutil).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -19,28 +26,86 @@ CALIBRATION_FILE = "calibration.yaml"
 TRAJECTORY_FILE = "trajectory.csv"
 RESIDUALS_FILE = "residuals.json"
 CONFIG_USED_FILE = "config.used.yaml"
-OUTPUT_FILES = (CALIBRATION_FILE, TRAJECTORY_FILE, RESIDUALS_FILE, CONFIG_USED_FILE)
+TUM_FILE = "trajectory.tum"
+KML_FILE = "trajectory.kml"
+GEOJSON_FILE = "trajectory.geojson"
+RESIDUALS_CSV_FILE = "residuals.csv"
+PLOTDATA_FILE = "plotdata.npz"
+REPORT_FILE = "report.html"
+OUTPUT_FILES = (CALIBRATION_FILE, TRAJECTORY_FILE, RESIDUALS_FILE, CONFIG_USED_FILE, TUM_FILE,
+                KML_FILE, GEOJSON_FILE, RESIDUALS_CSV_FILE, PLOTDATA_FILE, REPORT_FILE)
+_STAGE_PREFIX = ".roamcal-stage-"
+
+
+def _clear_debris(out: Path) -> None:
+    """Remove what a killed earlier run left: staging folders and atomic-write temporaries."""
+    for path in out.glob(f"{_STAGE_PREFIX}*"):
+        shutil.rmtree(path, ignore_errors=True)
+    for name in OUTPUT_FILES:
+        for tmp in out.glob(f".{name}.*.tmp"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[str | Path],
+               stream: MeasurementStream | None) -> list[str]:
+    """Write every output file into the staging folder; return their names, calibration last."""
+    from roamcal.report import (
+        calibration,
+        geojson,
+        html,
+        kml,
+        plotdata,
+        residuals,
+        residuals_csv,
+        trajectory,
+        tum,
+    )
+
+    trajectory.write_trajectory(stage / TRAJECTORY_FILE, solution.trajectory)
+    tum.write_tum(stage / TUM_FILE, solution.trajectory)
+    fixes = (plotdata.gnss_fixes(stream, solution, solution.datum) if stream is not None
+             else {})
+    kml.write_kml(stage / KML_FILE, solution.trajectory, fixes)
+    geojson.write_geojson(stage / GEOJSON_FILE, solution.trajectory, fixes)
+    residuals.write_residuals(stage / RESIDUALS_FILE, solution)
+    residuals_csv.write_residuals_csv(stage / RESIDUALS_CSV_FILE, solution)
+    plotdata.write_plotdata(stage / PLOTDATA_FILE, plotdata.plot_data(solution, stream))
+    atomic_write_text(stage / CONFIG_USED_FILE, dump_config(config))
+    calibration.write_calibration(stage / CALIBRATION_FILE, solution, config=config,
+                                  logs=logs, stream=stream)
+    html.write_report(stage)
+    names = [n for n in OUTPUT_FILES if (stage / n).exists() and n != CALIBRATION_FILE]
+    return [*names, CALIBRATION_FILE]
 
 
 def write_outputs(out_dir: str | Path, solution: Solution, config: Config,
                   logs: Sequence[str | Path] = (),
                   stream: MeasurementStream | None = None) -> list[Path]:
-    """Write calibration.yaml, trajectory.csv, residuals.json and config.used.yaml; list them."""
-    from roamcal.report import calibration, residuals, trajectory
+    """Write the run's output files (OUTPUT_FILES, those that apply); list them.
 
+    All files are first written into a hidden staging folder inside ``out_dir``, then renamed
+    into place one by one, calibration.yaml last: a run that fails while writing leaves the
+    folder as it was, and an earlier run's file that this run does not make (e.g. the KML of
+    a vehicle run, replaced by an attitude-only one) is removed, so two runs never mix.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [
-        trajectory.write_trajectory(out / TRAJECTORY_FILE, solution.trajectory),
-        residuals.write_residuals(out / RESIDUALS_FILE, solution),
-    ]
-    atomic_write_text(out / CONFIG_USED_FILE, dump_config(config))
-    paths.append(out / CONFIG_USED_FILE)
-    # calibration.yaml last: its presence marks a finished run
-    paths.append(calibration.write_calibration(out / CALIBRATION_FILE, solution, config=config,
-                                               logs=logs, stream=stream))
-    return paths
+    _clear_debris(out)
+    stage = Path(tempfile.mkdtemp(prefix=_STAGE_PREFIX, dir=out))
+    try:
+        names = _write_all(stage, solution, config, logs, stream)
+        for name in OUTPUT_FILES:
+            if name not in names:
+                with contextlib.suppress(FileNotFoundError, IsADirectoryError):
+                    (out / name).unlink()
+        for name in names:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return [out / n for n in names]
 
 
-__all__ = ["CALIBRATION_FILE", "CONFIG_USED_FILE", "OUTPUT_FILES", "RESIDUALS_FILE",
-           "TRAJECTORY_FILE", "write_outputs"]
+__all__ = ["CALIBRATION_FILE", "CONFIG_USED_FILE", "GEOJSON_FILE", "KML_FILE", "OUTPUT_FILES",
+           "PLOTDATA_FILE", "REPORT_FILE", "RESIDUALS_CSV_FILE", "RESIDUALS_FILE",
+           "TRAJECTORY_FILE", "TUM_FILE", "write_outputs"]

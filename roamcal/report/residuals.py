@@ -98,3 +98,63 @@ def write_residuals(path: str | Path, solution: Solution) -> Path:
     """Write residuals.json atomically; return its path."""
     atomic_write_text(path, json.dumps(residuals_doc(solution), indent=2) + "\n")
     return Path(path)
+
+
+#: Whitened RMS outside [LOOSE, TIGHT] earns a hint: 1.0 means the noise setting fits.
+NOISE_TIGHT, NOISE_LOOSE = 2.0, 0.5
+
+
+def noise_hint(whitened_rms: float | None) -> str:
+    """Return a hint when the whitened RMS says the noise sigma is clearly too tight or loose."""
+    if whitened_rms is None or not math.isfinite(whitened_rms):
+        return ""
+    if whitened_rms > NOISE_TIGHT:
+        return f"noise too tight: residuals are {whitened_rms:.1f}x the sigma (raise it)"
+    if whitened_rms < NOISE_LOOSE:
+        return f"noise too loose: residuals are {whitened_rms:.2f}x the sigma (lower it)"
+    return ""
+
+
+def stat_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """Return one row per sensor component of a residuals.json document, with its hint."""
+    rows = []
+    for name, s in (doc.get("sensors") or {}).items():
+        for comp, c in (s.get("components") or {}).items():
+            rows.append({"sensor": name, "component": comp, "unit": c.get("unit", ""),
+                         "count": c.get("count"), "mean": c.get("mean"), "rms": c.get("rms"),
+                         "whitened_rms": c.get("whitened_rms"), "p50": c.get("p50"),
+                         "p95": c.get("p95"), "max": c.get("max"),
+                         "downweighted": s.get("downweighted", 0),
+                         "hint": noise_hint(c.get("whitened_rms"))})
+    return rows
+
+
+def _g(x: Any) -> str:
+    return "" if x is None else f"{x:.3g}"
+
+
+def terminal_table(doc: dict[str, Any]) -> Any:
+    """Build a rich table of residual statistics per sensor and component, with noise hints."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title="residuals (prediction − reading; whitened RMS 1.0 = noise fits)",
+                  title_justify="left", pad_edge=False)
+    for col in ("sensor.component", "unit", "count", "mean", "RMS", "wRMS", "p50", "p95", "max",
+                "down-w.", "hint"):
+        table.add_column(col, overflow="fold",
+                         justify="right" if col not in ("sensor.component", "unit", "hint")
+                         else "left")
+    last = None
+    for r in stat_rows(doc):
+        wrms = r["whitened_rms"]
+        w = _g(wrms)
+        if r["hint"]:
+            w = f"[yellow]{w}[/]"
+        table.add_row(escape(f"{r['sensor']}.{r['component']}"), escape(r["unit"]),
+                      str(r["count"]), _g(r["mean"]), _g(r["rms"]), w, _g(r["p50"]),
+                      _g(r["p95"]), _g(r["max"]),
+                      str(r["downweighted"]) if r["sensor"] != last else "",
+                      escape(r["hint"]))
+        last = r["sensor"]
+    return table
