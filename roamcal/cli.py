@@ -249,6 +249,68 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     console.print(verdict, markup=False)
 
 
+@cli.command("track")
+@LOGS
+@click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
+              required=True, help="calibration.yaml from roamcal calibrate (held fixed).")
+@CONFIG
+@click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
+              help="Folder for trajectory.csv/.tum/.kml, residuals.json, track.json "
+                   "[default: ./roamcal_out/<log-stem>-track].")
+@click.option("--refine", is_flag=True,
+              help="Let the calibration move, starting from the file's values.")
+@click.option("--mode", type=click.Choice(["batch", "fixed-lag"]), default="batch",
+              show_default=True, help="Batch smoothing, or a fixed-lag replay as a real-time "
+                                      "tracker would run.")
+@click.option("--lag", "lag_s", type=click.FloatRange(min=0, min_open=True), default=5.0,
+              show_default=True, help="Fixed-lag window, seconds.")
+@click.option("--smoother", type=click.Choice(["incremental", "batch"]), default="incremental",
+              show_default=True, help="GTSAM's IncrementalFixedLagSmoother (iSAM2) or "
+                                      "BatchFixedLagSmoother.")
+@click.option("--drop-gnss", "drop", multiple=True, metavar="T0:T1",
+              help="Cut GNSS fixes from T0 to T1 seconds after the log start (simulate an "
+                   "outage; the report gives the drift against them); repeat for several.")
+@click.option("--force", is_flag=True, help="Write into a folder holding a calibrate run.")
+def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path | None,
+              out_dir: Path | None, refine: bool, mode: str, lag_s: float, smoother: str,
+              drop: tuple[str, ...], force: bool) -> None:
+    """Rebuild the trajectory of a drive with a known calibration.
+
+    Without --config, the config.used.yaml beside the calibration is used (else ROS topics are
+    mapped by message type). Writes trajectory.csv, trajectory.tum (evo), trajectory.kml,
+    residuals.json and track.json (GNSS gaps and drift; fixed-lag latency and departure from
+    the batch track); fixed-lag mode adds trajectory_causal.csv/.tum.
+    """
+    from roamcal import track as tk
+
+    options = tk.TrackOptions(mode=tk.TrackMode(mode), refine=refine, lag_s=lag_s,
+                              smoother=smoother, drop_gnss=tk.parse_windows(drop))
+    config = tk.load_tracking_config(calibration_path, config_path)
+    first = logs[0]
+    out = out_dir if out_dir is not None else (
+        Path("roamcal_out") / f"{first.name if first.is_dir() else first.stem}-track")
+    if (out / "calibration.yaml").exists() and not force:
+        raise tk.TrackError(f"{out} holds a calibrate run (calibration.yaml): its "
+                            f"trajectory.csv would be replaced; pass another --out, or --force")
+    with err_console.status("tracking", spinner="dots") if err_console.is_terminal else \
+            _nullcontext():
+        result = tk.track(logs, calibration_path, config, options, out)
+    for key in result.skipped:
+        err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter of "
+                          f"this config; ignored", markup=False, soft_wrap=True)
+    for line in tk.summary_lines(result):
+        console.print(line, markup=False, soft_wrap=True)
+    console.print(f"wrote {', '.join(str(f) for f in result.files)}", markup=False,
+                  soft_wrap=True)
+
+
+def _nullcontext():
+    """Return a do-nothing context manager."""
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
 def main() -> None:
     """Entry point: run the CLI, turning known errors into one line and an exit code."""
     debug = "--debug" in sys.argv[1:]

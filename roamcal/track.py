@@ -1,0 +1,613 @@
+"""Track a log with a known calibration: batch smoothing, GNSS outages and their drift.
+
+``roamcal track`` runs the calibrate graph with the calibration held fixed: the config's
+``estimate:`` lists are emptied and its ``params`` set from calibration.yaml, so only the states
+move — poses, velocities and the IMU biases, which stay time-varying (a random walk per
+keyframe, started at the calibration's value). ``refine`` keeps the estimate lists, so the
+calibration moves from the file's values.
+
+GNSS outages (real gaps, or windows cut with ``drop_gnss``) are bridged by dead reckoning on the
+calibrated odometry and IMU; per gap the report gives its length, the distance driven and, for
+cut windows, the error against the fixes that were held out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+import gtsam
+import numpy as np
+import pandas as pd
+from gtsam.symbol_shorthand import X
+
+from roamcal import graph as gr
+from roamcal import init as initmod
+from roamcal import solve as sv
+from roamcal.config import Config, Datum, load_config
+from roamcal.errors import RoamcalError, SolveError
+from roamcal.models import SPECS
+from roamcal.solution import Solution, SolverSummary
+from roamcal.stream import MeasurementStream, SensorData, SensorKind
+
+Progress = Callable[[str, float | None], None]
+
+#: IMU parameters that are states, not calibration: still estimated when the calibration is fixed.
+STATE_PARAMS = ("gyro_bias", "accel_bias")
+#: A GNSS gap is reported when fixes stop for longer than this many median periods (and > 1 s).
+GAP_PERIODS = 5.0
+SIGMA_MAX_KEYFRAMES = 20000  # position sigmas (marginals) are skipped on longer tracks
+
+
+class TrackError(RoamcalError):
+    """The log, config and calibration do not fit together for tracking."""
+
+
+class TrackMode(StrEnum):
+    """How the trajectory is estimated."""
+
+    BATCH = "batch"
+    FIXED_LAG = "fixed-lag"
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """What ``roamcal track`` does beyond the config: mode, lag, refinement, cut GNSS windows."""
+
+    mode: TrackMode = TrackMode.BATCH
+    refine: bool = False
+    lag_s: float = 5.0
+    smoother: str = "incremental"  # incremental | batch (GTSAM's fixed-lag smoothers)
+    drop_gnss: tuple[tuple[float, float], ...] = ()  # seconds from the log start
+    sigmas: bool = True
+
+
+@dataclass
+class GapReport:
+    """One GNSS gap: when, how long, how far driven, and how far the track drifted in it.
+
+    Times are seconds from the log start. ``held_out`` counts the fixes cut from the window
+    (``drop_gnss``); the errors are horizontal, antenna position against those fixes. For real
+    gaps nothing is known inside, and only the track's own sigma says how uncertain it is.
+    """
+
+    sensor: str
+    t0_s: float
+    t1_s: float
+    duration_s: float
+    distance_m: float
+    cut: bool
+    held_out: int = 0
+    rms_m: float | None = None
+    max_m: float | None = None
+    end_m: float | None = None
+    drift_pct: float | None = None
+    max_sigma_m: float | None = None
+    causal_end_m: float | None = None  # fixed-lag: causal error at the gap's last held-out fix
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the report as plain JSON values (None for unknowns)."""
+        out: dict[str, Any] = {}
+        for k, v in self.__dict__.items():
+            if isinstance(v, float):
+                out[k] = round(v, 4) if math.isfinite(v) else None
+            else:
+                out[k] = v
+        return out
+
+
+@dataclass
+class TrackResult:
+    """What a track run produced: the trajectory solution, gaps, and the fixed-lag replay."""
+
+    solution: Solution
+    config: Config
+    stream: MeasurementStream
+    options: TrackOptions
+    gaps: list[GapReport] = field(default_factory=list)
+    held_out: dict[str, SensorData] = field(default_factory=dict)
+    fixed_lag: Any = None  # roamcal.fixedlag.FixedLagResult in fixed-lag mode
+    batch: Solution | None = None  # the batch track (fixed-lag mode compares against it)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    out_dir: Path | None = None
+    files: list[Path] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def parse_windows(texts: Sequence[str]) -> tuple[tuple[float, float], ...]:
+    """Parse ``T0:T1`` windows (seconds from the log start); TrackError naming a bad one."""
+    out = []
+    for text in texts:
+        parts = str(text).split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            t0, t1 = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise TrackError(f"--drop-gnss {text!r}: expected T0:T1 in seconds from the log "
+                             f"start, e.g. 120:150") from None
+        if not (math.isfinite(t0) and math.isfinite(t1)) or t0 < 0 or t1 <= t0:
+            raise TrackError(f"--drop-gnss {text!r}: expected 0 <= T0 < T1 (seconds from the "
+                             f"log start)")
+        out.append((t0, t1))
+    return tuple(sorted(out))
+
+
+def default_config_path(calibration: str | Path) -> Path | None:
+    """Return the config.used.yaml that calibrate wrote beside a calibration.yaml, if any."""
+    p = Path(calibration).with_name("config.used.yaml")
+    return p if p.is_file() else None
+
+
+def check_match(config: Config, doc: dict[str, Any], where: str, refine: bool = False) -> None:
+    """Check that the config's sensors and the calibration's are the same ones (TrackError).
+
+    A sensor of the calibration that the config lacks, a sensor of the config (with
+    parameters) that the calibration lacks, or one whose kind differs, is an error naming it.
+    With ``refine`` a new sensor is allowed: it starts from the config's values.
+    """
+    cal = {n: e for n, e in doc.get("sensors", {}).items() if isinstance(e, dict)}
+    shared = [n for n in config.sensors if n in cal]
+    if not shared:
+        raise TrackError(
+            f"{where}: the calibration's sensors ({', '.join(cal) or 'none'}) share none with "
+            f"the log's config ({', '.join(config.sensors)}): was it made for another vehicle? "
+            f"Pass --config with the calibrated sensors' names")
+    for name in shared:
+        kind = cal[name].get("kind")
+        if kind is not None and kind != config.sensors[name].kind.value:
+            raise TrackError(f"{where}: sensor {name!r} is {kind} in the calibration but "
+                             f"{config.sensors[name].kind.value} in the config: fix its kind")
+    missing = [n for n in cal if n not in config.sensors]
+    if missing:
+        raise TrackError(
+            f"{where}: calibrated sensor(s) {', '.join(missing)} are not in the config for "
+            f"this log; add them (with their topic/file) or pass a --config naming the sensors "
+            f"this log has, leaving out those it lacks")
+    new = [n for n, c in config.sensors.items()
+           if n not in cal and SPECS[c.kind].params and not refine]
+    if new:
+        labels = ", ".join(f"{n} ({config.sensors[n].kind.value}, "
+                           f"{config.sensors[n].source_label})" for n in new)
+        raise TrackError(
+            f"{where}: sensor(s) {labels} are not in the calibration: calibrate them first "
+            f"(roamcal calibrate), pass --refine to estimate them from the config's values, or "
+            f"drop them from the config")
+
+
+def tracking_config(config: Config, calibration: dict[str, Any] | str | Path, *,
+                    refine: bool = False) -> tuple[Config, list[str]]:
+    """Return the config with the calibration's values, estimating only states unless refining.
+
+    Returns the config and the calibration entries it skipped (``sensor.param``).
+    """
+    from roamcal.report.calibration import load_calibration, merge_calibration
+
+    doc = calibration if isinstance(calibration, dict) else load_calibration(calibration)
+    where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
+    check_match(config, doc, where, refine)
+    merged, skipped = merge_calibration(config, doc)
+    datum = doc.get("datum")
+    if merged.datum is None and isinstance(datum, dict) and \
+            all(isinstance(datum.get(k), int | float) for k in ("lat", "lon", "alt")):
+        merged = replace(merged, datum=Datum(float(datum["lat"]), float(datum["lon"]),
+                                             float(datum["alt"])))
+    if refine:
+        return merged, skipped
+    sensors = {}
+    for name, sc in merged.sensors.items():
+        keep = tuple(p for p in STATE_PARAMS if sc.kind == SensorKind.IMU)
+        sensors[name] = replace(sc, estimate=keep)
+    return replace(merged, sensors=sensors), skipped
+
+
+def load_tracking_config(calibration: str | Path, config_path: str | Path | None
+                         ) -> Config | None:
+    """Return the config named, else the calibration's config.used.yaml, else None (auto)."""
+    path = Path(config_path) if config_path is not None else default_config_path(calibration)
+    return load_config(path) if path is not None else None
+
+
+# ----------------------------------------------------------------------------- GNSS windows
+
+
+def drop_gnss(stream: MeasurementStream, windows: Sequence[tuple[float, float]]
+              ) -> tuple[MeasurementStream, dict[str, SensorData]]:
+    """Return the stream without GNSS fixes inside the windows, and the fixes held out."""
+    if not windows:
+        return stream, {}
+    t0 = stream.t0_ns
+    out = MeasurementStream()
+    held: dict[str, SensorData] = {}
+    for name, data in stream.items():
+        if data.kind != SensorKind.GNSS:
+            out.sensors[name] = data
+            continue
+        rel = (data.t_ns - t0) * 1e-9
+        cut = np.zeros(len(data), bool)
+        for a, b in windows:
+            cut |= (rel >= a) & (rel < b)
+        keep = SensorData(name, data.kind, data.table[~cut].reset_index(drop=True), data.source,
+                          data.drops, list(data.warnings), dict(data.units))
+        out.sensors[name] = keep
+        held[name] = SensorData(name, data.kind, data.table[cut].reset_index(drop=True),
+                                data.source, units=dict(data.units))
+    span = (stream.t1_ns - t0) * 1e-9
+    for a, _b in windows:
+        if a >= span:
+            raise TrackError(f"--drop-gnss {a:g}:{_b:g}: the log lasts only {span:.1f} s")
+    return out, held
+
+
+def gnss_gaps(t_s: np.ndarray, windows: Sequence[tuple[float, float]], t_log0: float
+              ) -> list[tuple[float, float, bool]]:
+    """Return GNSS gaps (t0, t1, cut) in seconds since ``t_log0``: cut windows and real gaps."""
+    rel = np.asarray(t_s, float) - t_log0
+    out: list[tuple[float, float, bool]] = []
+    if len(rel) >= 2:
+        d = np.diff(rel)
+        limit = max(1.0, GAP_PERIODS * float(np.median(d)))
+        for i in np.flatnonzero(d > limit):
+            a, b = float(rel[i]), float(rel[i + 1])
+            if not any(w0 - limit <= a and b <= w1 + limit for w0, w1 in windows):
+                out.append((a, b, False))
+    out.extend((float(a), float(b), True) for a, b in windows)
+    return sorted(out)
+
+
+# ----------------------------------------------------------------------------- batch
+
+
+@dataclass
+class BatchTrack:
+    """The solved batch graph, kept so fixed-lag runs and residuals can reuse it."""
+
+    vg: gr.VehicleGraph
+    values: gtsam.Values
+    solution: Solution
+
+
+def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
+                     values: gtsam.Values) -> np.ndarray | None:
+    """Return per-keyframe ENU position sigmas (N, 3) from the final linear system."""
+    n = vg.n_keyframes
+    if n > SIGMA_MAX_KEYFRAMES:
+        return None
+    try:
+        tree = linear.eliminateMultifrontal(vg.ordering)
+    except RuntimeError:
+        return None
+    rot, _ = sv._poses(values)
+    sig = np.empty((n, 3))
+    for k in range(n):
+        c = tree.marginalCovariance(X(k))[3:, 3:]
+        sig[k] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
+    return sig
+
+
+def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = True,
+                progress: Progress | None = None) -> BatchTrack:
+    """Solve the vehicle graph over the whole log; return the graph, values and solution.
+
+    The same steps as :func:`roamcal.solve.calibrate` (its building blocks are reused), plus
+    position sigmas per keyframe from the final linear system.
+    """
+    tic = time.perf_counter()
+    step = progress or (lambda stage, frac: None)
+    step("prepare", 0.0)
+    inp = gr.prepare(stream, config)
+    initmod.check_mounting(inp)
+    guess = initmod.initial_guess(inp)
+    step("build", 0.0)
+    vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    step("solve", 0.0)
+    res = sv.levenberg_marquardt(vg, config.solver.max_iterations,
+                                 config.solver.relative_tolerance, step)
+    step("marginals", 0.0)
+    try:
+        cov, labels, joint = sv._covariances(vg, res.linear)
+    except RuntimeError as e:
+        raise sv._explain(e, vg) from None
+    bias = sv._bias_series(vg, res.values)
+    params = sv._params(vg, res.values, bias, cov, guess.mounting_sigma, config)
+    residuals = sv._gnss_residuals(vg, res.values)
+    residuals.update(sv._twist_residuals(vg, res.values))
+    residuals[inp.imu.name] = sv._imu_residuals(vg, res.values)
+    traj = sv._trajectory(vg, res.values, None)
+    traj.insert(1, "t_ns", inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64))
+    if sigmas:
+        sig = _position_sigmas(vg, res.linear, res.values)
+        if sig is not None:
+            traj["sigma_x"], traj["sigma_y"], traj["sigma_z"] = sig.T
+    notes = list(inp.notes)
+    notes.extend(sv._observability_notes([p for p in params if p.estimated]))
+    estimated = {p.key for p in params if p.estimated}
+    summary = SolverSummary(res.iterations, res.initial_error, res.final_error,
+                            time.perf_counter() - tic, res.converged, vg.n_keyframes,
+                            int(vg.nonlinear.size()) + vg.n_keyframes - 1,
+                            "LevenbergMarquardt batch track (calibration "
+                            f"{'refined' if estimated - _state_keys(config) else 'fixed'})")
+    sol = Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
+                   datum=inp.datum, bias_series=bias, notes=notes,
+                   correlations=sv._correlations(labels, joint, estimated),
+                   extras={"keyframes": vg.n_keyframes})
+    step("done", 1.0)
+    return BatchTrack(vg, res.values, sol)
+
+
+def _state_keys(config: Config) -> set[str]:
+    """Return ``imu.gyro_bias`` etc.: estimated keys that are states, not calibration."""
+    return {f"{n}.{p}" for n, c in config.sensors.items() if c.kind == SensorKind.IMU
+            for p in STATE_PARAMS}
+
+
+# ----------------------------------------------------------------------------- drift
+
+
+def antenna_positions(traj: pd.DataFrame, lever: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Return the antenna's ENU position at times ``t_s`` (trajectory interpolated, SLERP-free)."""
+    t = traj["t"].to_numpy(float)
+    pos = np.column_stack([np.interp(t_s, t, traj[a].to_numpy(float)) for a in "xyz"])
+    q = np.column_stack([np.interp(t_s, t, traj[a].to_numpy(float))
+                         for a in ("qw", "qx", "qy", "qz")])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    rot = np.empty((len(q), 3, 3))
+    rot[:, 0] = np.column_stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)])
+    rot[:, 1] = np.column_stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])
+    rot[:, 2] = np.column_stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+    return pos + rot @ np.asarray(lever, float)
+
+
+def drift_report(solution: Solution, stream: MeasurementStream,
+                 held: dict[str, SensorData], windows: Sequence[tuple[float, float]],
+                 causal: pd.DataFrame | None = None) -> list[GapReport]:
+    """Return one :class:`GapReport` per GNSS gap of the tracked stream."""
+    traj = solution.trajectory
+    t0_log = stream.t0_ns * 1e-9
+    t = traj["t"].to_numpy(float)
+    xy = traj[["x", "y"]].to_numpy(float)
+    seg = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+    out = []
+    for data in stream.of_kind(SensorKind.GNSS):
+        lever = solution.param(data.name, "lever_arm").value
+        for a, b, cut in gnss_gaps(data.t_s, windows if data.name in held else (), t0_log):
+            ta, tb = t0_log + a, t0_log + b
+            dist = float(np.interp(tb, t, seg) - np.interp(ta, t, seg))
+            rep = GapReport(data.name, a, b, b - a, dist, cut)
+            inside = (t >= ta) & (t <= tb)
+            if "sigma_x" in traj.columns and inside.any():
+                s = np.hypot(traj["sigma_x"].to_numpy(float), traj["sigma_y"].to_numpy(float))
+                rep.max_sigma_m = float(np.max(s[inside]))
+            h = held.get(data.name)
+            if cut and h is not None and len(h):
+                sel = (h.t_s >= ta) & (h.t_s < tb) & (h.t_s >= t[0]) & (h.t_s <= t[-1])
+                if sel.any():
+                    enu = gr.gnss_enu(SensorData(data.name, h.kind, h.table[sel], h.source),
+                                      solution.datum)
+                    ts = h.t_s[sel]
+                    err = np.hypot(*(antenna_positions(traj, lever, ts)[:, :2]
+                                     - enu[:, :2]).T)
+                    rep.held_out = int(sel.sum())
+                    rep.rms_m = float(np.sqrt(np.mean(err ** 2)))
+                    rep.max_m = float(err.max())
+                    rep.end_m = float(err[-1])
+                    rep.drift_pct = 100.0 * rep.max_m / dist if dist > 1.0 else None
+                    if causal is not None:
+                        ce = np.hypot(*(antenna_positions(causal, lever, ts[-1:])[:, :2]
+                                        - enu[-1:, :2]).T)
+                        rep.causal_end_m = float(ce[0])
+            out.append(rep)
+    return out
+
+
+# ----------------------------------------------------------------------------- outputs
+
+TRACK_FILES = ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
+               "track.json", "config.used.yaml", "trajectory_causal.csv", "trajectory_causal.tum")
+
+
+def report_doc(result: TrackResult) -> dict[str, Any]:
+    """Return track.json: mode, solver, GNSS gaps with their drift, fixed-lag latency/departure."""
+    from roamcal import __version__
+    from roamcal.report.calibration import plain
+
+    sol = result.solution
+    s = sol.solver
+    doc: dict[str, Any] = {
+        "roamcal_version": __version__,
+        "mode": result.options.mode.value,
+        "calibration": "refined" if result.options.refine else "fixed",
+        "keyframes": int(s.n_keyframes),
+        "span_s": float(sol.trajectory["t"].iloc[-1] - sol.trajectory["t"].iloc[0]),
+        "solver": {"method": s.method, "iterations": int(s.iterations),
+                   "converged": bool(s.converged), "seconds": round(float(s.seconds), 3)},
+        "drop_gnss": [list(w) for w in result.options.drop_gnss],
+        "gnss_gaps": [g.as_dict() for g in result.gaps],
+        "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+        "notes": list(sol.notes),
+        "skipped_calibration_entries": list(result.skipped),
+    }
+    if result.options.refine:
+        doc["refined"] = {p.key: {"value": plain(p.value), "sigma": plain(p.sigma)}
+                          for p in sol.params if p.estimated}
+    fl = result.fixed_lag
+    if fl is not None:
+        doc["fixed_lag"] = {"smoother": fl.smoother, "lag_s": fl.lag_s,
+                            "latency_ms": {k: round(v, 3) if isinstance(v, float) else v
+                                           for k, v in fl.latency_stats().items()},
+                            "departure_from_batch_m": {k: round(v, 4)
+                                                       for k, v in fl.departure.items()}}
+    return doc
+
+
+def summary_lines(result: TrackResult) -> list[str]:
+    """Return the lines ``roamcal track`` prints: solve, gaps and drift, fixed-lag figures."""
+    sol = result.solution
+    traj = sol.trajectory
+    span = float(traj["t"].iloc[-1] - traj["t"].iloc[0])
+    xy = traj[["x", "y"]].to_numpy(float)
+    dist = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+    b = result.batch.solver if result.batch is not None else sol.solver
+    lines = [f"{result.options.mode.value} track: {len(traj)} keyframes over {span:.1f} s, "
+             f"{dist:.0f} m driven; calibration "
+             f"{'refined' if result.options.refine else 'fixed'}; batch solve "
+             f"{b.iterations} iterations, {'converged' if b.converged else 'NOT converged'} "
+             f"in {b.seconds:.2f} s"]
+    for g in result.gaps:
+        what = "cut" if g.cut else "gap"
+        line = (f"GNSS {what} {g.sensor} {g.t0_s:.1f}-{g.t1_s:.1f} s ({g.duration_s:.1f} s, "
+                f"{g.distance_m:.0f} m driven)")
+        if g.rms_m is not None:
+            line += (f": vs {g.held_out} held-out fixes rms {g.rms_m:.2f} m, max {g.max_m:.2f} m"
+                     f", at the end {g.end_m:.2f} m")
+            if g.drift_pct is not None:
+                line += f" ({g.drift_pct:.2f} % of distance)"
+            if g.causal_end_m is not None:
+                line += f"; causal at the end {g.causal_end_m:.2f} m"
+        elif g.max_sigma_m is not None:
+            line += f": position sigma up to {g.max_sigma_m:.2f} m"
+        lines.append(line)
+    fl = result.fixed_lag
+    if fl is not None:
+        lat = fl.latency_stats()
+        d = fl.departure
+        lines.append(f"fixed-lag ({fl.smoother}, lag {fl.lag_s:g} s): {lat['updates']} updates,"
+                     f" latency p50 {lat['p50_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, max "
+                     f"{lat['max_ms']:.2f} ms")
+        if d:
+            lines.append(f"departure from the batch track: causal rms {d['causal_rms_m']:.3f} m"
+                         f" (max {d['causal_max_m']:.2f} m), smoothed rms "
+                         f"{d['smoothed_rms_m']:.3f} m (max {d['smoothed_max_m']:.2f} m)")
+    lines.extend(f"note: {n}" for n in sol.notes)
+    return lines
+
+
+def write_outputs(out_dir: str | Path, result: TrackResult) -> list[Path]:
+    """Write the track's files into ``out_dir`` (each atomically); return their paths.
+
+    trajectory.csv/.tum/.kml hold the smoothed track (batch, or the fixed-lag smoother's final
+    estimates); in fixed-lag mode trajectory_causal.csv/.tum hold what was known at each instant.
+    """
+    import json
+
+    from roamcal.config import dump_config
+    from roamcal.fsutil import atomic_write_text
+    from roamcal.report import kml, residuals, trajectory, tum
+    from roamcal.report.plotdata import gnss_fixes
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise TrackError(f"{out}: exists and is not a folder; pass another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    sol = result.solution
+    paths = [trajectory.write_trajectory(out / "trajectory.csv", sol.trajectory),
+             tum.write_tum(out / "trajectory.tum", sol.trajectory)]
+    k = kml.write_kml(out / "trajectory.kml", sol.trajectory,
+                      gnss_fixes(result.stream, sol, sol.datum))
+    if k is not None:
+        paths.append(k)
+    paths.append(residuals.write_residuals(out / "residuals.json", sol))
+    if result.fixed_lag is not None:
+        causal = result.fixed_lag.causal
+        paths.append(trajectory.write_trajectory(out / "trajectory_causal.csv", causal))
+        paths.append(tum.write_tum(out / "trajectory_causal.tum", causal))
+    else:
+        for name in ("trajectory_causal.csv", "trajectory_causal.tum"):
+            (out / name).unlink(missing_ok=True)
+    atomic_write_text(out / "config.used.yaml", dump_config(result.config))
+    paths.append(out / "config.used.yaml")
+    atomic_write_text(out / "track.json", json.dumps(report_doc(result), indent=2) + "\n")
+    paths.append(out / "track.json")
+    return paths
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def track_stream(stream: MeasurementStream, config: Config, options: TrackOptions = TrackOptions(),
+                 progress: Progress | None = None) -> TrackResult:
+    """Track a stream whose config already holds the calibration (see :func:`tracking_config`)."""
+    if not stream.of_kind(SensorKind.GNSS) and not stream.of_kind(SensorKind.POSE):
+        raise SolveError("the log has no GNSS or pose sensor: tracking needs a position source")
+    seconds: dict[str, float] = {}
+    cut, held = drop_gnss(stream, options.drop_gnss)
+    for name, d in cut.items():
+        if d.kind == SensorKind.GNSS and len(d) < 5:
+            raise TrackError(f"--drop-gnss leaves GNSS sensor {name!r} with {len(d)} fixes: "
+                             f"keep some fixes before and after the cut")
+    tic = time.perf_counter()
+    bt = batch_track(cut, config, sigmas=options.sigmas, progress=progress)
+    seconds["batch"] = time.perf_counter() - tic
+    result = TrackResult(solution=bt.solution, config=config, stream=cut, options=options,
+                         held_out=held, batch=bt.solution, seconds=seconds)
+    causal = None
+    if options.mode == TrackMode.FIXED_LAG:
+        from roamcal import fixedlag
+
+        vg = bt.vg
+        if options.refine:  # the calibration moved in batch: replay with the refined values
+            from roamcal.report.calibration import calibration_doc
+
+            fixed, _ = tracking_config(config, calibration_doc(bt.solution, config=config))
+            inp = gr.prepare(cut, fixed)
+            initmod.check_mounting(inp)
+            guess = initmod.initial_guess(inp)
+            vg = gr.build(inp, fixed, guess.rot, guess.pos, guess.vel, guess.gyro_bias,
+                          guess.accel_bias)
+        tic = time.perf_counter()
+        fl = fixedlag.replay(vg, lag_s=options.lag_s, smoother=options.smoother,
+                             batch=bt.solution.trajectory, progress=progress,
+                             sigmas=options.sigmas)
+        seconds["fixed_lag"] = time.perf_counter() - tic
+        result.fixed_lag = fl
+        result.solution = fixedlag.as_solution(fl, vg, bt.solution)
+        causal = fl.causal
+    result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal)
+    return result
+
+
+def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | None = None,
+          options: TrackOptions = TrackOptions(), out_dir: str | Path | None = None, *,
+          progress: Progress | None = None) -> TrackResult:
+    """Read the logs, apply the calibration, track, and write the outputs if ``out_dir``."""
+    from roamcal.errors import LogReadError
+    from roamcal.io import load_stream
+    from roamcal.report.calibration import load_calibration
+
+    if not logs:
+        raise RoamcalError("no log given")
+    doc = load_calibration(calibration)
+    tic = time.perf_counter()
+    if config is not None:
+        check_match(config, doc, str(calibration), options.refine)
+    try:
+        stream = load_stream(list(logs), config)
+    except LogReadError as err:
+        if config is None or "no data for configured sensor" not in str(err):
+            raise
+        raise TrackError(f"{err}; if this log lacks them, pass a --config without those "
+                         f"sensors") from None
+    if config is None:
+        from roamcal.pipeline import config_from_stream
+
+        config = config_from_stream(stream)
+    cfg, skipped = tracking_config(config, doc, refine=options.refine)
+    load_s = time.perf_counter() - tic
+    result = track_stream(stream, cfg, options, progress)
+    result.skipped = skipped
+    result.seconds["load"] = load_s
+    if out_dir is not None:
+        tic = time.perf_counter()
+        result.out_dir = Path(out_dir)
+        result.files = write_outputs(out_dir, result)
+        result.seconds["write"] = time.perf_counter() - tic
+    return result
