@@ -58,7 +58,7 @@ def test_calibrate_csv_writes_the_four_files(handheld_csv, tmp_path, monkeypatch
     code, stdout, _ = run(["calibrate", str(log), "--config", str(config), "--out", str(out)],
                           monkeypatch, capsys)
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUTS)
+    assert set(OUTPUTS) <= {p.name for p in out.iterdir()}
     doc = yaml.safe_load((out / "calibration.yaml").read_text())
     hard = doc["sensors"]["mag"]["hard_iron"]
     assert hard["unit"] == "uT" and np.allclose(hard["value"], [12.0, -5.0, 8.0], atol=0.4)

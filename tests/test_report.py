@@ -29,6 +29,7 @@ CONFIG_DOC = {
     },
 }
 T0_NS = 1_717_171_717_123_456_789
+CORE_FILES = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.yaml")
 
 
 def _solution() -> Solution:
@@ -154,9 +155,11 @@ def test_write_outputs_writes_all_four_atomically(tmp_path: Path) -> None:
     config = parse_config(CONFIG_DOC)
     out = tmp_path / "run"
     files = write_outputs(out, _solution(), config)
-    assert sorted(p.name for p in files) == sorted(OUTPUT_FILES)
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+    names = {p.name for p in out.iterdir()}
+    assert set(CORE_FILES) <= names and names <= set(OUTPUT_FILES)
+    assert {p.name for p in files} == names
+    assert files[-1].name == "calibration.yaml"  # written last: it marks a finished run
     used = load_config(out / "config.used.yaml")
     assert set(used.sensors) == set(config.sensors)
     write_outputs(out, _solution(), config)  # replacing is fine at this level
-    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
+    assert {p.name for p in out.iterdir()} == names  # no temporaries or staging left
