@@ -115,8 +115,9 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
 @LOGS
 @CONFIG
 @click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Folder for calibration.yaml, trajectory.csv, residuals.json and "
-                   "config.used.yaml [default: ./roamcal_out/<log-stem>].")
+              help="Folder for calibration.yaml, trajectory.csv/.tum/.kml/.geojson, "
+                   "residuals.json/.csv, report.html, plotdata.npz and config.used.yaml "
+                   "[default: ./roamcal_out/<log-stem>].")
 @click.option("--force", is_flag=True,
               help="Replace the outputs of an earlier run in --out (each file atomically).")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
@@ -167,6 +168,10 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
         err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter of "
                           f"this config; ignored", markup=False, soft_wrap=True)
     console.print(terminal_table(sol))
+    from roamcal.report.residuals import residuals_doc
+    from roamcal.report.residuals import terminal_table as residual_table
+
+    console.print(residual_table(residuals_doc(sol)))
     spread = sol.extras.get("field_norm_spread")
     if isinstance(spread, dict):
         for name, s in spread.items():
@@ -247,6 +252,51 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     if outcome.exit_code == 1:
         raise GateFailed(verdict)
     console.print(verdict, markup=False)
+
+
+@cli.command("report")
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--out", "-o", "out_path", type=click.Path(path_type=Path), default=None,
+              help="Where to write the HTML [default: RUN_DIR/report.html].")
+def report_cmd(run_dir: Path, out_path: Path | None) -> None:
+    """Rebuild report.html from the files of an earlier calibrate run in RUN_DIR.
+
+    Reads calibration.yaml, residuals.json, trajectory.csv, residuals.csv and plotdata.npz;
+    the page is one self-contained file (figures embedded, no external links).
+    """
+    from roamcal.report.html import write_report
+
+    target = write_report(run_dir, out_path)
+    console.print(f"wrote {target}", markup=False, soft_wrap=True)
+
+
+@cli.command("diff")
+@click.argument("calibration_a", type=click.Path(path_type=Path))
+@click.argument("calibration_b", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON.")
+@click.option("--fail-above", "fail_above", type=float, default=None, metavar="SIGMAS",
+              help="Exit 1 when any parameter differs by more than SIGMAS sigmas.")
+def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
+             fail_above: float | None) -> None:
+    """Compare two calibration.yaml files parameter by parameter, in sigmas.
+
+    Δ = B − A per element, and Δ/σ with σ = √(σA² + σB²); |Δ/σ| > 3 is flagged.
+    """
+    import json
+
+    from roamcal.report import diff
+
+    diffs = diff.compare_files(calibration_a, calibration_b)
+    doc = diff.diff_doc(diffs, calibration_a, calibration_b)
+    if as_json:
+        click.echo(json.dumps(doc, indent=2))
+    else:
+        console.print(diff.terminal_table(diffs, calibration_a, calibration_b))
+    worst = max((d.max_sigmas for d in diffs if d.max_sigmas is not None), default=None)
+    if fail_above is not None and worst is not None and worst > fail_above:
+        over = [d.key for d in diffs if (d.max_sigmas or 0) > fail_above]
+        raise GateFailed(f"{', '.join(over)} differ by more than {fail_above:g} sigma "
+                         f"(largest {worst:.2f})")
 
 
 @cli.command("track")

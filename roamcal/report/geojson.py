@@ -29,9 +29,14 @@ def _positions(g: pd.DataFrame) -> list[list[float]]:
     return [[round(lon, 8), round(lat, 8), round(alt, 3)] for lon, lat, alt in arr]
 
 
-def _bbox(g: pd.DataFrame) -> list[float]:
-    return [float(g["lon"].min()), float(g["lat"].min()), float(g["alt"].min()),
-            float(g["lon"].max()), float(g["lat"].max()), float(g["alt"].max())]
+def _bbox(features: list[dict[str, Any]]) -> list[float]:
+    """Return [west, south, low, east, north, high] over every feature's positions."""
+    pos = []
+    for f in features:
+        c = f["geometry"]["coordinates"]
+        pos.extend(c if f["geometry"]["type"] == "LineString" else [c])
+    arr = np.asarray(pos, dtype=float)
+    return [*map(float, arr.min(axis=0)), *map(float, arr.max(axis=0))]
 
 
 def geojson_doc(trajectory: pd.DataFrame, fixes: Mapping[str, pd.DataFrame] | None = None
@@ -61,7 +66,7 @@ def geojson_doc(trajectory: pd.DataFrame, fixes: Mapping[str, pd.DataFrame] | No
                              "geometry": {"type": "Point", "coordinates": pos},
                              "properties": {"sensor": sensor, "time": str(when),
                                             "downweighted": bool(dw)}})
-    return {"type": "FeatureCollection", "bbox": _bbox(g), "features": features}
+    return {"type": "FeatureCollection", "bbox": _bbox(features), "features": features}
 
 
 def write_geojson(path: str | Path, trajectory: pd.DataFrame,

@@ -1,0 +1,155 @@
+"""report.html: one self-contained file (embedded PNGs, no scripts or outside links) that shows
+the calibration, the residual statistics and the figures; ``roamcal report DIR`` rebuilds it."""
+
+from __future__ import annotations
+
+import base64
+import re
+import sys
+import time
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from test_report_files import SimRun, simulated_run
+
+from roamcal import cli
+from roamcal.report.html import build_report
+from roamcal.report.plotdata import MAX_POINTS, read_plotdata, stride_index
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+class _Page(HTMLParser):
+    """Collect tags and the attributes that could point outside the file."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tags: list[str] = []
+        self.refs: list[tuple[str, str, str]] = []
+        self.images: list[str] = []
+        self.style = ""
+        self._in_style = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self.tags.append(tag)
+        self._in_style = tag == "style"
+        for name, value in attrs:
+            if name in ("src", "href", "srcset", "data", "action", "poster") and value:
+                self.refs.append((tag, name, value))
+            if tag == "img" and name == "src" and value:
+                self.images.append(value)
+
+    def handle_endtag(self, tag: str) -> None:
+        self._in_style = False
+
+    def handle_data(self, data: str) -> None:
+        if self._in_style:
+            self.style += data
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> SimRun:
+    return simulated_run(tmp_path_factory.mktemp("sim"))
+
+
+def _page(path: Path) -> _Page:
+    page = _Page()
+    page.feed(path.read_text(encoding="utf-8"))
+    return page
+
+
+def test_report_is_one_file_with_embedded_images_and_no_outside_links(run: SimRun) -> None:
+    page = _page(run.out / "report.html")
+    assert "script" not in page.tags and "link" not in page.tags and "iframe" not in page.tags
+    assert all(value.startswith("data:image/png;base64,") for _, _, value in page.refs)
+    assert "url(" not in page.style and "@import" not in page.style
+    assert len(page.images) >= 8
+    for src in page.images:
+        assert base64.b64decode(src.split(",", 1)[1]).startswith(PNG_MAGIC)
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", (run.out / "report.html")
+                  .read_text(encoding="utf-8"))
+    assert "http://" not in text and "https://" not in text
+
+
+def test_report_shows_calibration_residuals_and_every_figure(run: SimRun) -> None:
+    text = (run.out / "report.html").read_text(encoding="utf-8")
+    cal = yaml.safe_load((run.out / "calibration.yaml").read_text())
+    for sensor, params in cal["sensors"].items():
+        for name, entry in params.items():
+            if isinstance(entry, dict):
+                assert f"{sensor}.{name}" in text
+    k = cal["sensors"]["wheels"]["k_speed"]
+    assert f"{k['value']:.6g} ± {k['sigma']:.2g}" in text
+    for sensor in run.result.solution.residuals:
+        assert f"{sensor}: whitened residuals" in text  # a figure per sensor
+    for caption in ("Top view", "Altitude", "IMU bias over time",
+                    "mag: readings before and after calibration",
+                    "wheels: speed from the odometry"):
+        assert caption in text
+    assert "whitened RMS" in text and "Provenance" in text
+    assert cal["log"]["files"][0]["sha256"] in text
+
+
+def test_plotdata_is_decimated_and_holds_the_magnetometer_before_and_after(run: SimRun
+                                                                           ) -> None:
+    data = read_plotdata(run.out / "plotdata.npz")
+    assert all(len(v) <= MAX_POINTS for v in data.values() if v.ndim)
+    raw, cal = data["mag/mag/raw"], data["mag/mag/calibrated"]
+    spread = [np.std(np.linalg.norm(a, axis=1)) / np.median(np.linalg.norm(a, axis=1))
+              for a in (raw, cal)]
+    assert spread[1] < 0.5 * spread[0]  # calibration makes the field norm steadier
+    est, pred = data["odom/wheels/estimated"], data["odom/wheels/predicted"]
+    ok = np.isfinite(est)
+    assert np.sqrt(np.mean((est[ok] - pred[ok]) ** 2)) < 0.1  # m/s: gains explain the speed
+    assert data["gnss/gnss/downweighted"].sum() == \
+        run.result.solution.residuals["gnss"].table["downweighted"].sum()
+    idx = stride_index(1_000_000, 4000)
+    assert len(idx) <= 4000 and idx[0] == 0 and idx[-1] == 999_999
+
+
+def _cli(args: list[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+         ) -> tuple[int, str, str]:
+    monkeypatch.setattr(sys, "argv", ["roamcal", *args])
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _page_text(text: str) -> _Page:
+    page = _Page()
+    page.feed(text)
+    return page
+
+
+def test_report_command_rebuilds_the_page_from_the_folder(run: SimRun, monkeypatch,
+                                                          capsys) -> None:
+    original = (run.out / "report.html").read_text(encoding="utf-8")
+    (run.out / "report.html").unlink()
+    code, out, _ = _cli(["report", str(run.out)], monkeypatch, capsys)
+    assert code == 0 and "report.html" in out
+    rebuilt = (run.out / "report.html").read_text(encoding="utf-8")
+    assert len(_page_text(rebuilt).images) == len(_page_text(original).images)
+    assert rebuilt.count("<tr") == original.count("<tr")
+    other = run.out.parent / "elsewhere.html"
+    code, _, _ = _cli(["report", str(run.out), "--out", str(other)], monkeypatch, capsys)
+    assert code == 0 and other.exists()
+
+
+def test_report_is_fast(run: SimRun) -> None:
+    tic = time.perf_counter()
+    build_report(run.out)
+    assert time.perf_counter() - tic < 6.0  # 30 s log; about 1 s on an idle machine
+
+
+def test_report_of_a_folder_that_is_not_a_run_says_so(tmp_path: Path, monkeypatch, capsys
+                                                      ) -> None:
+    code, _, err = _cli(["report", str(tmp_path)], monkeypatch, capsys)
+    assert code == 2
+    assert "calibration.yaml" in err and "Traceback" not in err
