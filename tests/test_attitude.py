@@ -216,26 +216,3 @@ def test_preintegration_matches_sequential_rotations() -> None:
         rot = rot.compose(gtsam.Rot3.Expmap(w[j] * (t[j + 1] - t[j])))
     rot = rot.compose(gtsam.Rot3.Expmap(w[57] * 0.003))
     np.testing.assert_allclose(pre.d_r[0], rot.matrix(), atol=1e-9)
-
-
-@pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
-def test_real_handheld_log() -> None:
-    from roamcal.io import load_stream
-
-    cfg = parse_config(HANDHELD_CONFIG)
-    stream = load_stream([HANDHELD], cfg)
-    sol = att.calibrate_attitude(stream, cfg)
-    spread = sol.extras["field_norm_spread"]["mag"]
-    assert spread["before"] == pytest.approx(0.048, abs=0.002)
-    # The still sensor's own noise spreads the norm by about 0.7 %: below that no calibration
-    # can go; the honest bound reached is about 0.9 % over the undisturbed readings.
-    assert spread["after"] < 0.0095
-    assert spread["after"] < spread["before_inliers"]
-    assert spread["noise_floor"] == pytest.approx(0.0073, abs=0.001)
-    # the magnet near the sensor from about 100 s to 116 s is rejected
-    table = sol.residuals["mag"].table
-    t = table["t_ns"].to_numpy() * 1e-9
-    assert table["outlier"].to_numpy()[(t > 101) & (t < 115)].mean() > 0.95
-    bias = sol.param("imu", "gyro_bias")
-    assert np.all(np.abs(bias.value) < 1e-3)  # still periods read ~1e-4 rad/s
-    assert np.all(np.abs(sol.param("mag", "soft_iron").value - np.eye(3)) < 0.1)

@@ -134,17 +134,35 @@ def test_simulated_mcap_uses_the_vehicle_graph(tmp_path, monkeypatch, capsys) ->
 
 @pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
 def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
+    """The real hand-held log: 135 s, magnetometer at 20 Hz held to 100 Hz, two disturbances."""
     config = tmp_path / "handheld.yaml"
     config.write_text(yaml.safe_dump(HANDHELD_CONFIG))
     out = tmp_path / "out"
     proc = subprocess.run([str(ROAMCAL), "calibrate", str(HANDHELD), "--config", str(config),
                            "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    doc = yaml.safe_load((out / "calibration.yaml").read_text())
-    spread = doc["extras"]["field_norm_spread"]["mag"]
-    assert spread["after"] < 0.0095 < spread["before"]
-    assert doc["log"]["files"][0]["sha256"]
     assert "import summary" in proc.stderr  # the importer's drop table
+    doc = yaml.safe_load((out / "calibration.yaml").read_text())
+    assert doc["log"]["files"][0]["sha256"]
+    spread = doc["extras"]["field_norm_spread"]["mag"]
+    assert spread["before"] == pytest.approx(0.048, abs=0.002)
+    # A still sensor's own noise spreads the norm by about 0.7 %: no calibration goes below
+    # that; the honest bound reached is about 0.9 % over the undisturbed readings.
+    assert spread["noise_floor"] == pytest.approx(0.0073, abs=0.001)
+    assert spread["after"] < 0.0095
+    assert spread["after"] < spread["before_inliers"]
+    sensors = doc["sensors"]
+    assert np.all(np.abs(np.array(sensors["imu"]["gyro_bias"]["value"])) < 1e-3)
+    assert np.all(np.abs(np.array(sensors["mag"]["soft_iron"]["value"]) - np.eye(3)) < 0.1)
+    assert sensors["mag"]["hard_iron"]["unit"] == "uT"
+    # the magnet near the sensor from about 100 s to 116 s is rejected
+    import pandas as pd
+
+    res = pd.read_csv(out / "residuals.csv")
+    mag = res[(res.sensor == "mag") & (res.component == "mag_x")]
+    inside = (mag.t > 101) & (mag.t < 115)
+    assert mag.outlier[inside].mean() > 0.95
+    assert mag.outlier[~inside].mean() < 0.3
 
 
 PHIDGETS = HANDHELD.parent / "phidgets_imu_mag_nan.bag"
