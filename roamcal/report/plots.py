@@ -31,7 +31,10 @@ def new_figure(width: float, height: float) -> Figure:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
+    fig = Figure(figsize=(width, height), dpi=DPI)
+    # fixed margins: a layout engine (constrained/tight) doubles the rendering time
+    fig.subplots_adjust(left=0.6 / width, right=1 - 0.15 / width, bottom=0.5 / height,
+                        top=1 - 0.3 / height, wspace=0.25, hspace=0.35)
     FigureCanvasAgg(fig)
     return fig
 
@@ -92,7 +95,7 @@ def altitude_speed(trajectory: pd.DataFrame, data: PlotData) -> bytes | None:
     tr = trajectory.iloc[idx]
     t = tr["t"].to_numpy(float) - t0
     fig = new_figure(8.0, 4.6)
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"hspace": 0.12})
     ax1.plot(t, tr["z"].to_numpy(float), color=COLORS[0], label="estimated")
     for i, name in enumerate(sensors_of(data, "gnss")):
         enu = data.get(f"gnss/{name}/enu")
@@ -165,7 +168,7 @@ def bias_figure(data: PlotData, t0: float) -> bytes | None:
         return None
     t = data["bias/t"] - t0
     fig = new_figure(8.0, 4.4)
-    axes = fig.subplots(2, 1, sharex=True)
+    axes = fig.subplots(2, 1, sharex=True, gridspec_kw={"hspace": 0.12})
     for ax, group, unit in zip(axes, ("gyro", "accel"), ("rad/s", "m/s²"), strict=True):
         series = data.get(f"bias/{group}")
         if series is None:
@@ -223,7 +226,8 @@ def odometry_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
         return None
     t = data[f"odom/{sensor}/t"] - t0
     fig = new_figure(8.0, 3.8)
-    ax1, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1),
+                            gridspec_kw={"hspace": 0.12})
     ax1.plot(t, est, color=COLORS[0], lw=1.2, label="estimated forward speed")
     ax1.plot(t, pred, color=COLORS[4], lw=0.8, alpha=0.8,
              label="odometry with estimated gains")
@@ -232,7 +236,7 @@ def odometry_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
     ax1.legend(fontsize=8, loc="best")
     ax1.grid(alpha=0.3)
     ax2.plot(t, pred - est, ".", ms=2, color=COLORS[3], rasterized=True)
-    ax2.set_ylabel("difference [m/s]")
+    ax2.set_ylabel("Δ [m/s]")
     ax2.set_xlabel("time [s]")
     ax2.grid(alpha=0.3)
     return png_bytes(fig)
@@ -250,7 +254,8 @@ def all_figures(trajectory: pd.DataFrame, residuals: pd.DataFrame | None, data: 
 
     add("trajectory", "Top view: estimated trajectory, GNSS fixes, down-weighted fixes (red x).",
         top_view(trajectory, data))
-    add("trajectory", "Altitude (estimate and GNSS) and speed over time.",
+    add("trajectory", "Altitude (estimate: base frame; GNSS: antenna, above it by the lever "
+                      "arm) and speed over time.",
         altitude_speed(trajectory, data))
     if residuals is not None and len(residuals):
         for sensor in residuals["sensor"].drop_duplicates():

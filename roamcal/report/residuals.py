@@ -130,31 +130,36 @@ def stat_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _g(x: Any) -> str:
-    return "" if x is None else f"{x:.3g}"
+    return "" if x is None else f"{x:.2g}"
 
 
 def terminal_table(doc: dict[str, Any]) -> Any:
-    """Build a rich table of residual statistics per sensor and component, with noise hints."""
+    """Build a rich table of residual statistics per sensor and component (fits 80 columns).
+
+    Noise hints go in the caption, one line per component, so the columns stay narrow.
+    """
+    from rich import box
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title="residuals (prediction − reading; whitened RMS 1.0 = noise fits)",
-                  title_justify="left", pad_edge=False)
-    for col in ("sensor.component", "unit", "count", "mean", "RMS", "wRMS", "p50", "p95", "max",
-                "down-w.", "hint"):
-        table.add_column(col, overflow="fold",
-                         justify="right" if col not in ("sensor.component", "unit", "hint")
-                         else "left")
+    rows = stat_rows(doc)
+    hints = [f"{r['sensor']}.{r['component']}: {r['hint']}" for r in rows if r["hint"]]
+    table = Table(title="residuals (prediction − reading; wRMS = whitened RMS, 1 = noise fits)",
+                  title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 0),
+                  collapse_padding=True,
+                  caption="\n".join(escape(h) for h in hints) or None, caption_justify="left")
+    for col in ("sensor.component", "unit", "n", "mean", "RMS", "wRMS", "p50", "p95", "max",
+                "d-w"):
+        table.add_column(col, justify="left" if col in ("sensor.component", "unit") else "right",
+                         no_wrap=col != "unit")
     last = None
-    for r in stat_rows(doc):
-        wrms = r["whitened_rms"]
-        w = _g(wrms)
-        if r["hint"]:
-            w = f"[yellow]{w}[/]"
+    for r in rows:
+        wr = r["whitened_rms"]
+        w = "" if wr is None else (f"{wr:.2f}" if wr < 10 else f"{wr:.3g}")
         table.add_row(escape(f"{r['sensor']}.{r['component']}"), escape(r["unit"]),
-                      str(r["count"]), _g(r["mean"]), _g(r["rms"]), w, _g(r["p50"]),
-                      _g(r["p95"]), _g(r["max"]),
-                      str(r["downweighted"]) if r["sensor"] != last else "",
-                      escape(r["hint"]))
+                      str(r["count"]),
+                      _g(r["mean"]), _g(r["rms"]), f"[yellow]{w}[/]" if r["hint"] else w,
+                      _g(r["p50"]), _g(r["p95"]), _g(r["max"]),
+                      str(r["downweighted"]) if r["sensor"] != last else "")
         last = r["sensor"]
     return table
