@@ -24,7 +24,7 @@ from typing import Any
 import gtsam
 import numpy as np
 import pandas as pd
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import graph as gr
 from roamcal import init as initmod
@@ -32,6 +32,7 @@ from roamcal import solve as sv
 from roamcal.config import Config, Datum, load_config
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
+from roamcal.models import factors as fx
 from roamcal.solution import Solution, SolverSummary
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 
@@ -293,6 +294,81 @@ def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
     return sig
 
 
+def _fix_gaps(inp: gr.Inputs) -> list[tuple[int, int]]:
+    """Return keyframe index pairs (a, b) around each gap of the first position source."""
+    if inp.gnss:
+        t_fix = np.unique(np.concatenate([g.t_s for g in inp.gnss]))
+    elif inp.poses:
+        t_fix = inp.poses[0][1]
+    else:
+        return []
+    if len(t_fix) < 2:
+        return []
+    d = np.diff(t_fix)
+    limit = max(1.0, GAP_PERIODS * float(np.median(d)))
+    out = []
+    for i in np.flatnonzero(d > limit):
+        a, b = gr.key_index(inp.t_key, t_fix[i:i + 2])
+        if b - a > 1:
+            out.append((int(a), int(b)))
+    return out
+
+
+def bridge_gaps(vg: gr.VehicleGraph) -> int:
+    """Dead-reckon the initial guess through position-fix gaps; return the keyframes changed.
+
+    The initial guess interpolates fixes straight across a gap, heading included, which a long
+    outage in a turn leaves too far off for Levenberg–Marquardt. Inside each gap the rotation is
+    propagated with the IMU preintegration and the position with the calibrated odometry (the
+    IMU alone without it), then the mismatch at the gap's end is spread linearly over the gap.
+    """
+    inp = vg.inputs
+    gaps = _fix_gaps(inp)
+    if not gaps:
+        return 0
+    values = vg.values
+    rot, pos = sv._poses(values)
+    odo = None
+    for s in vg.py_sensors:
+        if isinstance(s, gr.TwistSensor):
+            v, w, dv, dw = s.twist(np.zeros(vg.layout.dim))
+            delta, _ = fx.preintegrate_twist(s.pieces, v, w, dv, dw)
+            odo = (s, delta)
+            break
+    changed = 0
+    t_key = inp.t_key
+    for a, b in gaps:
+        r = [rot[a]]
+        p = [pos[a]]
+        vel = values.atVector(V(a))
+        for k in range(a, b):
+            bias = values.atConstantBias(B(k))
+            state = gtsam.NavState(gtsam.Rot3(r[-1]), p[-1], vel)
+            nxt = vg.pim[k].predict(state, bias)
+            if odo is not None and odo[0].pieces.covered[k]:
+                s, delta = odo
+                d_s = np.array([delta[k, 0], delta[k, 1], 0.0])
+                step = r[-1] @ (s.r_bs @ d_s + s.t_bs) - nxt.pose().rotation().matrix() @ s.t_bs
+                p_next = p[-1] + step
+                vel = step / (t_key[k + 1] - t_key[k])
+            else:
+                p_next = nxt.pose().translation()
+                vel = nxt.velocity()
+            r.append(nxt.pose().rotation().matrix())
+            p.append(p_next)
+        frac = (t_key[a:b + 1] - t_key[a]) / (t_key[b] - t_key[a])
+        dp = pos[b] - p[-1]
+        dphi = fx.so3_log(rot[b] @ r[-1].T)
+        for i, k in enumerate(range(a + 1, b), start=1):
+            rk = fx.so3_exp(frac[i] * dphi) @ r[i]
+            pk = p[i] + frac[i] * dp
+            values.update(X(k), gtsam.Pose3(gtsam.Rot3(rk), pk))
+            vk = (p[i + 1] + frac[i + 1] * dp - pk) / (t_key[k + 1] - t_key[k])
+            values.update(V(k), vk)
+            changed += 1
+    return changed
+
+
 def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = True,
                 progress: Progress | None = None) -> BatchTrack:
     """Solve the vehicle graph over the whole log; return the graph, values and solution.
@@ -308,6 +384,7 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     guess = initmod.initial_guess(inp)
     step("build", 0.0)
     vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    bridge_gaps(vg)
     step("solve", 0.0)
     res = sv.levenberg_marquardt(vg, config.solver.max_iterations,
                                  config.solver.relative_tolerance, step)
