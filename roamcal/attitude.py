@@ -923,15 +923,15 @@ class _Problem:
         err = self._all_mag_errors(m, result, self.biases)
         white = err / m.sigma
         table = pd.DataFrame({"t_ns": self.t0_ns + np.round(m.t * 1e9).astype(np.int64)})
+        for i, a in enumerate("xyz"):  # component names as the vehicle graph's
+            table[a] = err[:, i]
         for i, a in enumerate("xyz"):
-            table[f"mag_{a}"] = err[:, i]
-        for i, a in enumerate("xyz"):
-            table[f"w_mag_{a}"] = white[:, i]
+            table[f"w_{a}"] = white[:, i]
         k = m.chunks[0].robust_k if m.chunks else None
         down = (np.linalg.norm(white, axis=1) > k) & m.keep if k else np.zeros(len(err), bool)
         table["downweighted"] = down
         table["outlier"] = ~m.keep
-        return SensorResiduals(m.data.name, "magnetometer", ("mag_x", "mag_y", "mag_z"),
+        return SensorResiduals(m.data.name, "magnetometer", ("x", "y", "z"),
                                (m.unit,) * 3, table, int(down.sum()))
 
 

@@ -159,7 +159,7 @@ def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
     import pandas as pd
 
     res = pd.read_csv(out / "residuals.csv")
-    mag = res[(res.sensor == "mag") & (res.component == "mag_x")]
+    mag = res[(res.sensor == "mag") & (res.component == "x")]
     inside = (mag.t > 101) & (mag.t < 115)
     assert mag.outlier[inside].mean() > 0.95
     assert mag.outlier[~inside].mean() < 0.3
