@@ -374,7 +374,7 @@ def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
     out.append(ParamEstimate(im.name, "rotation_rpy", fx.matrix_to_rpy(im.r_bs),
                              mounting_sigma if rest else None, p.unit, rest,
                              np.asarray(p.prior_sigma, float),
-                             note="estimated before the solve (Wahba), held fixed in the graph"
+                             note="pre-solve alignment, then profiled (not a graph node)"
                              if rest else ""))
     gspec = SPECS[SensorKind.GNSS].param("lever_arm")
     for gi in vg.inputs.gnss:
@@ -567,6 +567,89 @@ def _observability_notes(params: list[ParamEstimate]) -> list[str]:
 # ----------------------------------------------------------------------------- entry point
 
 
+MOUNT_STEP = math.radians(0.5)
+PROFILE_ITERATIONS = 2  # LM iterations of each warm re-solve while profiling
+MAX_PROFILE_KEYFRAMES = 15000  # about 25 min at 10 Hz: seven extra solves stay affordable
+
+
+def _resolve(vg: gr.VehicleGraph, config: Config, values: gtsam.Values, r_bs: np.ndarray,
+             iterations: int = 6) -> tuple[gr.VehicleGraph, LMResult]:
+    """Rebuild the graph with another IMU rotation and re-solve, warm-started from ``values``."""
+    inp = vg.inputs
+    inp.imu.r_bs = r_bs
+    rot, pos = _poses(values)
+    vel = gtsam.utilities.extractVectors(values, "v")
+    series = np.array([values.atConstantBias(B(k)).vector() for k in range(vg.n_keyframes)])
+    mean = series.mean(axis=0)
+    new = gr.build(inp, config, rot, pos, vel, mean[3:], mean[:3])
+    for k in range(new.n_keyframes):
+        new.values.update(B(k), gtsam.imuBias.ConstantBias(series[k, :3], series[k, 3:]))
+    for key in (*vg.lever_keys.values(), *([gr.C_KEY] if vg.layout.dim else [])):
+        new.values.update(key, values.atVector(key) if key == gr.C_KEY else values.atPoint3(key))
+    return new, levenberg_marquardt(new, iterations, 1e-6)
+
+
+def _profile_round(vg: gr.VehicleGraph, res: LMResult, config: Config,
+                   progress: Progress | None) -> tuple[np.ndarray, np.ndarray]:
+    """Return a step and per-axis sigma from re-solves at ±0.5° about each base axis.
+
+    One parabola per axis (cost = ½χ², so sigma = 1/√curvature): cross terms are left out
+    because along weakly observed axes they drown in the inner solves' tolerance.
+    """
+    r0 = vg.inputs.imu.r_bs.copy()
+    c0 = _resolve(vg, config, res.values, r0, iterations=PROFILE_ITERATIONS)[1].final_error
+    h = MOUNT_STEP
+    step, sigma = np.zeros(3), np.full(3, np.inf)
+    for i in range(3):
+        costs = []
+        for sgn in (-1.0, 1.0):
+            d = np.zeros(3)
+            d[i] = sgn * h
+            costs.append(_resolve(vg, config, res.values, fx.so3_exp(d) @ r0,
+                                  iterations=PROFILE_ITERATIONS)[1].final_error)
+            if progress:
+                progress("mounting", (2 * i + (sgn > 0) + 1) / 6)
+        curv = (costs[0] + costs[1] - 2.0 * c0) / h ** 2
+        if curv > 0:
+            sigma[i] = 1.0 / math.sqrt(curv)
+            step[i] = float(np.clip(-(costs[1] - costs[0]) / (2 * h) / curv, -4 * h, 4 * h))
+    return step, sigma
+
+
+def refine_mounting(vg: gr.VehicleGraph, res: LMResult, config: Config,
+                    progress: Progress | None = None, rounds: int = 2
+                    ) -> tuple[gr.VehicleGraph, LMResult, np.ndarray, str]:
+    """Refine the IMU rotation by profiling the solved cost over small rotations of it.
+
+    The rotation is a fixed input of the IMU preintegration, so it cannot be a graph node;
+    instead the graph is re-solved (warm) at six nearby rotations per round and a parabola
+    per axis gives the step and, from its curvature, the sigma (profile likelihood: the rest
+    of the graph is re-optimised at each point; the sigma is conditional on the other two
+    axes). Directions the drive does not constrain (roll, for a vehicle that stays level)
+    come out flat: large sigma, and the observability note says so.
+    """
+    total = np.zeros(3)
+    sigma = np.full(3, np.inf)
+    for _ in range(rounds):
+        r_prev = vg.inputs.imu.r_bs.copy()
+        step, sig = _profile_round(vg, res, config, progress)
+        vg.inputs.imu.r_bs = r_prev  # the profile's re-solves leave their last rotation there
+        vg1, res1 = _resolve(vg, config, res.values, fx.so3_exp(step) @ r_prev, iterations=20)
+        if res1.final_error > res.final_error:
+            vg.inputs.imu.r_bs = r_prev
+            sigma = sig
+            break
+        vg, res, sigma = vg1, res1, sig
+        total += step
+        if not np.any((np.abs(step) > MOUNT_STEP) & (sig < MOUNT_STEP)):
+            break  # a second round only when a well-observed axis moved more than the probe
+    note = (f"IMU {vg.inputs.imu.name}: rotation_rpy refined by profiling the graph's cost over "
+            f"small rotations of it (the preintegration needs it fixed, so it is not a graph "
+            f"node): moved {np.degrees(total).round(2).tolist()} deg, sigma "
+            f"{np.degrees(np.minimum(sigma, 1.0)).round(3).tolist()} deg")
+    return vg, res, sigma, note
+
+
 def calibrate(stream: MeasurementStream, config: Config,
               progress: Progress | None = None) -> Solution:
     """Calibrate a log with a position source: build the vehicle graph, solve, report.
@@ -584,13 +667,25 @@ def calibrate(stream: MeasurementStream, config: Config,
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations, config.solver.relative_tolerance,
                               step)
+    mounting_sigma = guess.mounting_sigma
+    if "rotation_rpy" in inp.imu.estimate:
+        if vg.n_keyframes <= MAX_PROFILE_KEYFRAMES:
+            vg, res, prof_sigma, note = refine_mounting(vg, res, config, step)
+            inp.notes.append(note)
+            spec_sigma = np.asarray(SPECS[SensorKind.IMU].param("rotation_rpy").prior_sigma)
+            mounting_sigma = np.where(np.isfinite(prof_sigma), prof_sigma, spec_sigma)
+        else:
+            inp.notes.append(f"IMU {inp.imu.name}: rotation_rpy kept from the pre-solve "
+                             f"alignment: the log is too long to profile it (> "
+                             f"{MAX_PROFILE_KEYFRAMES} keyframes); calibrate it on a shorter "
+                             f"stretch")
     step("marginals", 0.0)
     try:
         cov, labels, joint = _covariances(vg, res.linear)
     except RuntimeError as e:
         raise _explain(e, vg) from None
     bias = _bias_series(vg, res.values)
-    params = _params(vg, res.values, bias, cov, guess.mounting_sigma, config)
+    params = _params(vg, res.values, bias, cov, mounting_sigma, config)
     residuals = _gnss_residuals(vg, res.values)
     residuals.update(_twist_residuals(vg, res.values))
     residuals[inp.imu.name] = _imu_residuals(vg, res.values)

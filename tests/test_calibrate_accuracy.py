@@ -78,27 +78,6 @@ def test_steer_offset_without_turns_both_ways_is_flagged() -> None:
         "wheelbase" in a + b for a, b, _ in sol.correlations)
 
 
-@pytest.mark.skipif(not (REAL / "husky_gps_imu_odom.bag").exists(), reason="real log absent")
-def test_real_husky_log_calibrates_with_sane_values() -> None:
-    from roamcal.io import load_stream
-
-    cfg = parse_config({"datum": "auto", "sensors": {
-        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
-                "rotation_rpy": [-1.5707963, 0, 1.5707963],
-                "estimate": ["gyro_bias", "rotation_rpy"],
-                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
-                          "accel_bias_walk": 1e-3}},
-        "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
-        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
-                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
-    stream = load_stream([REAL / "husky_gps_imu_odom.bag"], cfg)
-    sol = calibrate(stream, cfg)
-    assert any("gravity" in n for n in sol.notes)  # the configured mounting contradicts gravity
-    assert 0.8 < float(sol.param("odom", "speed_scale").value) < 1.2
-    assert 0.7 < float(sol.param("odom", "yaw_rate_scale").value) < 1.3
-    assert np.all(np.abs(sol.param("imu", "gyro_bias").value) < 0.05)
-
-
 def test_diff_drive_and_gnss_outage() -> None:
     """Wheel radii and track calibrate; the trajectory bridges a 20 s GNSS outage."""
     sim = simulate(SimOptions(duration_s=120.0, seed=3, diff_drive=True,
@@ -161,10 +140,11 @@ def _husky_config(estimate_lever: bool = True):
                  "estimate": ["speed_scale", "yaw_rate_scale"]}}})
 
 
-@pytest.mark.skipif(not (REAL / "husky_gps_imu_odom.bag").exists(), reason="real log absent")
-def test_real_husky_holdout_gnss_error_is_bounded() -> None:
-    """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
-    from roamcal.graph import gnss_enu
+@pytest.fixture(scope="module")
+def husky():
+    """Solve the real Husky log once, with 60 s of fixes mid-run held out."""
+    if not (REAL / "husky_gps_imu_odom.bag").exists():
+        pytest.skip("real log absent")
     from roamcal.io import load_stream
     from roamcal.stream import SensorData
 
@@ -176,11 +156,32 @@ def test_real_husky_holdout_gnss_error_is_bounded() -> None:
     hold = (t >= mid) & (t < mid + 60.0)
     stream.sensors["gps"] = SensorData("gps", gps.kind, gps.table[~hold].reset_index(drop=True),
                                        gps.source, units=gps.units)
-    sol = calibrate(stream, cfg)
     held = SensorData("gps", gps.kind, gps.table[hold].reset_index(drop=True), gps.source)
-    enu = gnss_enu(held, sol.datum)
+    return calibrate(stream, cfg), held
+
+
+def test_real_husky_log_calibrates_with_sane_values(husky) -> None:
+    """The mounting contradiction is noticed and fixed; the odometry scales stay near 1."""
+    sol, _ = husky
+    assert any("gravity" in n for n in sol.notes)  # the configured mounting contradicts gravity
+    assert 0.8 < float(sol.param("odom", "speed_scale").value) < 1.2
+    assert 0.7 < float(sol.param("odom", "yaw_rate_scale").value) < 1.3
+    assert np.all(np.abs(sol.param("imu", "gyro_bias").value) < 0.05)
+    up = sol.param("imu", "rotation_rpy").value
+    from roamcal.models.factors import rpy_to_matrix
+
+    # at rest the accelerometer reads +g on its own y axis: sensor y must map to base up
+    assert (rpy_to_matrix(np.asarray(up)) @ np.array([0.0, 1.0, 0.0]))[2] > 0.99
+
+
+def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
+    """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
     import gtsam
 
+    from roamcal.graph import gnss_enu
+
+    sol, held = husky
+    enu = gnss_enu(held, sol.datum)
     traj = sol.trajectory
     lever = sol.param("gps", "lever_arm").value
     pos = np.column_stack([np.interp(held.t_s, traj.t, traj[a]) for a in "xyz"])
