@@ -448,6 +448,16 @@ class _Problem:
         graph.add(gtsam.PriorFactorRot3(R(0), gtsam.Rot3(rot0),
                                         gtsam.noiseModel.Gaussian.Information(info)))
 
+    def _yaw_gauge_mag(self) -> int | None:
+        """Return the magnetometer whose field's east component fixes world yaw, if any must.
+
+        A magnetometer with a known (fixed) field already fixes yaw; otherwise the first one
+        with an estimated field gets h_east = 0.
+        """
+        if any(m.params.field_key is None for m in self.mags):
+            return None
+        return self.mags[0].index if self.mags else None
+
     def _mag_factors(self, graph: gtsam.NonlinearFactorGraph, m: _Mag,
                      biases: np.ndarray) -> None:
         """Add one magnetometer's chunked factors (kept readings), priors and gauge factors."""
@@ -464,9 +474,12 @@ class _Problem:
             centre = np.asarray(m.cfg.param(name), float).reshape(-1)
             graph.add(gtsam.PriorFactorVector(key, centre,
                                               gtsam.noiseModel.Diagonal.Sigmas(m.prior[name])))
-        if m.params.field_key is not None and m.index == 0:
+        if m.params.field_key is not None:
             norm = m.fit.field_norm if m.params.soft_iron_key is not None else None
-            graph.add(mag.field_gauge_factor(m.params.field_key, norm, 1e-3 * m.sigma))
+            east = m.index == self._yaw_gauge_mag()
+            if east or norm is not None:
+                graph.add(mag.field_gauge_factor(m.params.field_key, norm, 1e-3 * m.sigma,
+                                                 east=east))
 
     # --- stages -------------------------------------------------------------------------------
 
@@ -585,15 +598,14 @@ class _Problem:
                     f"sensors.{m.data.name}.params.field: the field is neither estimated nor "
                     f"given; add 'field' to estimate: or set params.field [E, N, U] "
                     f"in {m.unit}")
-            if "field" in est:
-                up_c = float(np.clip(m.fit.field_up, -m.fit.field_norm, m.fit.field_norm))
-                h0 = np.array([0.0, np.sqrt(m.fit.field_norm ** 2 - up_c ** 2), up_c])
-                if m.index == 0:
-                    yaw = heading
+            if m.index == 0:
+                yaw = heading if "field" in est else float(
+                    heading - np.arctan2(h_cfg[0], h_cfg[1]))
+            if "field" in est:  # the mean field in the world turned by the first one's yaw
+                h0 = gtsam.Rot3.Rz(yaw).matrix() @ np.median(world, axis=0)
+                h0 *= m.fit.field_norm / np.linalg.norm(h0)
             else:
                 h0 = h_cfg
-                if m.index == 0:
-                    yaw = float(heading - np.arctan2(h_cfg[0], h_cfg[1]))
             i = m.index
             m.params = mag.MagParams(
                 hard_iron_key=H(i) if "hard_iron" in est else None,

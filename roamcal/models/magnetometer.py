@@ -281,11 +281,13 @@ def chunk_residuals(chunks: Sequence[MagChunk], params: MagParams, values: gtsam
     return np.concatenate(rows), np.concatenate(errs)
 
 
-def _field_gauge_error(norm: float | None, sigma: float, this: gtsam.CustomFactor,
+def _field_gauge_error(norm: float | None, east: bool, sigma: float, this: gtsam.CustomFactor,
                        values: gtsam.Values, jacobians: list[np.ndarray] | None) -> np.ndarray:
     h = values.atVector(this.keys()[0])
-    rows = [np.array([1.0, 0.0, 0.0])]
-    err = [h[0]]
+    rows, err = [], []
+    if east:
+        rows.append(np.array([1.0, 0.0, 0.0]))
+        err.append(h[0])
     if norm is not None:
         length = float(np.linalg.norm(h))
         rows.append(h / length if length > 0 else np.zeros(3))
@@ -295,15 +297,18 @@ def _field_gauge_error(norm: float | None, sigma: float, this: gtsam.CustomFacto
     return np.array(err) / sigma
 
 
-def field_gauge_factor(key: int, norm: float | None, sigma: float) -> gtsam.CustomFactor:
+def field_gauge_factor(key: int, norm: float | None, sigma: float,
+                       east: bool = True) -> gtsam.CustomFactor:
     """Return a factor pinning h_east = 0 (world yaw gauge) and, if given, |h| = norm (scale).
 
     Without a position source the world yaw is unobservable, and with both M and h estimated
     only the product M·|h| is: these two constraints fix both gauges.
     """
-    dim = 1 if norm is None else 2
+    dim = int(east) + int(norm is not None)
+    if dim == 0:
+        raise ValueError("a field gauge factor needs east=True or a norm")
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), gtsam.KeyVector([key]),
-                              partial(_field_gauge_error, norm, sigma))
+                              partial(_field_gauge_error, norm, east, sigma))
 
 
 # --- rotations at reading times ---------------------------------------------------------------
