@@ -190,3 +190,25 @@ def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
                     for p, q in zip(pos, quat, strict=True)])
     horiz = np.hypot(*(ant[:, :2] - enu[:, :2]).T)
     assert float(np.sqrt(np.mean(horiz ** 2))) < 3.0  # fixes are ~1 m (1 sigma) SBAS
+
+
+def test_imu_mounting_contradicting_gravity_is_noticed_and_estimated() -> None:
+    """An upside-down configured IMU rotation is replaced and then estimated from the drive."""
+    import copy
+
+    rpy = np.array([0.05, -0.03, 0.1])
+    sim = simulate(SimOptions(duration_s=120.0, seed=2, imu_rotation_rpy=tuple(rpy)))
+    cfg = copy.deepcopy(sim.config)
+    cfg["sensors"].pop("mag")
+    cfg["sensors"]["imu"]["rotation_rpy"] = [np.pi, 0.0, 0.0]
+    cfg["sensors"]["imu"]["estimate"] = [*cfg["sensors"]["imu"]["estimate"], "rotation_rpy"]
+    sol = calibrate(sim.stream, parse_config(cfg))
+    assert any("gravity" in n and "rotation_rpy" in n for n in sol.notes)
+    est = sol.param("imu", "rotation_rpy")
+    from roamcal.models.factors import rpy_to_matrix, so3_log
+
+    err = np.degrees(so3_log(rpy_to_matrix(est.value) @ rpy_to_matrix(rpy).T))
+    assert np.all(np.abs(err[1:]) < 0.2), err  # pitch and yaw: seen by the drive
+    assert abs(err[0]) < 2.0, err  # roll: only as well as the vehicle stays level on average
+    gyro = sol.param("imu", "gyro_bias").value - _truth(sim, "imu", "gyro_bias")
+    assert np.all(np.abs(gyro) < 5e-5), gyro
