@@ -216,3 +216,21 @@ def test_preintegration_matches_sequential_rotations() -> None:
         rot = rot.compose(gtsam.Rot3.Expmap(w[j] * (t[j + 1] - t[j])))
     rot = rot.compose(gtsam.Rot3.Expmap(w[57] * 0.003))
     np.testing.assert_allclose(pre.d_r[0], rot.matrix(), atol=1e-9)
+
+
+def test_two_magnetometers_share_one_world() -> None:
+    stream, _ = handheld_stream(duration=40.0, disturbance=None)
+    second = stream["mag"].table.copy()
+    cols = ["mag_x", "mag_y", "mag_z"]
+    second[cols] = second[cols] * 0.9 + 3.0  # same field seen at 0.9 gain, 3 uT offset
+    stream.add(SensorData("mag2", SensorKind.MAGNETOMETER, second, Source("b.csv"),
+                          units={"mag": "uT"}))
+    est = ["hard_iron", "soft_iron", "field"]
+    cfg = parse_config({"sensors": {"imu": {"kind": "imu"},
+                                    "mag": {"kind": "magnetometer", "estimate": est},
+                                    "mag2": {"kind": "magnetometer", "estimate": est}}})
+    sol = att.calibrate_attitude(stream, cfg)
+    s1, s2 = sol.param("mag", "hard_iron").value, sol.param("mag2", "hard_iron").value
+    np.testing.assert_allclose(s2, 0.9 * s1 + 3.0, atol=0.05)
+    h1, h2 = sol.param("mag", "field").value, sol.param("mag2", "field").value
+    np.testing.assert_allclose(h2 / np.linalg.norm(h2), h1 / np.linalg.norm(h1), atol=1e-3)
