@@ -33,7 +33,7 @@ def new_figure(width: float, height: float) -> Figure:
 
     fig = Figure(figsize=(width, height), dpi=DPI)
     # fixed margins: a layout engine (constrained/tight) doubles the rendering time
-    fig.subplots_adjust(left=0.6 / width, right=1 - 0.15 / width, bottom=0.5 / height,
+    fig.subplots_adjust(left=0.75 / width, right=1 - 0.15 / width, bottom=0.5 / height,
                         top=1 - 0.3 / height, wspace=0.25, hspace=0.35)
     FigureCanvasAgg(fig)
     return fig
@@ -124,6 +124,10 @@ def residual_figure(table: pd.DataFrame, sensor: str, t0: float) -> bytes | None
     rows = table.loc[table["sensor"] == sensor]
     if rows.empty:
         return None
+    rejected = (rows.loc[rows["outlier"].to_numpy(bool)] if "outlier" in rows.columns
+                else rows.iloc[:0])
+    if len(rejected) < len(rows):
+        rows = rows.loc[~rows.index.isin(rejected.index)]
     fig = new_figure(9.0, 3.2)
     ax_h, ax_t = fig.subplots(1, 2, width_ratios=(1, 2))
     white = rows["whitened"].to_numpy(float)
@@ -134,6 +138,7 @@ def residual_figure(table: pd.DataFrame, sensor: str, t0: float) -> bytes | None
     lim = float(np.percentile(np.abs(finite), 99.5)) * 1.1 if len(finite) else 1.0
     lim = max(lim, 3.5) if use_white else (lim or 1.0)
     bins = np.linspace(-lim, lim, 41)
+    n_comp = rows["component"].nunique()
     for i, (comp, part) in enumerate(rows.groupby("component", sort=False)):
         c = COLORS[i % len(COLORS)]
         v = part[col].to_numpy(float)
@@ -146,6 +151,13 @@ def residual_figure(table: pd.DataFrame, sensor: str, t0: float) -> bytes | None
         down = part["downweighted"].to_numpy(bool)[idx] if "downweighted" in part else None
         if down is not None and down.any():
             ax_t.plot(tt[down], v[idx][down], "x", ms=6, color="#d62728")
+    if len(rejected) and len(rejected) < len(table.loc[table["sensor"] == sensor]):
+        idx = stride_index(len(rejected), MAX_RESIDUAL_POINTS)
+        rv = np.clip(rejected[col].to_numpy(float)[idx], -lim, lim)
+        ax_t.plot(rejected["t"].to_numpy(float)[idx] - t0, rv, ".", ms=2, color="#999999",
+                  alpha=0.5, rasterized=True,
+                  label=f"rejected before the solve ({len(rejected) // max(1, n_comp)})")
+        ax_t.legend(fontsize=7, loc="upper right")
     if use_white:
         x = np.linspace(-lim, lim, 200)
         ax_h.plot(x, np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi), "k--", lw=0.8, label="N(0,1)")
@@ -167,19 +179,22 @@ def bias_figure(data: PlotData, t0: float) -> bytes | None:
     if "bias/t" not in data:
         return None
     t = data["bias/t"] - t0
-    fig = new_figure(8.0, 4.4)
-    axes = fig.subplots(2, 1, sharex=True, gridspec_kw={"hspace": 0.12})
-    for ax, group, unit in zip(axes, ("gyro", "accel"), ("rad/s", "m/s²"), strict=True):
-        series = data.get(f"bias/{group}")
-        if series is None:
-            continue
+    groups = [(g, u) for g, u in (("gyro", "rad/s"), ("accel", "m/s²")) if f"bias/{g}" in data]
+    if not groups:
+        return None
+    fig = new_figure(8.0, 2.3 * len(groups) + 0.4)
+    axes = np.atleast_1d(fig.subplots(len(groups), 1, sharex=True, squeeze=False)[:, 0])
+    fig.subplots_adjust(hspace=0.12)
+    for ax, (group, unit) in zip(axes, groups, strict=True):
+        series = data[f"bias/{group}"]
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
         for j, axis in enumerate("xyz"):
             ax.plot(t, series[:, j], color=COLORS[j], label=axis)
         ax.set_ylabel(f"{group} bias [{unit}]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best", ncols=3)
     axes[0].set_title("IMU bias over time")
-    axes[1].set_xlabel("time [s]")
+    axes[-1].set_xlabel("time [s]")
     return png_bytes(fig)
 
 
