@@ -367,7 +367,8 @@ def default_jobs() -> int:
 #: Modules the forkserver imports once, so each worker starts with them loaded.
 PRELOAD = ("roamcal.batch", "roamcal.pipeline", "roamcal.solve", "roamcal.attitude",
            "roamcal.io.mcap", "roamcal.io.ros1", "roamcal.io.ros2", "roamcal.report.calibration",
-           "roamcal.report.residuals", "roamcal.report.trajectory")
+           "roamcal.report.residuals", "roamcal.report.trajectory", "roamcal.report.html",
+           "roamcal.report.plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
 
 
 def _context() -> mp.context.BaseContext:
