@@ -269,3 +269,25 @@ def test_a_run_without_positions_removes_the_earlier_map_files(run: SimRun, tmp_
     assert "trajectory.kml" not in names and "trajectory.geojson" not in names
     tum = pd.read_csv(out / "trajectory.tum", sep=r"\s+", comment="#", header=None)
     assert len(tum) == len(traj) and (tum[[1, 2, 3]] == 0).all().all()
+
+
+def test_calibrate_prints_the_residual_statistics(run: SimRun, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    from roamcal import cli
+
+    monkeypatch.setattr(sys, "argv", ["roamcal", "calibrate", str(run.log), "--config",
+                                      str(run.config.path), "--out", str(tmp_path / "o")])
+    monkeypatch.setenv("COLUMNS", "80")
+    try:
+        cli.main()
+    except SystemExit as exc:
+        assert not exc.code
+    out = capsys.readouterr().out
+    assert "residuals (" in out and "wRMS" in out
+    doc = json.loads((tmp_path / "o" / "residuals.json").read_text())
+    for sensor, entry in doc["sensors"].items():
+        for comp in entry["components"]:
+            assert f"{sensor}.{comp}" in out
+    rows = [line for line in out.splitlines() if line.lstrip().startswith(("gnss.e ", "wheels."))]
+    assert rows and max(len(line) for line in rows) <= 80
