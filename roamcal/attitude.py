@@ -54,7 +54,7 @@ class AttitudeOptions:
     estimate_gyro_scale: bool = True  # per-axis gyro scale, from gyro + gravity (stage one)
     joint_gyro_scale: bool = True  # also free in the magnetometer stage (can trade with M)
     gyro_scale_prior_sigma: float = 0.05
-    gyro_scale_min_turn_rad: float = 4 * np.pi  # an axis turned less keeps scale 1
+    gyro_scale_min_turn_rad: float = 2 * np.pi  # an axis turned less keeps scale 1
     max_soft_iron_condition: float = 1.5  # flatter initial ellipsoids are fit artefacts
     min_mag_readings: int = 50
     held_fraction: float = 0.5  # more repeated readings than this: sample and hold
