@@ -45,6 +45,10 @@ HINTS = {
     "track_width": "it needs turning",
     "yaw_rate_scale": "it needs turning",
     "speed_scale": "it needs driving at speed with good GNSS",
+    "rotation_rpy": "a level drive does not show the IMU's roll against the vehicle's (turns, "
+                    "speed changes and slopes show pitch and yaw)",
+    "hard_iron": "it needs turning through many headings (and tilt for the vertical axis)",
+    "soft_iron": "it needs turning through many headings (and tilt for the vertical terms)",
 }
 
 
@@ -564,6 +568,26 @@ def _observability_notes(params: list[ParamEstimate]) -> list[str]:
     return notes
 
 
+def _lag_notes(vg: gr.VehicleGraph, params: list[ParamEstimate]) -> list[str]:
+    """Flag a lever arm that moved far along x: a GNSS time lag looks the same when driving."""
+    notes = []
+    for gi in vg.inputs.gnss:
+        if not gi.estimate:
+            continue
+        est = next(p for p in params if p.sensor == gi.name and p.name == "lever_arm")
+        dx = float(est.value[0] - gi.lever_arm[0])
+        if abs(dx) < 0.3:
+            continue
+        d = np.linalg.norm(np.diff(gi.enu[:, :2], axis=0), axis=1)
+        speed = float(np.sum(d) / max(gi.t_s[-1] - gi.t_s[0], 1e-9))
+        if speed > 0.1:
+            notes.append(f"{gi.name}.lever_arm x moved {dx:+.2f} m from its initial value: at this "
+                         f"log's mean speed ({speed:.1f} m/s) a GNSS stamp lag of "
+                         f"{-dx / speed:+.2f} s fits the fixes the same way; check the fix "
+                         f"stamps, or hold the lever arm fixed if it is known")
+    return notes
+
+
 # ----------------------------------------------------------------------------- entry point
 
 
@@ -695,6 +719,7 @@ def calibrate(stream: MeasurementStream, config: Config,
         if r.kind == "gnss" and r.downweighted:
             notes.append(f"{name}: {r.downweighted} of {len(r.table)} fixes down-weighted by the "
                          f"robust kernel (beyond {vg.inputs.gnss[0].robust_k:g} sigma)")
+    notes.extend(_lag_notes(vg, params))
     estimated = {p.key for p in params if p.estimated}
     summary = SolverSummary(res.iterations, res.initial_error, res.final_error,
                             time.perf_counter() - tic, res.converged, vg.n_keyframes,
