@@ -360,7 +360,7 @@ class _Problem:
         self.mags = [self._mag(s, i, stream) for i, s in
                      enumerate(stream.of_kind(SensorKind.MAGNETOMETER))]
         self.iterations = 0
-        self.initial_error = float("nan")
+        self.initial_values: gtsam.Values | None = None  # of the final graph's stage
 
     # --- inputs -------------------------------------------------------------------------------
 
@@ -491,8 +491,8 @@ class _Problem:
         params.setRelativeErrorTol(solver.relative_tolerance if solver else 1e-6)
         params.setAbsoluteErrorTol(1e-9)
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        if np.isnan(self.initial_error):
-            self.initial_error = graph.error(values)
+        if self.initial_values is None:
+            self.initial_values = values
         self.progress(stage, None)
         try:
             result = optimizer.optimize()
@@ -695,6 +695,7 @@ class _Problem:
         else:
             yaw = self._init_mags(stage_one, biases)
             result = self._full_values(stage_one, biases, yaw)
+            self.initial_values = result
             self._regate(result, biases)
             for npass in range(self.opt.max_passes):
                 graph = self._full_graph(biases, result.atRot3(R(0)).matrix())
@@ -765,7 +766,9 @@ class _Problem:
             extras["field_norm_spread_after"] = first["after"]
             extras["field_norm_spread"] = spreads
         summary = SolverSummary(
-            iterations=self.iterations, initial_error=float(self.initial_error),
+            iterations=self.iterations,
+            initial_error=float(graph.error(self.initial_values)) if self.initial_values
+            is not None else float("nan"),
             final_error=float(graph.error(result)), seconds=seconds,
             converged=self.iterations < (self.config.solver.max_iterations * 3
                                          if self.config else 300),
