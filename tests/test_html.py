@@ -153,3 +153,16 @@ def test_report_of_a_folder_that_is_not_a_run_says_so(tmp_path: Path, monkeypatc
     code, _, err = _cli(["report", str(tmp_path)], monkeypatch, capsys)
     assert code == 2
     assert "calibration.yaml" in err and "Traceback" not in err
+
+
+def test_report_of_an_older_run_without_plot_files_still_builds(run: SimRun, tmp_path: Path
+                                                                ) -> None:
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(run.out, old)
+    (old / "plotdata.npz").unlink()
+    (old / "residuals.csv").unlink()
+    page = _page_text(build_report(old))
+    assert 1 <= len(page.images) < len(_page(run.out / "report.html").images)
+    assert "wheels.k_speed" in build_report(old)
