@@ -192,7 +192,10 @@ def _smoother(kind: str, lag_s: float) -> gtsam.FixedLagSmoother:
         params.setFactorization("QR")
         return gtsam.IncrementalFixedLagSmoother(lag_s, params)
     if kind == "batch":
-        return gtsam.BatchFixedLagSmoother(lag_s)
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setLinearSolverType("MULTIFRONTAL_QR")  # Cholesky fails on the stiff bias chain
+        lm.setMaxIterations(5)  # ROAMFREE's real-time tracker: 5 iterations per update
+        return gtsam.BatchFixedLagSmoother(lag_s, lm)
     raise RoamcalError(f"unknown smoother {kind!r}; expected one of {', '.join(SMOOTHERS)}")
 
 

@@ -1,0 +1,251 @@
+"""roamcal track: batch smoothing with a known calibration, GNSS outages, outputs, mismatches."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from roamcal.cli import cli
+from roamcal.config import parse_config
+from roamcal.report.calibration import calibration_doc
+from roamcal.sim import SimOptions, simulate, simulate_to_dir
+from roamcal.solve import calibrate
+from roamcal.track import (
+    TrackError,
+    TrackOptions,
+    parse_windows,
+    track_stream,
+    tracking_config,
+)
+
+
+def _error(traj, truth) -> np.ndarray:
+    """Return per-keyframe 3-D position error against the simulator's truth."""
+    tt = truth.t_ns.to_numpy() * 1e-9
+    e = np.column_stack([traj[a] - np.interp(traj.t, tt, truth[a]) for a in "xyz"])
+    return np.linalg.norm(e, axis=1)
+
+
+@pytest.fixture(scope="module")
+def estimated_calibration() -> dict:
+    """A calibration estimated by roamcal calibrate on another drive (10 % off start)."""
+    sim = simulate(SimOptions(duration_s=180.0, seed=11))
+    cfg = parse_config(sim.config)
+    return calibration_doc(calibrate(sim.stream, cfg), config=cfg)
+
+
+def test_batch_track_with_true_calibration_is_accurate() -> None:
+    sim = simulate(SimOptions(duration_s=90.0, seed=21))
+    cfg, skipped = tracking_config(parse_config(sim.config), sim.calibration)
+    assert skipped == []
+    res = track_stream(sim.stream, cfg)
+    err = _error(res.solution.trajectory, sim.truth)
+    assert float(np.sqrt(np.mean(err ** 2))) < 0.15
+    sig = res.solution.trajectory[["sigma_x", "sigma_y", "sigma_z"]].to_numpy()
+    assert np.all(np.isfinite(sig)) and np.all(sig > 0) and np.all(sig < 0.5)
+
+
+def test_calibration_is_held_fixed_but_biases_are_tracked(estimated_calibration) -> None:
+    sim = simulate(SimOptions(duration_s=90.0, seed=22))
+    cfg, _ = tracking_config(parse_config(sim.config), estimated_calibration)
+    assert cfg.sensors["wheels"].estimate == () and cfg.sensors["gnss"].estimate == ()
+    assert set(cfg.sensors["imu"].estimate) == {"gyro_bias", "accel_bias"}
+    res = track_stream(sim.stream, cfg)
+    sol = res.solution
+    want = estimated_calibration["sensors"]["wheels"]["k_speed"]["value"]
+    assert float(sol.param("wheels", "k_speed").value) == pytest.approx(want, rel=1e-12)
+    assert not sol.param("wheels", "k_speed").estimated
+    bias = sol.bias_series[["gyro_bias_x", "gyro_bias_y", "gyro_bias_z"]].to_numpy()
+    assert np.ptp(bias, axis=0).max() > 0  # a time-varying state, not one constant
+    err = _error(sol.trajectory, sim.truth)
+    assert float(np.sqrt(np.mean(err ** 2))) < 0.15
+    horiz = sol.trajectory[["x", "y"]].to_numpy() - np.column_stack(
+        [np.interp(sol.trajectory.t, sim.truth.t_ns * 1e-9, sim.truth[a]) for a in "xy"])
+    assert float(np.sqrt(np.mean(np.sum(horiz ** 2, axis=1)))) < 0.1
+
+
+def test_refine_moves_the_calibration_from_the_file() -> None:
+    sim = simulate(SimOptions(duration_s=90.0, seed=23))
+    cal = json.loads(json.dumps(sim.calibration))
+    true_k = cal["sensors"]["wheels"]["k_speed"]["value"]
+    cal["sensors"]["wheels"]["k_speed"]["value"] = true_k * 1.05
+    base = parse_config(sim.config)
+    fixed, _ = tracking_config(base, cal)
+    refined, _ = tracking_config(base, cal, refine=True)
+    assert "k_speed" in refined.sensors["wheels"].estimate
+    sol = track_stream(sim.stream, refined, TrackOptions(refine=True, sigmas=False)).solution
+    assert abs(float(sol.param("wheels", "k_speed").value) - true_k) < 0.005 * true_k
+    held = track_stream(sim.stream, fixed, TrackOptions(sigmas=False)).solution
+    assert float(held.param("wheels", "k_speed").value) == pytest.approx(true_k * 1.05)
+
+
+def test_thirty_second_outage_in_five_minute_drive_stays_within_a_metre(
+        estimated_calibration) -> None:
+    """A real gap in the log (no fixes 135-165 s): dead reckoning on odometry + IMU."""
+    sim = simulate(SimOptions(duration_s=300.0, seed=12, gnss_outage_s=(135.0, 165.0)))
+    cfg, _ = tracking_config(parse_config(sim.config), estimated_calibration)
+    res = track_stream(sim.stream, cfg)
+    traj = res.solution.trajectory
+    err = _error(traj, sim.truth)
+    rel = traj.t.to_numpy() - sim.truth.t_ns.iloc[0] * 1e-9
+    gap = (rel >= 135.0) & (rel <= 165.0)
+    assert gap.sum() > 250
+    assert float(err[gap].max()) < 1.0
+    [g] = res.gaps
+    assert not g.cut and g.duration_s == pytest.approx(30.0, abs=0.5)
+    assert g.distance_m > 30.0
+    s = np.hypot(traj.sigma_x, traj.sigma_y).to_numpy()
+    assert g.max_sigma_m == pytest.approx(float(s[gap].max()))
+
+
+def test_drop_gnss_reports_drift_against_held_out_fixes() -> None:
+    sim = simulate(SimOptions(duration_s=120.0, seed=24))
+    cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
+    res = track_stream(sim.stream, cfg, TrackOptions(drop_gnss=((50.0, 80.0),), sigmas=False))
+    [g] = res.gaps
+    assert g.cut and (g.t0_s, g.t1_s) == (50.0, 80.0)
+    gnss = sim.stream["gnss"]
+    rel = (gnss.t_ns - sim.stream.t0_ns) * 1e-9
+    assert g.held_out == int(np.count_nonzero((rel >= 50.0) & (rel < 80.0)))
+    assert len(res.stream["gnss"]) == len(gnss) - g.held_out
+    # the held-out fixes have 0.3 m noise per axis: the error against them is about that
+    assert 0.2 < g.rms_m < 0.7 and g.max_m < 1.5
+    traj = res.solution.trajectory
+    err = _error(traj, sim.truth)
+    t_rel = traj.t.to_numpy() - sim.stream.t0_ns * 1e-9
+    assert float(err[(t_rel >= 50.0) & (t_rel <= 80.0)].max()) < 0.5
+
+
+@pytest.mark.parametrize("text", ["10", "a:b", "20:10", "-1:5", "1:2:3"])
+def test_bad_drop_window_is_refused(text: str) -> None:
+    with pytest.raises(TrackError, match="--drop-gnss"):
+        parse_windows([text])
+
+
+# ----------------------------------------------------------------------------- mismatches
+
+
+def _sim_config() -> tuple[dict, dict]:
+    sim = simulate(SimOptions(duration_s=30.0, seed=5))
+    return sim.config, sim.calibration
+
+
+def test_calibrated_sensor_missing_from_the_config_is_named() -> None:
+    cfg, cal = _sim_config()
+    cfg = {**cfg, "sensors": {k: v for k, v in cfg["sensors"].items() if k != "mag"}}
+    with pytest.raises(TrackError, match=r"calibrated sensor\(s\) mag are not in the config"):
+        tracking_config(parse_config(cfg), cal)
+
+
+def test_sensor_new_to_the_calibration_is_named() -> None:
+    cfg, cal = _sim_config()
+    cal = {**cal, "sensors": {k: v for k, v in cal["sensors"].items() if k != "wheels"}}
+    with pytest.raises(TrackError, match=r"wheels \(ackermann.*not in the calibration.*--refine"):
+        tracking_config(parse_config(cfg), cal)
+    refined, _ = tracking_config(parse_config(cfg), cal, refine=True)  # --refine estimates it
+    assert "k_speed" in refined.sensors["wheels"].estimate
+
+
+def test_kind_mismatch_and_nothing_shared_are_refused() -> None:
+    cfg, cal = _sim_config()
+    cal2 = json.loads(json.dumps(cal))
+    cal2["sensors"]["wheels"]["kind"] = "diff_drive"
+    with pytest.raises(TrackError, match="'wheels' is diff_drive in the calibration but "
+                                         "ackermann"):
+        tracking_config(parse_config(cfg), cal2)
+    other = {"sensors": {"left_cam": {"kind": "pose", "x": {"value": 1}}}}
+    with pytest.raises(TrackError, match="share none"):
+        tracking_config(parse_config(cfg), other)
+
+
+# ----------------------------------------------------------------------------- CLI and files
+
+
+@pytest.fixture(scope="module")
+def drive_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("drive")
+    simulate_to_dir(out, SimOptions(duration_s=60.0, seed=31), formats=("mcap",))
+    return out
+
+
+def _run(args: list[str]):
+    return CliRunner().invoke(cli, args, catch_exceptions=True)
+
+
+def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tmp_path: Path
+                                                           ) -> None:
+    out = tmp_path / "track"
+    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
+              str(drive_dir / "truth.yaml"), "--config", str(drive_dir / "config.yaml"),
+              "--out", str(out), "--drop-gnss", "20:35"])
+    assert r.exit_code == 0, r.output
+    assert "GNSS cut gnss 20.0-35.0 s" in r.output
+    for name in ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
+                 "track.json", "config.used.yaml"):
+        assert (out / name).is_file(), name
+    import pandas as pd
+
+    traj = pd.read_csv(out / "trajectory.csv")
+    assert list(traj.columns) == ["t", "x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
+                                  "lat", "lon", "alt", "sigma_x", "sigma_y", "sigma_z"]
+    evo = pytest.importorskip("evo.tools.file_interface")
+    tum = evo.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    assert tum.num_poses == len(traj)
+    assert np.allclose(tum.positions_xyz, traj[["x", "y", "z"]].to_numpy(), atol=1e-6)
+    from lxml import etree
+
+    root = etree.parse(str(out / "trajectory.kml")).getroot()
+    ns = {"k": "http://www.opengis.net/kml/2.2"}
+    assert root.tag == "{http://www.opengis.net/kml/2.2}kml"
+    line = root.find(".//k:LineString/k:coordinates", ns).text.split()
+    assert len(line) == len(traj)
+    lon, lat, _alt = map(float, line[0].split(","))
+    assert (lat, lon) == pytest.approx((traj.lat[0], traj.lon[0]), abs=1e-7)
+    assert root.findall(".//k:Placemark/k:TimeStamp/k:when", ns)
+    report = json.loads((out / "track.json").read_text())
+    assert report["mode"] == "batch" and report["gnss_gaps"][0]["held_out"] > 0
+    res = json.loads((out / "residuals.json").read_text())
+    assert {"gnss", "wheels", "mag", "imu"} <= set(res["sensors"])
+
+
+def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_dir: Path, tmp_path: Path
+                                                           ) -> None:
+    cal_dir = tmp_path / "cal"
+    r = _run(["calibrate", str(drive_dir / "drive.mcap"), "-c", str(drive_dir / "config.yaml"),
+              "--out", str(cal_dir)])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "track"
+    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
+              str(cal_dir / "calibration.yaml"), "--out", str(out), "--mode", "fixed-lag",
+              "--lag", "3"])
+    assert r.exit_code == 0, r.output
+    assert "latency p50" in r.output and "departure from the batch track" in r.output
+    assert (out / "trajectory_causal.tum").is_file()
+    report = json.loads((out / "track.json").read_text())
+    assert report["fixed_lag"]["lag_s"] == 3.0
+    # a calibrate folder is not overwritten by accident
+    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
+              str(cal_dir / "calibration.yaml"), "--out", str(cal_dir)])
+    assert r.exit_code != 0 and "holds a calibrate run" in str(r.exception)
+
+
+def test_cli_mismatch_is_one_line_exit_two(drive_dir: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    cal = yaml.safe_load((drive_dir / "truth.yaml").read_text())
+    del cal["sensors"]["mag"]
+    bad = tmp_path / "cal.yaml"
+    bad.write_text(yaml.safe_dump(cal))
+    p = subprocess.run([sys.executable, "-c", "from roamcal.cli import main; main()", "track",
+                        str(drive_dir / "drive.mcap"), "--calibration", str(bad), "--config",
+                        str(drive_dir / "config.yaml"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, check=False)
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr
+    assert "mag" in p.stderr and "not in the calibration" in p.stderr
