@@ -950,11 +950,6 @@ class _Problem:
                                (m.unit,) * 3, table, int(down.sum()))
 
 
-def has_position_source(stream: MeasurementStream) -> bool:
-    """Tell whether the stream holds GNSS or absolute poses (the vehicle graph's anchor)."""
-    return any(stream.of_kind(k) for k in (SensorKind.GNSS, SensorKind.POSE))
-
-
 def calibrate_attitude(stream: MeasurementStream, config: Config | None = None,
                        progress: Progress | None = None,
                        options: AttitudeOptions | None = None) -> Solution:

@@ -159,3 +159,37 @@ def test_default_sigma_follows_the_reading_unit() -> None:
     assert mag.default_sigma("uT") == pytest.approx(0.1)
     assert mag.default_sigma("gauss") == pytest.approx(1e-3)
     assert mag.default_sigma("uT", configured=0.4) == 0.4
+
+
+def test_slerp_delta_rotations_interpolate_between_keyframes() -> None:
+    rots = np.array([gtsam.Rot3.Rz(0.0).matrix(), gtsam.Rot3.Rz(0.4).matrix()])
+    idx, d_r = mag.slerp_delta_rotations(np.array([0.0, 1.0]), rots, np.array([0.25, 1.0]))
+    assert idx.tolist() == [0, 1]
+    np.testing.assert_allclose(d_r[0], gtsam.Rot3.Rz(0.1).matrix(), atol=1e-12)
+    np.testing.assert_allclose(d_r[1], np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("east, norm", [(True, None), (True, 45.0), (False, 45.0)])
+def test_field_gauge_factor_pins_east_and_norm(east: bool, norm: float | None) -> None:
+    factor = mag.field_gauge_factor(F(0), norm, 0.01, east=east)
+    values = gtsam.Values()
+    values.insert(F(0), np.array([0.3, 20.0, -40.0]))
+    a, _ = factor.linearize(values).jacobian()
+    np.testing.assert_allclose(a, _numeric_jacobian(factor, values, F(0)), atol=1e-6)
+    err = factor.unwhitenedError(values)
+    expected = ([0.3] if east else []) + ([np.linalg.norm([0.3, 20, -40]) - 45.0] if norm else [])
+    np.testing.assert_allclose(err * 0.01, expected, atol=1e-12)
+
+
+def test_huber_scale_keeps_inliers_and_shrinks_outliers() -> None:
+    white = np.array([[0.5, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    err, jac = mag.huber_scale(white, 2.0)
+    assert err[0] == 1.0 and jac[0] == 1.0
+    # 0.5·|scaled error|² equals the Huber cost k·|e| − k²/2
+    assert 0.5 * (err[1] * 10.0) ** 2 == pytest.approx(2.0 * 10.0 - 2.0)
+    assert jac[1] == pytest.approx(np.sqrt(0.2))
+
+
+def test_fresh_mask_drops_held_repeats() -> None:
+    z = np.array([[1.0, 2, 3], [1, 2, 3], [1, 2, 3], [4, 5, 6], [4, 5, 6], [1, 2, 3]])
+    assert mag.fresh_mask(z).tolist() == [True, False, False, True, False, True]
