@@ -185,7 +185,7 @@ def check_match(config: Config, doc: dict[str, Any], where: str, refine: bool = 
 
 
 def tracking_config(config: Config, calibration: dict[str, Any] | str | Path, *,
-                    refine: bool = False) -> tuple[Config, list[str]]:
+                    refine: bool = False, where: str | None = None) -> tuple[Config, list[str]]:
     """Return the config with the calibration's values, estimating only states unless refining.
 
     Returns the config and the calibration entries it skipped (``sensor.param``).
@@ -193,7 +193,8 @@ def tracking_config(config: Config, calibration: dict[str, Any] | str | Path, *,
     from roamcal.report.calibration import load_calibration, merge_calibration
 
     doc = calibration if isinstance(calibration, dict) else load_calibration(calibration)
-    where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
+    if where is None:
+        where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
     check_match(config, doc, where, refine)
     merged, skipped = merge_calibration(config, doc)
     datum = doc.get("datum")
@@ -664,6 +665,8 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
         raise RoamcalError("no log given")
     doc = load_calibration(calibration)
     tic = time.perf_counter()
+    if config is None:
+        config = load_tracking_config(calibration, None)
     if config is not None:
         check_match(config, doc, str(calibration), options.refine)
     try:
@@ -677,7 +680,7 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
         from roamcal.pipeline import config_from_stream
 
         config = config_from_stream(stream)
-    cfg, skipped = tracking_config(config, doc, refine=options.refine)
+    cfg, skipped = tracking_config(config, doc, refine=options.refine, where=str(calibration))
     load_s = time.perf_counter() - tic
     result = track_stream(stream, cfg, options, progress)
     result.skipped = skipped

@@ -249,3 +249,24 @@ def test_cli_mismatch_is_one_line_exit_two(drive_dir: Path, tmp_path: Path) -> N
     assert p.returncode == 2, p.stderr
     assert "Traceback" not in p.stderr
     assert "mag" in p.stderr and "not in the calibration" in p.stderr
+
+
+def test_log_without_a_calibrated_sensor_is_named(tmp_path: Path) -> None:
+    """The calibration's config names the magnetometer, but this log never recorded it."""
+    from roamcal.io.writer import write_log
+    from roamcal.sim import FRAME_IDS
+    from roamcal.stream import MeasurementStream
+    from roamcal.track import track
+
+    sim = simulate(SimOptions(duration_s=30.0, seed=6))
+    stream = MeasurementStream()
+    for name, d in sim.stream.items():
+        if name != "mag":
+            stream.add(d)
+    log = write_log(tmp_path / "nomag.mcap", stream, "mcap", frame_ids=FRAME_IDS)
+    cal = tmp_path / "calibration.yaml"
+    cal.write_text(yaml.safe_dump(sim.calibration))
+    (tmp_path / "config.used.yaml").write_text(yaml.safe_dump(sim.config))
+    with pytest.raises(TrackError, match=r"no data for configured sensor\(s\) mag .*pass a "
+                                         r"--config without those sensors"):
+        track([log], cal)
