@@ -183,6 +183,27 @@ def _bias_prior(vg: gr.VehicleGraph) -> gtsam.NonlinearFactor:
 # ----------------------------------------------------------------------------- replay
 
 
+def start_state(vg: gr.VehicleGraph, settle_s: float = 2.0) -> tuple[gtsam.Pose3, np.ndarray]:
+    """Return the first keyframe's pose and velocity for the smoother's prior.
+
+    The initial guess is least reliable at the log's first keyframe (its heading comes from
+    smoothed GNSS course, which has no past there), so the rotation is taken ``settle_s`` later
+    and carried back with the gyro's preintegrated rotations; the position keeps the guessed
+    antenna position with the corrected rotation. This is the tracker's initialisation: it
+    uses the first two seconds of data once (the guess smooths the fixes over 2 s).
+    """
+    t_key = vg.inputs.t_key
+    k1 = int(min(np.searchsorted(t_key, t_key[0] + settle_s), vg.n_keyframes - 1))
+    rot = vg.values.atPose3(X(k1)).rotation()
+    for k in range(k1 - 1, -1, -1):
+        rot = rot.compose(vg.pim[k].deltaRij().inverse())
+    p0 = vg.values.atPose3(X(0))
+    lever = vg.inputs.gnss[0].lever_arm if vg.inputs.gnss else np.zeros(3)
+    antenna = p0.translation() + p0.rotation().matrix() @ lever
+    pos = antenna - rot.matrix() @ lever
+    return gtsam.Pose3(rot, pos), vg.values.atVector(V(0))
+
+
 def _smoother(kind: str, lag_s: float) -> gtsam.FixedLagSmoother:
     """Return GTSAM's fixed-lag smoother of that kind."""
     if kind == "incremental":
@@ -255,8 +276,10 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
     ts = gtsam.FixedLagSmootherKeyTimestampMap()
-    p0 = init.atPose3(X(0))
-    v0 = init.atVector(V(0))
+    if start is not None:
+        p0, v0 = init.atPose3(X(0)), init.atVector(V(0))
+    else:
+        p0, v0 = start_state(vg)
     b0 = init.atConstantBias(B(0))
     g.add(gtsam.PriorFactorPose3(X(0), p0, gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)))
     g.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_VEL_MPS)))
