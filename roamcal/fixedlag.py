@@ -167,8 +167,8 @@ def _pose_factors(vg: gr.VehicleGraph) -> dict[int, list[gtsam.NoiseModelFactor]
 
 
 def _imu_factor(vg: gr.VehicleGraph, k: int) -> gtsam.NonlinearFactor:
-    """Return the CombinedImuFactor of interval k → k+1 (the batch graph's factor k)."""
-    return vg.nonlinear.at(k)
+    """Return the CombinedImuFactor of interval k → k+1 (the batch graph's preintegration)."""
+    return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), vg.pim[k])
 
 
 def _bias_prior(vg: gr.VehicleGraph) -> gtsam.NonlinearFactor:

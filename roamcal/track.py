@@ -90,6 +90,7 @@ class GapReport:
     drift_pct: float | None = None
     max_sigma_m: float | None = None
     causal_end_m: float | None = None  # fixed-lag: causal error at the gap's last held-out fix
+    dead_reckoning_m: float | None = None  # pure dead reckoning's error at the first fix after
 
     def as_dict(self) -> dict[str, Any]:
         """Return the report as plain JSON values (None for unknowns)."""
@@ -315,13 +316,53 @@ def _fix_gaps(inp: gr.Inputs) -> list[tuple[int, int]]:
     return out
 
 
+def _odometry_delta(vg: gr.VehicleGraph) -> tuple[gr.TwistSensor, np.ndarray] | None:
+    """Return the first odometry sensor and its calibrated motion per interval, if any."""
+    for s in vg.py_sensors:
+        if isinstance(s, gr.TwistSensor):
+            v, w, dv, dw = s.twist(np.zeros(vg.layout.dim))
+            delta, _ = fx.preintegrate_twist(s.pieces, v, w, dv, dw)
+            return s, delta
+    return None
+
+
+def dead_reckon(vg: gr.VehicleGraph, values: gtsam.Values, a: int, b: int,
+                odo: tuple[gr.TwistSensor, np.ndarray] | None
+                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Propagate keyframe a's state to b without fixes; return rotations and positions a..b.
+
+    Rotation from the IMU preintegration (biases from ``values``), position from the calibrated
+    odometry's motion per interval (the IMU's where the odometer has no readings).
+    """
+    rot, pos = sv._poses(values)
+    t_key = vg.inputs.t_key
+    r = [rot[a]]
+    p = [pos[a]]
+    vel = values.atVector(V(a))
+    for k in range(a, b):
+        state = gtsam.NavState(gtsam.Rot3(r[-1]), p[-1], vel)
+        nxt = vg.pim[k].predict(state, values.atConstantBias(B(k)))
+        r_next = nxt.pose().rotation().matrix()
+        if odo is not None and odo[0].pieces.covered[k]:
+            s, delta = odo
+            d_s = np.array([delta[k, 0], delta[k, 1], 0.0])
+            step = r[-1] @ (s.r_bs @ d_s + s.t_bs) - r_next @ s.t_bs
+            p.append(p[-1] + step)
+            vel = step / (t_key[k + 1] - t_key[k])
+        else:
+            p.append(nxt.pose().translation())
+            vel = nxt.velocity()
+        r.append(r_next)
+    return r, p
+
+
 def bridge_gaps(vg: gr.VehicleGraph) -> int:
     """Dead-reckon the initial guess through position-fix gaps; return the keyframes changed.
 
     The initial guess interpolates fixes straight across a gap, heading included, which a long
-    outage in a turn leaves too far off for Levenberg–Marquardt. Inside each gap the rotation is
-    propagated with the IMU preintegration and the position with the calibrated odometry (the
-    IMU alone without it), then the mismatch at the gap's end is spread linearly over the gap.
+    outage in a turn leaves too far off for Levenberg–Marquardt. Inside each gap the state is
+    dead-reckoned (:func:`dead_reckon`), then the mismatch at the gap's end is spread linearly
+    over the gap.
     """
     inp = vg.inputs
     gaps = _fix_gaps(inp)
@@ -329,34 +370,11 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
         return 0
     values = vg.values
     rot, pos = sv._poses(values)
-    odo = None
-    for s in vg.py_sensors:
-        if isinstance(s, gr.TwistSensor):
-            v, w, dv, dw = s.twist(np.zeros(vg.layout.dim))
-            delta, _ = fx.preintegrate_twist(s.pieces, v, w, dv, dw)
-            odo = (s, delta)
-            break
+    odo = _odometry_delta(vg)
     changed = 0
     t_key = inp.t_key
     for a, b in gaps:
-        r = [rot[a]]
-        p = [pos[a]]
-        vel = values.atVector(V(a))
-        for k in range(a, b):
-            bias = values.atConstantBias(B(k))
-            state = gtsam.NavState(gtsam.Rot3(r[-1]), p[-1], vel)
-            nxt = vg.pim[k].predict(state, bias)
-            if odo is not None and odo[0].pieces.covered[k]:
-                s, delta = odo
-                d_s = np.array([delta[k, 0], delta[k, 1], 0.0])
-                step = r[-1] @ (s.r_bs @ d_s + s.t_bs) - nxt.pose().rotation().matrix() @ s.t_bs
-                p_next = p[-1] + step
-                vel = step / (t_key[k + 1] - t_key[k])
-            else:
-                p_next = nxt.pose().translation()
-                vel = nxt.velocity()
-            r.append(nxt.pose().rotation().matrix())
-            p.append(p_next)
+        r, p = dead_reckon(vg, values, a, b, odo)
         frac = (t_key[a:b + 1] - t_key[a]) / (t_key[b] - t_key[a])
         dp = pos[b] - p[-1]
         dphi = fx.so3_log(rot[b] @ r[-1].T)
@@ -368,6 +386,32 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
             values.update(V(k), vk)
             changed += 1
     return changed
+
+
+def dead_reckoning_drift(vg: gr.VehicleGraph, values: gtsam.Values
+                         ) -> list[tuple[float, float, float]]:
+    """Return (t0, t1, drift_m) per fix gap: dead-reckoned from the solved state at its start.
+
+    drift_m is the horizontal distance between the dead-reckoned antenna at the first fix after
+    the gap and that fix: what a tracker without GNSS would have been off by. Times are epoch
+    seconds of the two keyframes.
+    """
+    inp = vg.inputs
+    if not inp.gnss:
+        return []
+    g = inp.gnss[0]
+    odo = _odometry_delta(vg)
+    out = []
+    for a, b in _fix_gaps(inp):
+        r, p = dead_reckon(vg, values, a, b, odo)
+        lk = vg.lever_keys.get(g.name)
+        lever = values.atPoint3(lk) if lk is not None else g.lever_arm
+        i = int(np.argmin(np.abs(g.t_s - inp.t_key[b])))
+        ant = p[-1] + r[-1] @ lever
+        t0 = inp.t0_ns * 1e-9
+        out.append((t0 + float(inp.t_key[a]), t0 + float(inp.t_key[b]),
+                    float(np.hypot(*(ant[:2] - g.enu[i, :2])))))
+    return out
 
 
 def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = True,
@@ -447,8 +491,12 @@ def antenna_positions(traj: pd.DataFrame, lever: np.ndarray, t_s: np.ndarray) ->
 
 def drift_report(solution: Solution, stream: MeasurementStream,
                  held: dict[str, SensorData], windows: Sequence[tuple[float, float]],
-                 causal: pd.DataFrame | None = None) -> list[GapReport]:
-    """Return one :class:`GapReport` per GNSS gap of the tracked stream."""
+                 causal: pd.DataFrame | None = None,
+                 dead: Sequence[tuple[float, float, float]] = ()) -> list[GapReport]:
+    """Return one :class:`GapReport` per GNSS gap of the tracked stream.
+
+    ``dead`` is :func:`dead_reckoning_drift` of the batch track (first GNSS sensor's gaps).
+    """
     traj = solution.trajectory
     t0_log = stream.t0_ns * 1e-9
     t = traj["t"].to_numpy(float)
@@ -461,6 +509,9 @@ def drift_report(solution: Solution, stream: MeasurementStream,
             ta, tb = t0_log + a, t0_log + b
             dist = float(np.interp(tb, t, seg) - np.interp(ta, t, seg))
             rep = GapReport(data.name, a, b, b - a, dist, cut)
+            for d0, d1, drift in dead:
+                if d0 <= tb and d1 >= ta and min(d1, tb) - max(d0, ta) > 0.5 * (tb - ta):
+                    rep.dead_reckoning_m = drift
             inside = (t >= ta) & (t <= tb)
             if "sigma_x" in traj.columns and inside.any():
                 s = np.hypot(traj["sigma_x"].to_numpy(float), traj["sigma_y"].to_numpy(float))
@@ -553,6 +604,8 @@ def summary_lines(result: TrackResult) -> list[str]:
                 line += f"; causal at the end {g.causal_end_m:.2f} m"
         elif g.max_sigma_m is not None:
             line += f": position sigma up to {g.max_sigma_m:.2f} m"
+        if g.dead_reckoning_m is not None:
+            line += f"; dead reckoning alone {g.dead_reckoning_m:.2f} m off at the next fix"
         lines.append(line)
     fl = result.fixed_lag
     if fl is not None:
@@ -649,7 +702,8 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
         result.fixed_lag = fl
         result.solution = fixedlag.as_solution(fl, vg, bt.solution)
         causal = fl.causal
-    result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal)
+    dead = dead_reckoning_drift(bt.vg, bt.values)
+    result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal, dead)
     return result
 
 

@@ -101,6 +101,8 @@ def test_thirty_second_outage_in_five_minute_drive_stays_within_a_metre(
     assert g.distance_m > 30.0
     s = np.hypot(traj.sigma_x, traj.sigma_y).to_numpy()
     assert g.max_sigma_m == pytest.approx(float(s[gap].max()))
+    # dead reckoning alone (no fix at the gap's end) lands within 2 m of the next fix
+    assert g.dead_reckoning_m is not None and g.dead_reckoning_m < 2.0
 
 
 def test_drop_gnss_reports_drift_against_held_out_fixes() -> None:
