@@ -184,12 +184,19 @@ def test_parse_config_accepts_a_calibration_entry_as_initial_value() -> None:
     assert parse_config(doc).sensors["s"].param("k_speed") == pytest.approx(0.06)
 
 
-def _commands_taking_a_config() -> list[str]:
-    """Commands with both --config and --out (so one call line fits them all)."""
+def _commands_taking_a_config() -> dict[str, list[str]]:
+    """Commands with --config, each with its other required options (given a dummy file)."""
+    import click
+
     from roamcal.cli import cli
 
-    return sorted(name for name, cmd in cli.commands.items()
-                  if {"config_path", "out_dir"} <= {p.name for p in cmd.params})
+    out: dict[str, list[str]] = {}
+    for name, cmd in sorted(cli.commands.items()):
+        if not any(p.name == "config_path" for p in cmd.params):
+            continue
+        out[name] = [p.opts[0] for p in cmd.params
+                     if isinstance(p, click.Option) and p.required and p.name != "config_path"]
+    return out
 
 
 def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
@@ -199,10 +206,12 @@ def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
     bad = write(tmp_path, "sensors:\n  imu: {kind: imu, file: imu.csv, units: {gyro: degs}}\n")
     log = write(tmp_path, "t,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z\n0,0,0,0,0,0,9.8\n",
                 "imu.csv")
-    for command in commands:
+    dummy = write(tmp_path, "x: 1\n", "dummy.yaml")
+    for command, required in commands.items():
+        extra = [a for opt in required for a in (opt, str(dummy))]
         proc = subprocess.run(
             [sys.executable, "-c", "from roamcal.cli import main; main()", command,
-             "--config", str(bad), "--out", str(tmp_path / f"out_{command}"), str(log)],
+             "--config", str(bad), *extra, str(log)],
             capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert proc.returncode == 2, (command, proc.stderr)
         assert "Traceback" not in proc.stderr
