@@ -24,7 +24,8 @@ Columns of every kind (required values, then optional values and variances ``var
   var_yaw [rad^2].
 
 Quaternions are Hamilton, scalar first. Vectors are in the sensor's own frame unless named as
-world (ENU). Each sensor also carries :class:`DropCounts`: what its importer removed or fixed, and why.
+world (ENU). Each sensor also carries :class:`DropCounts`: what its importer removed or
+fixed, and why.
 """
 
 from __future__ import annotations
