@@ -112,6 +112,9 @@ def run_husky(lag_s: float, smoother: str, holdout_s: float = 60.0) -> dict:
             "fixed_lag_smoothed_holdout_max_m": round(gap.max_m, 3),
             "fixed_lag_causal_end_m": round(gap.causal_end_m, 3)
             if gap.causal_end_m is not None else None,
+            "dead_reckoning_at_next_fix_m": round(gap.dead_reckoning_m, 3)
+            if gap.dead_reckoning_m is not None else None,
+            "gaps": [g.as_dict() for g in res.gaps],
             "latency_ms": {k: round(v, 3) if isinstance(v, float) else v
                            for k, v in fl.latency_stats().items()},
             "departure_from_batch_m": {k: round(v, 4) for k, v in fl.departure.items()},

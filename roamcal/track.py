@@ -356,24 +356,56 @@ def dead_reckon(vg: gr.VehicleGraph, values: gtsam.Values, a: int, b: int,
     return r, p
 
 
+def _fix_span(inp: gr.Inputs) -> tuple[int, int] | None:
+    """Return the keyframes of the first and last position fix (None without fixes)."""
+    if inp.gnss:
+        t_fix = np.concatenate([g.t_s for g in inp.gnss])
+    elif inp.poses:
+        t_fix = inp.poses[0][1]
+    else:
+        return None
+    if not len(t_fix):
+        return None
+    a, b = gr.key_index(inp.t_key, np.array([t_fix.min(), t_fix.max()]))
+    return int(a), int(b)
+
+
+def _reckon_back(vg: gr.VehicleGraph, values: gtsam.Values, b: int,
+                 odo: tuple[gr.TwistSensor, np.ndarray]) -> None:
+    """Replace the guess before keyframe b by dead reckoning backwards from b (odometry)."""
+    rot, pos = sv._poses(values)
+    t_key = vg.inputs.t_key
+    s, delta = odo
+    r_next, p_next = rot[b], pos[b]
+    for k in range(b - 1, -1, -1):
+        r_k = r_next @ vg.pim[k].deltaRij().matrix().T
+        if s.pieces.covered[k]:
+            d_s = np.array([delta[k, 0], delta[k, 1], 0.0])
+            p_k = p_next - (r_k @ (s.r_bs @ d_s + s.t_bs) - r_next @ s.t_bs)
+        else:
+            p_k = p_next
+        values.update(X(k), gtsam.Pose3(gtsam.Rot3(r_k), p_k))
+        values.update(V(k), (p_next - p_k) / (t_key[k + 1] - t_key[k]))
+        r_next, p_next = r_k, p_k
+
+
 def bridge_gaps(vg: gr.VehicleGraph) -> int:
     """Dead-reckon the initial guess through position-fix gaps; return the keyframes changed.
 
     The initial guess interpolates fixes straight across a gap, heading included, which a long
     outage in a turn leaves too far off for Levenberg–Marquardt. Inside each gap the state is
     dead-reckoned (:func:`dead_reckon`), then the mismatch at the gap's end is spread linearly
-    over the gap.
+    over the gap; before the first fix (a log starting without GNSS) it is dead-reckoned
+    backwards on the odometry, after the last one forwards.
     """
     inp = vg.inputs
-    gaps = _fix_gaps(inp)
-    if not gaps:
-        return 0
     values = vg.values
     rot, pos = sv._poses(values)
     odo = _odometry_delta(vg)
     changed = 0
     t_key = inp.t_key
-    for a, b in gaps:
+    n = vg.n_keyframes
+    for a, b in _fix_gaps(inp):
         r, p = dead_reckon(vg, values, a, b, odo)
         frac = (t_key[a:b + 1] - t_key[a]) / (t_key[b] - t_key[a])
         dp = pos[b] - p[-1]
@@ -385,6 +417,19 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
             vk = (p[i + 1] + frac[i + 1] * dp - pk) / (t_key[k + 1] - t_key[k])
             values.update(V(k), vk)
             changed += 1
+    span = _fix_span(inp)
+    if span is None or odo is None:
+        return changed
+    first, last = span
+    if t_key[first] - t_key[0] > 1.0:
+        _reckon_back(vg, values, first, odo)
+        changed += first
+    if t_key[-1] - t_key[last] > 1.0:
+        r, p = dead_reckon(vg, values, last, n - 1, odo)
+        for i, k in enumerate(range(last + 1, n), start=1):
+            values.update(X(k), gtsam.Pose3(gtsam.Rot3(r[i]), p[i]))
+            values.update(V(k), (p[i] - p[i - 1]) / (t_key[k] - t_key[k - 1]))
+        changed += n - 1 - last
     return changed
 
 

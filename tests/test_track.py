@@ -272,3 +272,16 @@ def test_log_without_a_calibrated_sensor_is_named(tmp_path: Path) -> None:
     with pytest.raises(TrackError, match=r"no data for configured sensor\(s\) mag .*pass a "
                                          r"--config without those sensors"):
         track([log], cal)
+
+
+def test_log_starting_without_gnss_is_reckoned_back_from_the_first_fix() -> None:
+    sim = simulate(SimOptions(duration_s=60.0, seed=4))
+    cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
+    res = track_stream(sim.stream, cfg, TrackOptions(drop_gnss=((0.0, 10.0), (50.0, 70.0)),
+                                                     sigmas=False))
+    traj = res.solution.trajectory
+    err = _error(traj, sim.truth)
+    t_rel = traj.t.to_numpy() - sim.stream.t0_ns * 1e-9
+    assert float(err[t_rel <= 10.0].max()) < 0.5
+    assert float(err[t_rel >= 50.0].max()) < 0.5  # and the end, with no fix after 50 s
+    assert [g.cut for g in res.gaps] == [True, True]
