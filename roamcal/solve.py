@@ -83,6 +83,7 @@ def _py_error(vg: gr.VehicleGraph, values: gtsam.Values) -> float:
 # ----------------------------------------------------------------------------- linear system
 
 
+REUSE_LAST_LINEAR = True  # marginals from the last damped system (saves a linearisation)
 CHUNK = 2000  # keyframe intervals per batch of linear factors (keeps temporaries small)
 _WORK: list[np.ndarray] = []
 
@@ -248,6 +249,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
     trace: list[tuple[int, float, float, bool]] = []
     last_linear: tuple[gtsam.GaussianFactorGraph, float] | None = None
     for it in range(1, max_iterations + 1):
+        last_linear = None  # one linear system alive at a time (about 0.4 GB per hour of log)
         lin = vg.nonlinear.linearize(values)
         accepted = False
         while lam < 1e12:
@@ -267,7 +269,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
             trace.append((it, float(new_err), lam, ok))
             if ok:
                 accepted = True
-                last_linear = (g, decrease_of(err, new_err))
+                last_linear = (g, decrease_of(err, new_err)) if REUSE_LAST_LINEAR else None
                 break
             lam *= 10.0
         if not accepted:
@@ -281,7 +283,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
         if decrease < rel_tol:
             converged = True
             break
-    if last_linear is not None and last_linear[1] < 1e-4:
+    if REUSE_LAST_LINEAR and last_linear is not None and last_linear[1] < 1e-4:
         # the last step barely moved: its (lightly damped) system serves the marginals
         final = last_linear[0]
     else:
