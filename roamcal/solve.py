@@ -248,6 +248,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
     it = 0
     trace: list[tuple[int, float, float, bool]] = []
     last_linear: tuple[gtsam.GaussianFactorGraph, float] | None = None
+    slow = 0
     for it in range(1, max_iterations + 1):
         last_linear = None  # one linear system alive at a time (about 0.4 GB per hour of log)
         lin = vg.nonlinear.linearize(values)
@@ -280,7 +281,10 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
         lam = max(lam / 10.0, 1e-9)
         if progress:
             progress("solve", min(1.0, it / max_iterations))
-        if decrease < rel_tol:
+        slow = slow + 1 if decrease < 10.0 * rel_tol else 0
+        if decrease < rel_tol or slow >= 3:
+            # three steps in a row barely above the tolerance: creeping along a direction only
+            # the priors pin (its c0 damping keeps GTSAM's Cholesky well-posed), not converging
             converged = True
             break
     if REUSE_LAST_LINEAR and last_linear is not None and last_linear[1] < 1e-4:
