@@ -1,6 +1,6 @@
 """Benchmark the batch calibration: solve time, peak memory and accuracy for growing logs.
 
-Usage: python bench/bench_solve.py [--minutes 1 10 60] [--husky]
+Usage: python bench/bench_solve.py [--minutes 1 10 60] [--mcap] [--husky]
 Each length runs in its own process (peak RSS per run). Simulated logs start 10 % off the true
 calibration; errors are printed against the truth with the reported sigmas.
 """
@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real/husky_gps_imu_odom.bag"
+LOGS = Path(__file__).resolve().parent / "logs"
 
 
 def run_one(minutes: float, seed: int) -> dict:
@@ -49,6 +50,25 @@ def run_one(minutes: float, seed: int) -> dict:
     e = np.column_stack([t[a] - np.interp(t.t, tt, tr[a]) for a in "xyz"])
     out["ate_rmse_m"] = round(float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), 4)
     return out
+
+
+def run_log(minutes: float) -> dict:
+    """Import a log written by bench/make_logs.py and calibrate it: the end-to-end time."""
+    from roamcal.config import load_config
+    from roamcal.io import load_stream
+    from roamcal.solve import calibrate
+
+    folder = LOGS / f"drive_{minutes:g}min"
+    cfg = load_config(folder / "config.yaml")
+    t0 = time.perf_counter()
+    stream = load_stream([folder / "drive.mcap"], cfg)
+    t1 = time.perf_counter()
+    sol = calibrate(stream, cfg)
+    t2 = time.perf_counter()
+    return {"minutes": minutes, "log": str(folder / "drive.mcap"), "import_s": round(t1 - t0, 2),
+            "solve_s": round(t2 - t1, 2), "end_to_end_s": round(t2 - t0, 2),
+            "iterations": sol.solver.iterations,
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}
 
 
 def run_husky(holdout_s: float = 60.0) -> dict:
@@ -109,18 +129,21 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, nargs="*", default=[1, 10, 60])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--husky", action="store_true", help="also run the real Husky log")
+    ap.add_argument("--mcap", action="store_true",
+                    help="import bench/logs/drive_<N>min/drive.mcap (bench/make_logs.py) instead "
+                         "of simulating in memory: end-to-end time")
     ap.add_argument("--child", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-husky", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child is not None:
-        print(json.dumps(run_one(a.child, a.seed)))
+        print(json.dumps(run_log(a.child) if a.mcap else run_one(a.child, a.seed)))
         return
     if a.child_husky:
         print(json.dumps(run_husky()))
         return
     for m in a.minutes:
-        subprocess.run([sys.executable, __file__, "--child", str(m), "--seed", str(a.seed)],
-                       check=False)
+        subprocess.run([sys.executable, __file__, "--child", str(m), "--seed", str(a.seed),
+                        *(["--mcap"] if a.mcap else [])], check=False)
     if a.husky and REAL.exists():
         subprocess.run([sys.executable, __file__, "--child-husky"], check=False)
 
