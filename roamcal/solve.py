@@ -1,12 +1,17 @@
 """Solve the vehicle graph in batch and return a :class:`~roamcal.solution.Solution`.
 
 Levenberg–Marquardt is driven here rather than by GTSAM's optimizer: each iteration linearises
-the C++ factors with ``NonlinearFactorGraph.linearize``, adds the numpy-linearised odometry rows
-as one JacobianFactor per keyframe interval, and solves with an explicit time ordering
-(calibration last), which keeps the cost linear in the log's length. The damping λ·I sits on the
-poses and the calibration vector; velocities and biases enter the cost quadratically once the
-poses are fixed, so they take the Gauss–Newton step. Marginals of the calibration come from the
-final undamped linearisation.
+the C++ factors with ``NonlinearFactorGraph.linearize``, adds the numpy-linearised odometry and
+magnetometer rows as one JacobianFactor per keyframe interval (built in chunks), and solves with
+a two-level time ordering (calibration last), which keeps the cost linear in the log's length.
+The damping λ·I sits on the poses and lever arms, Marquardt-scaled on the calibration vector;
+velocities and biases enter the cost quadratically once the poses are fixed, so they take the
+Gauss–Newton step. Marginals of the calibration come from eliminating every keyframe node of the
+final linear system and inverting what is left (a small dense matrix).
+
+The IMU rotation is an input of the preintegration, not a node: when estimated it is aligned
+before the solve (gravity, then Wahba on rates and specific force) and refined after it by
+profiling the solved cost over small rotations (see :func:`refine_mounting`).
 """
 
 from __future__ import annotations
