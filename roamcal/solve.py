@@ -324,9 +324,26 @@ def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
+                     rot: np.ndarray, most: int = 1000) -> np.ndarray:
+    """Return world-frame position sigmas per keyframe (N, 3).
+
+    Marginals are taken at up to ``most`` evenly spaced keyframes of one Bayes tree (about
+    0.25 ms each) and interpolated in between: sigma varies slowly except in fix gaps.
+    """
+    n = vg.n_keyframes
+    bt = linear.eliminateMultifrontal(vg.ordering)
+    ks = np.unique(np.linspace(0, n - 1, min(n, most)).round().astype(int))
+    at = np.empty((len(ks), 3))
+    for i, k in enumerate(ks):
+        c = bt.marginalCovariance(X(int(k)))[3:, 3:]
+        at[i] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
+    return np.column_stack([np.interp(np.arange(n), ks, at[:, j]) for j in range(3)])
+
+
 def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
-                marginals: gtsam.Marginals | None) -> pd.DataFrame:
-    """Return the keyframe trajectory table (contract columns)."""
+                linear: gtsam.GaussianFactorGraph | None) -> pd.DataFrame:
+    """Return the keyframe trajectory table (contract columns; sigmas when ``linear`` given)."""
     inp = vg.inputs
     rot, pos = _poses(values)
     vel = gtsam.utilities.extractVectors(values, "v")
@@ -338,11 +355,8 @@ def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
                        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
                        "vx": vel[:, 0], "vy": vel[:, 1], "vz": vel[:, 2],
                        "lat": lat, "lon": lon, "alt": alt})
-    if marginals is not None and vg.n_keyframes <= 3000:
-        sig = np.empty((vg.n_keyframes, 3))
-        for k in range(vg.n_keyframes):
-            c = marginals.marginalCovariance(X(k))[3:, 3:]
-            sig[k] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
+    if linear is not None:
+        sig = _position_sigmas(vg, linear, rot)
         df["sigma_x"], df["sigma_y"], df["sigma_z"] = sig.T
     return df
 
@@ -736,7 +750,10 @@ def calibrate(stream: MeasurementStream, config: Config,
                             time.perf_counter() - tic, res.converged, vg.n_keyframes,
                             int(vg.nonlinear.size()) + vg.n_keyframes - 1,
                             "LevenbergMarquardt (hand-driven, explicit time ordering)")
-    traj = _trajectory(vg, res.values, None)
+    try:
+        traj = _trajectory(vg, res.values, res.linear)
+    except RuntimeError:
+        traj = _trajectory(vg, res.values, None)
     step("done", 1.0)
     return Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
                     datum=inp.datum, bias_series=bias, notes=notes,

@@ -60,6 +60,9 @@ def test_trajectory_ate_and_solver_summary(drive) -> None:
     tt = tr.t_ns.to_numpy() * 1e-9
     err = np.column_stack([t[a] - np.interp(t.t, tt, tr[a]) for a in "xyz"])
     assert float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) < 0.15
+    sig = t[["sigma_x", "sigma_y", "sigma_z"]].to_numpy()
+    assert np.all(sig > 0)
+    assert float(np.mean(np.abs(err[:, :2]) < 3 * sig[:, :2])) > 0.95  # horizontal, 3 sigma
     assert sol.solver.converged
     assert sol.solver.final_error < sol.solver.initial_error
     assert sol.bias_series is not None and len(sol.bias_series) == len(t)
