@@ -371,6 +371,22 @@ PRELOAD = ("roamcal.batch", "roamcal.pipeline", "roamcal.solve", "roamcal.attitu
            "roamcal.report.plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
 
 
+#: Thread-count variables of the BLAS/OpenMP libraries numpy, scipy and GTSAM load.
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_threads(n_jobs: int) -> None:
+    """Give each of n_jobs worker processes its share of the cores for BLAS threads.
+
+    Measured on 2 cores: OpenBLAS's own threads in two concurrent solves more than doubled each
+    log's time (its threads spin while waiting), so --jobs 2 ran slower than --jobs 1. Workers
+    inherit the environment when the forkserver starts; variables the user set are kept.
+    """
+    share = str(max(1, default_jobs() // max(1, n_jobs)))
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, share)
+
+
 def _context() -> mp.context.BaseContext:
     """Return a forkserver context with roamcal preloaded (safe with threads, cheap per task)."""
     if "forkserver" not in mp.get_all_start_methods():
@@ -415,6 +431,7 @@ def run_local(jobs: Sequence[LogJob], n_jobs: int, observer: Observer,
     """
     pending = deque(jobs)
     results: list[LogResult] = []
+    limit_threads(n_jobs)
 
     def done(result: LogResult) -> None:
         results.append(result)
