@@ -324,6 +324,9 @@ def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+MAX_SIGMA_KEYFRAMES = 12000  # beyond ~20 min the extra Bayes tree costs ~0.4 GB and 2 s
+
+
 def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
                      rot: np.ndarray, most: int = 1000) -> np.ndarray:
     """Return world-frame position sigmas per keyframe (N, 3).
@@ -355,7 +358,7 @@ def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
                        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
                        "vx": vel[:, 0], "vy": vel[:, 1], "vz": vel[:, 2],
                        "lat": lat, "lon": lon, "alt": alt})
-    if linear is not None:
+    if linear is not None and vg.n_keyframes <= MAX_SIGMA_KEYFRAMES:
         sig = _position_sigmas(vg, linear, rot)
         df["sigma_x"], df["sigma_y"], df["sigma_z"] = sig.T
     return df
