@@ -232,8 +232,9 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
            start: gtsam.Values | None = None, sigmas: bool = True) -> FixedLagResult:
     """Replay the keyframes in time order through a fixed-lag smoother (see module docstring).
 
-    ``vg.values`` (the initial guess) gives the first keyframe's state prior; ``start`` may
-    override it. ``batch`` (a trajectory table at the same keyframes) yields the departure.
+    The first keyframe's prior comes from the initial guess (:func:`start_state`), or from
+    ``start`` when given. ``batch`` (a trajectory table at the same keyframes) yields the
+    departure; ``sigmas`` adds per-keyframe position sigmas (not counted in the latency).
     """
     if lag_s <= 0:
         raise RoamcalError(f"--lag {lag_s:g}: expected a positive number of seconds")
@@ -260,6 +261,7 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
     def sigma(k: int, rot: np.ndarray) -> np.ndarray:
         c = sm.marginalCovariance(X(k))[3:, 3:]
         return np.sqrt(np.maximum(np.diag(rot @ c @ rot.T), 0.0))
+
     latency = np.empty(max(n - 1, 1))
     lo = 0  # oldest keyframe whose smoothed estimate is not final yet
 
