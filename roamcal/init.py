@@ -162,10 +162,18 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     d_all = np.angle(num)
     d_all = np.interp(t_key, t_key[have], np.unwrap(d_all[have]))
     yaw = yaw_g + d_all
-    # pitch from the climb rate (no side slip), roll 0: the vehicle's own geometry
-    spd = np.linalg.norm(vel, axis=1)
-    pitch_geo = np.where(spd > MOVING_MPS, -np.arcsin(np.clip(vel[:, 2] / np.maximum(spd, 1e-3),
-                                                              -0.5, 0.5)), 0.0)
+    # pitch from the climb rate (no side slip), roll 0: the vehicle's own geometry. The climb
+    # rate of noisy fixes is smoothed over 10 s and used only where it pins the pitch to 2°;
+    # elsewhere the vehicle is taken as level (GNSS vertical noise would otherwise dominate).
+    w10 = _window(n, rate, 10.0)
+    vz = savgol_filter(ant[:, 2], w10, 2, deriv=1, delta=dt_med, mode="interp")
+    sig_u = float(np.median(inp.gnss[0].sigma[:, 2])) if inp.gnss else 0.1
+    fix_rate = len(t_fix) / max(float(t_fix[-1] - t_fix[0]), 1e-9)
+    n_fix = max(w10 * dt_med * fix_rate, 3.0)
+    sig_vz = sig_u * np.sqrt(12.0 / n_fix) / (w10 * dt_med)
+    spd = np.maximum(hspeed, 1e-3)
+    good = moving & (sig_vz / spd < np.radians(2.0))
+    pitch_geo = np.where(good, -np.arctan2(vz, spd), 0.0)
     mounting_sigma = None
     if "rotation_rpy" in im.estimate:
         rot_geo = fx.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
