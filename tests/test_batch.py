@@ -27,11 +27,11 @@ XSD = Path(__file__).parent / "data" / "junit.xsd"
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Three simulated 30 s drives (one folder each, all named drive.mcap) and a corrupt log."""
+    """Three simulated 20 s drives (one folder each, all named drive.mcap) and a corrupt log."""
     root = tmp_path_factory.mktemp("fleet")
     logs = []
     for seed in SEEDS:
-        sim.simulate_to_dir(root / f"car{seed}", sim.SimOptions(duration_s=30, seed=seed),
+        sim.simulate_to_dir(root / f"car{seed}", sim.SimOptions(duration_s=20, seed=seed),
                             formats=("mcap",))
         logs.append(root / f"car{seed}" / "drive.mcap")
     good = logs[0].read_bytes()
