@@ -42,7 +42,7 @@ Progress = Callable[[str, float | None], None]
 STATE_PARAMS = ("gyro_bias", "accel_bias")
 #: A GNSS gap is reported when fixes stop for longer than this many median periods (and > 1 s).
 GAP_PERIODS = 5.0
-SIGMA_MAX_KEYFRAMES = 20000  # position sigmas (marginals) are skipped on longer tracks
+SIGMA_MAX_KEYFRAMES = 12000  # position sigmas (marginals) are skipped on longer tracks
 
 
 class TrackError(RoamcalError):
