@@ -41,6 +41,7 @@ from roamcal.gates import Drift, GateResult, Rule, check
 from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, RESIDUALS_FILE
 
 SUMMARY_FILE = "summary.json"
+TRACK_FILES = ("track.json", "trajectory_causal.csv", "trajectory_causal.tum")
 
 #: Seconds to wait for a Dask scheduler to answer.
 SCHEDULER_TIMEOUT_S = 15.0
@@ -99,6 +100,7 @@ class BatchOptions:
     gates: tuple[Rule | Drift, ...] = ()
     junit: Path | None = None
     force: bool = False  # replace an earlier batch's outputs in out_dir
+    track: bool = False  # track with a known calibration (config from tracking_config)
     runner: Runner | None = None
 
 
@@ -126,6 +128,12 @@ class BatchOutcome:
     duration_s: float
     jobs: int | None  # local processes; None on a Dask cluster
     scheduler: str | None
+    track: bool = False
+
+    @property
+    def mode(self) -> str:
+        """Return what ran on each log: ``calibrate`` or ``track``."""
+        return "track" if self.track else "calibrate"
 
     @property
     def failed(self) -> list[LogRecord]:
@@ -282,8 +290,9 @@ def expand_logs(logs: Sequence[str]) -> list[str]:
 def plan(opts: BatchOptions) -> list[LogJob]:
     """Return one job per log, in input order."""
     ship = opts.scheduler is not None
+    runner = opts.runner or (track_runner if opts.track else None)
     return [LogJob(log, log if is_url(log) else str(Path(log.removeprefix("file://")).absolute()),
-                   stem, str(opts.out_dir / stem), opts.config, ship, opts.runner)
+                   stem, str(opts.out_dir / stem), opts.config, ship, runner)
             for log, stem in zip(opts.logs, unique_stems(opts.logs), strict=True)]
 
 
@@ -313,6 +322,16 @@ def _default_runner(log: Path, config: Config, out: Path) -> int | None:
     from roamcal import pipeline
 
     return pipeline.calibrate([log], config, out).messages
+
+
+def track_runner(log: Path, config: Config, out: Path) -> int | None:
+    """Track one log with the calibration already in ``config`` (roamcal.track's batch mode)."""
+    from roamcal import track as tk
+    from roamcal.io import load_stream
+
+    stream = load_stream([log], config)
+    tk.write_outputs(out, tk.track_stream(stream, config, tk.TrackOptions()))
+    return stream.n_messages
 
 
 def _collect(folder: Path) -> dict[str, bytes]:
@@ -526,13 +545,18 @@ def run_dask(jobs: Sequence[LogJob], address: str, observer: Observer,
 # ----------------------------------------------------------------------------- outputs
 
 
-def load_outputs(folder: Path) -> dict[str, Any]:
-    """Read a log folder's calibration.yaml and residuals.json (ValueError if unreadable)."""
+def load_outputs(folder: Path, track: bool = False) -> dict[str, Any]:
+    """Read a log folder's calibration.yaml and residuals.json (ValueError if unreadable).
+
+    A track run writes no calibration.yaml (its calibration was given), only residuals.json.
+    """
     out: dict[str, Any] = {}
     cal, res = folder / CALIBRATION_FILE, folder / RESIDUALS_FILE
     try:
-        out["calibration"] = yaml.safe_load(cal.read_text(encoding="utf-8")) or {}
-        out["residuals"] = json.loads(res.read_text(encoding="utf-8")) if res.exists() else {}
+        out["calibration"] = {} if track and not cal.exists() else \
+            yaml.safe_load(cal.read_text(encoding="utf-8")) or {}
+        out["residuals"] = json.loads(res.read_text(encoding="utf-8")) \
+            if res.exists() or track else {}
     except (OSError, yaml.YAMLError, json.JSONDecodeError) as err:
         raise ValueError(f"cannot read the run's outputs in {folder} ({_one_line(err)})"
                          ) from None
@@ -552,12 +576,13 @@ def _store(result: LogResult, folder: Path) -> None:
 
 def _clear_outputs(folder: Path) -> None:
     """Remove a failed log's output files (an earlier run's, or a half-finished write)."""
-    for name in OUTPUT_FILES:
+    for name in (*OUTPUT_FILES, *TRACK_FILES):
         with contextlib.suppress(FileNotFoundError, IsADirectoryError):
             (folder / name).unlink()
 
 
-def _record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> LogRecord:
+def _record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift],
+            track: bool = False) -> LogRecord:
     """Store shipped files, read the outputs and check the gates of one finished log."""
     folder = Path(job.out_dir)
     if not result.ok:
@@ -565,7 +590,7 @@ def _record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> Lo
         return LogRecord(replace(result, files=None))
     try:
         _store(result, folder)
-        outputs = load_outputs(folder)
+        outputs = load_outputs(folder, track)
     except (OSError, ValueError) as err:
         bad = replace(result, ok=False, error=_one_line(err), error_type="OutputError",
                       files=None)
@@ -607,10 +632,10 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
     else:
         results = run_local(jobs, n_jobs, obs)
     by_stem = {r.stem: r for r in results}
-    records = [_record(by_stem[j.stem], j, opts.gates) for j in jobs]
+    records = [_record(by_stem[j.stem], j, opts.gates, opts.track) for j in jobs]
     outcome = BatchOutcome(records, [g.name for g in opts.gates], started,
                            time.perf_counter() - tic, None if opts.scheduler else n_jobs,
-                           opts.scheduler)
+                           opts.scheduler, opts.track)
     summary.write_summary(opts.out_dir, outcome)
     if opts.junit is not None:
         junit.write_junit(opts.junit, outcome)

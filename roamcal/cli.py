@@ -212,13 +212,16 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
 @click.option("--junit", "junit_path", type=click.Path(path_type=Path), default=None,
               help="Write a JUnit XML report (one test case per log and gate).")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
-              default=None, help="Start every log from an earlier calibration.yaml's values.")
+              default=None, help="Start every log from an earlier calibration.yaml's values "
+                                 "(with --track: the calibration to hold fixed).")
+@click.option("--track", "track_mode", is_flag=True,
+              help="Run `roamcal track` on each log with --calibration instead of calibrate.")
 @click.option("--force", is_flag=True,
               help="Replace the outputs of an earlier batch in --out.")
 def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: int | None,
               scheduler: str | None, fail_on: tuple[str, ...], reference: Path | None,
               max_drift: tuple[str, ...], junit_path: Path | None,
-              calibration_path: Path | None, force: bool) -> None:
+              calibration_path: Path | None, track_mode: bool, force: bool) -> None:
     """Calibrate many logs in parallel, check quality gates, write summaries (and JUnit).
 
     Exit code 0 when every log ran and every gate passed, 1 when a gate failed, 2 when a log
@@ -228,17 +231,21 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     from roamcal.gates import parse_gates
 
     config = _load_config(config_path)
+    if track_mode and calibration_path is None:
+        raise click.UsageError("--track needs --calibration CALIBRATION.yaml")
     if calibration_path is not None:  # merged here, so Dask workers need not see the file
         from roamcal.report.calibration import merge_calibration
+        from roamcal.track import tracking_config
 
-        config, skipped = merge_calibration(config, calibration_path)
+        config, skipped = (tracking_config(config, calibration_path) if track_mode
+                           else merge_calibration(config, calibration_path))
         for key in skipped:
             err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter "
                               f"of this config; ignored", markup=False, soft_wrap=True)
-    rules = parse_gates(fail_on, max_drift, reference, config)
+    rules = parse_gates(fail_on, max_drift, reference, config, track=track_mode)
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
                            jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
-                           force=force)
+                           force=force, track=track_mode)
     with bt.RichProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:

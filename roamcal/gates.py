@@ -285,14 +285,25 @@ def parse_drift(text: str, config: Config, reference: Mapping[str, Any],
 
 
 def parse_gates(fail_on: Sequence[str], max_drift: Sequence[str], reference: str | Path | None,
-                config: Config) -> list[Rule | Drift]:
-    """Parse every rule up front (GateError on the first bad one)."""
+                config: Config, *, track: bool = False) -> list[Rule | Drift]:
+    """Parse every rule up front (GateError on the first bad one).
+
+    ``track``: the runs track with a given calibration and estimate none, so only residual
+    statistics can be gated.
+    """
+    if track and max_drift:
+        raise GateError("--max-drift compares estimated parameters, and a --track run "
+                        "estimates none; gate residual statistics instead")
     if max_drift and reference is None:
         raise GateError("--max-drift needs --reference REF.yaml (the calibration to compare with)")
     if reference is not None and not max_drift:
         raise GateError("--reference needs at least one --max-drift rule, e.g. "
                         "--max-drift wheels.k_speed=0.5%")
     rules: list[Rule | Drift] = [parse_rule(t, config) for t in split_rules(fail_on)]
+    for rule in rules:
+        if track and isinstance(rule, Rule) and rule.target.is_param:
+            raise _fail(rule.text, "a --track run estimates no parameters; gate residual "
+                                   "statistics instead, e.g. gnss.whitened_rms>2")
     if reference is not None:
         ref = load_reference(reference)
         rules += [parse_drift(t, config, ref, str(reference)) for t in split_rules(max_drift)]

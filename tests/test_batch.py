@@ -178,6 +178,29 @@ def test_rerun_needs_force_and_clears_a_failed_logs_old_outputs(
     assert not (out / "drive" / "calibration.yaml").exists()  # no stale result beside a failure
 
 
+def test_track_mode_runs_track_with_the_given_calibration(
+        fleet: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    common = ("--config", fleet["config"], "--calibration", fleet["truth"], "--track")
+    code, _, err = run_cli(monkeypatch, capsys, "batch", *fleet["logs"][:2], fleet["corrupt"],
+                           *common, "--out", out, "--fail-on", "gnss.whitened_rms>3",
+                           "--junit", tmp_path / "j.xml")
+    assert code == 2, err
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["mode"] == "track" and doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 1
+    for stem in ("car1_drive", "car2_drive"):
+        e = entries(out)[stem]
+        assert (out / stem / "track.json").is_file()
+        assert not (out / stem / "calibration.yaml").exists()  # nothing estimated
+        assert 0.3 < e["residuals"]["gnss"]["whitened_rms"] < 3 and e["gates"][0]["passed"]
+    cases = ET.parse(tmp_path / "j.xml").getroot().iter("testcase")
+    assert {c.get("name") for c in cases} == {"track", "gate gnss.whitened_rms>3"}
+    code, _, err = run_cli(monkeypatch, capsys, "batch", fleet["logs"][0], *common, "--out",
+                           tmp_path / "o2", "--fail-on", "wheels.k_speed>1")
+    assert code == 2 and "estimates no parameters" in err
+
+
 def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:

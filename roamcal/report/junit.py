@@ -38,7 +38,8 @@ def _case(suite: ET.Element, classname: str, name: str, seconds: float) -> ET.El
                                              "time": _seconds(seconds)})
 
 
-def _suite(record: LogRecord, timestamp: str, gate_names: list[str]) -> ET.Element:
+def _suite(record: LogRecord, timestamp: str, gate_names: list[str],
+           mode: str = "calibrate") -> ET.Element:
     """Return one log's test suite: the run, then each gate."""
     r = record.result
     classname = f"{SUITE_PREFIX}.{r.stem}"
@@ -48,7 +49,7 @@ def _suite(record: LogRecord, timestamp: str, gate_names: list[str]) -> ET.Eleme
     ET.SubElement(props, "property", {"name": "log", "value": _text(r.log)})
     if r.messages is not None:
         ET.SubElement(props, "property", {"name": "messages", "value": str(r.messages)})
-    run = _case(suite, classname, "calibrate", r.duration_s)
+    run = _case(suite, classname, mode, r.duration_s)
     errors = failures = skipped = 0
     if not r.ok:
         errors = 1
@@ -81,7 +82,7 @@ def junit_tree(outcome: BatchOutcome) -> ET.ElementTree:
     root = ET.Element("testsuites", {"name": "roamcal batch"})
     totals = {"tests": 0, "failures": 0, "errors": 0, "skipped": 0}
     for record in outcome.records:
-        suite = _suite(record, stamp, outcome.gate_names)
+        suite = _suite(record, stamp, outcome.gate_names, outcome.mode)
         for key in totals:
             totals[key] += int(suite.attrib[key])
         root.append(suite)

@@ -110,6 +110,7 @@ def summary_doc(outcome: BatchOutcome) -> dict[str, Any]:
         **metadata(),
         "started": outcome.started.isoformat(timespec="seconds"),
         "duration_s": round(outcome.duration_s, 3),
+        "mode": outcome.mode,
         "jobs": outcome.jobs,
         "scheduler": outcome.scheduler,
         "exit_code": outcome.exit_code,
