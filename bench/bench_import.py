@@ -9,7 +9,9 @@ times, each as the median of several runs in this process:
 - ``roamcal.io.load_stream`` (the importer: columns, stamps, drops, sorting).
 
 With ``--sim SECONDS`` it also times a simulated drive (IMU, GNSS, magnetometer, wheels
-interleaved) written by ``roamcal.sim``. Run: ``python bench/bench_import.py [--messages N]``.
+interleaved) written by ``roamcal.sim``; with ``--minutes 1 10 60`` it times the simulated
+drives of bench/logs (made by ``python bench/make_logs.py``), so throughput can be compared
+across log lengths. Run: ``python bench/bench_import.py [--messages N] [--minutes 1 10 60]``.
 """
 
 from __future__ import annotations
@@ -144,8 +146,18 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "roamcal-bench")
     ap.add_argument("--sim", type=float, default=0.0, metavar="SECONDS",
                     help="also time a simulated drive of this length (IMU 100 Hz + others)")
+    ap.add_argument("--minutes", type=float, nargs="*", default=[],
+                    help="also time bench/logs/drive_<N>min/drive.mcap (bench/make_logs.py)")
     args = ap.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
+    for minutes in args.minutes:
+        log = Path(__file__).resolve().parent / "logs" / f"drive_{minutes:g}min" / "drive.mcap"
+        if not log.exists():
+            raise SystemExit(f"{log} is missing: run python bench/make_logs.py "
+                             f"--minutes {minutes:g}")
+        bench_file(log, args.runs, args.baseline_runs)
+    if args.minutes:
+        return
     path = write_imu_mcap(args.dir / f"imu_{args.messages}.mcap", args.messages)
     bench_file(path, args.runs, args.baseline_runs, n_imu=args.messages)
     if args.sim > 0:
