@@ -32,6 +32,7 @@ import pymap3d
 from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import graph as gr
+from roamcal import solve as sv
 from roamcal.errors import RoamcalError
 from roamcal.models import factors as fx
 from roamcal.models import gnss as gnss_model
@@ -348,10 +349,8 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
 def _table(vg: gr.VehicleGraph, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray,
            sigma: np.ndarray | None = None) -> pd.DataFrame:
     """Return a trajectory table (contract columns) of keyframe states."""
-    from roamcal.solve import _rot_to_quat
-
     inp = vg.inputs
-    q = _rot_to_quat(rot)
+    q = sv.rot_to_quat(rot)
     lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
                                          inp.datum.lon, inp.datum.alt)
     t_ns = inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64)
@@ -385,19 +384,18 @@ def departure(res: FixedLagResult, batch: pd.DataFrame) -> dict[str, float]:
 
 def as_solution(res: FixedLagResult, vg: gr.VehicleGraph, batch: Solution) -> Solution:
     """Return a Solution of the smoothed fixed-lag track (residuals at its states)."""
-    from roamcal import solve as sv
 
     values = gtsam.Values(res.values)
-    residuals = sv._gnss_residuals(vg, values)
-    residuals.update(sv._twist_residuals(vg, values))
-    residuals[vg.inputs.imu.name] = sv._imu_residuals(vg, values)
+    residuals = sv.gnss_residuals(vg, values)
+    residuals.update(sv.twist_residuals(vg, values))
+    residuals[vg.inputs.imu.name] = sv.imu_residuals(vg, values)
     lat = res.latency_stats()
     summary = SolverSummary(
         iterations=lat["updates"], initial_error=float("nan"),
         final_error=float(vg.nonlinear.error(values)), seconds=float(res.latency_ms.sum() / 1e3),
         converged=True, n_keyframes=vg.n_keyframes, n_factors=int(vg.nonlinear.size()),
         method=f"{SMOOTHER_NAMES[res.smoother]}, lag {res.lag_s:g} s")
-    bias = sv._bias_series(vg, values)
+    bias = sv.bias_table(vg, values)
     return Solution(params=batch.params, trajectory=res.smoothed, residuals=residuals,
                     solver=summary, datum=batch.datum, bias_series=bias,
                     notes=list(batch.notes), extras={"keyframes": vg.n_keyframes,

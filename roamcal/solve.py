@@ -60,7 +60,7 @@ HINTS = {
 # ----------------------------------------------------------------------------- state access
 
 
-def _poses(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+def poses_of(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     """Return keyframe rotations (N,3,3) and positions (N,3) from the values."""
     a = gtsam.utilities.extractPose3(values)
     return a[:, :9].reshape(-1, 3, 3), a[:, 9:12].copy()
@@ -73,7 +73,7 @@ def _cvec(vg: gr.VehicleGraph, values: gtsam.Values) -> np.ndarray:
 
 def _py_error(vg: gr.VehicleGraph, values: gtsam.Values) -> float:
     """Return ½·Σ e² of every Python-side sensor's whitened rows at the values."""
-    rot, pos = _poses(values)
+    rot, pos = poses_of(values)
     c = _cvec(vg, values)
     total = 0.0
     for s in vg.py_sensors:
@@ -164,7 +164,7 @@ def _py_factors(vg: gr.VehicleGraph, values: gtsam.Values,
     """
     n = vg.n_keyframes
     nc = vg.layout.dim
-    rot, pos = _poses(values)
+    rot, pos = poses_of(values)
     c = _cvec(vg, values)
     out = gtsam.GaussianFactorGraph()
     whole = [None if isinstance(s, gr.MagSensor) else s.rows(rot, pos, c) for s in vg.py_sensors]
@@ -207,7 +207,7 @@ def _py_factors(vg: gr.VehicleGraph, values: gtsam.Values,
     return out
 
 
-def _explain(err: RuntimeError, vg: gr.VehicleGraph) -> SolveError:
+def explain_failure(err: RuntimeError, vg: gr.VehicleGraph) -> SolveError:
     """Turn GTSAM's indeterminant-system error into a one-line explanation."""
     text = str(err)
     m = re.search(r"Symbol: ([a-z])(\d+)", text)
@@ -268,7 +268,7 @@ def levenberg_marquardt(vg: gr.VehicleGraph, max_iterations: int = 100,
                 if "ndeterminant" in str(e) and lam < 1e6:
                     lam *= 10.0
                     continue
-                raise _explain(e, vg) from None
+                raise explain_failure(e, vg) from None
             new = values.retract(delta)
             new_err = vg.nonlinear.error(new) + _py_error(vg, new)
             ok = bool(np.isfinite(new_err) and new_err <= err)
@@ -310,7 +310,7 @@ def decrease_of(old: float, new: float) -> float:
 # ----------------------------------------------------------------------------- extraction
 
 
-def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
+def rot_to_quat(rot: np.ndarray) -> np.ndarray:
     """Return unit quaternions (N,4) w x y z (w ≥ 0) of rotation matrices (N,3,3)."""
     q = np.empty((len(rot), 4))
     tr = np.trace(rot, axis1=1, axis2=2)
@@ -344,13 +344,13 @@ def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
     return np.column_stack([np.interp(np.arange(n), ks, at[:, j]) for j in range(3)])
 
 
-def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
+def trajectory_table(vg: gr.VehicleGraph, values: gtsam.Values,
                 linear: gtsam.GaussianFactorGraph | None) -> pd.DataFrame:
     """Return the keyframe trajectory table (contract columns; sigmas when ``linear`` given)."""
     inp = vg.inputs
-    rot, pos = _poses(values)
+    rot, pos = poses_of(values)
     vel = gtsam.utilities.extractVectors(values, "v")
-    q = _rot_to_quat(rot)
+    q = rot_to_quat(rot)
     lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
                                          inp.datum.lon, inp.datum.alt)
     t = inp.t0_ns * 1e-9 + inp.t_key
@@ -364,7 +364,7 @@ def _trajectory(vg: gr.VehicleGraph, values: gtsam.Values,
     return df
 
 
-def _bias_series(vg: gr.VehicleGraph, values: gtsam.Values) -> pd.DataFrame:
+def bias_table(vg: gr.VehicleGraph, values: gtsam.Values) -> pd.DataFrame:
     """Return the bias states per keyframe (sensor frame)."""
     n = vg.n_keyframes
     arr = np.empty((n, 6))
@@ -385,7 +385,7 @@ def _observable(est: np.ndarray | None, prior: np.ndarray) -> bool | None:
     return bool(np.all(np.asarray(est) < 0.5 * np.asarray(prior)))
 
 
-def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
+def param_estimates(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
             cov: dict[str, np.ndarray], mounting_sigma: np.ndarray | None,
             config: Config) -> list[ParamEstimate]:
     """Collect every parameter of every sensor, estimated or fixed."""
@@ -445,9 +445,9 @@ def _params(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFrame,
     return out
 
 
-def _gnss_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
+def gnss_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
     """Return per-fix residuals (antenna prediction − fix) in ENU, whitened, with outliers."""
-    rot, pos = _poses(values)
+    rot, pos = poses_of(values)
     out = {}
     for gi, kidx in zip(vg.inputs.gnss, vg.gnss_keyframes, strict=True):
         lk = vg.lever_keys.get(gi.name)
@@ -465,9 +465,9 @@ def _gnss_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sens
     return out
 
 
-def _twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
+def twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, SensorResiduals]:
     """Return per-reading residuals of the odometry models at the solved trajectory."""
-    rot, _pos = _poses(values)
+    rot, _pos = poses_of(values)
     vel = gtsam.utilities.extractVectors(values, "v")
     t_key = vg.inputs.t_key
     c = _cvec(vg, values)
@@ -511,7 +511,7 @@ def _twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sen
     return out
 
 
-def _imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals:
+def imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals:
     """Return each IMU factor's whitened error norm (per keyframe interval)."""
     n = vg.n_keyframes - 1
     w = np.array([math.sqrt(2.0 * vg.nonlinear.at(k).error(values)) for k in range(n)])
@@ -521,7 +521,7 @@ def _imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals
     return SensorResiduals(vg.inputs.imu.name, "imu", ("imu",), ("1",), tab, 0)
 
 
-def _covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
+def calibration_covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
                  ) -> tuple[dict[str, np.ndarray], list[tuple[str, int]], np.ndarray]:
     """Return marginal covariances of the calibration nodes and their joint matrix.
 
@@ -565,7 +565,7 @@ def _covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph
     return cov, labels, joint
 
 
-def _correlations(labels: list[tuple[str, int]], joint: np.ndarray | None,
+def correlated_pairs(labels: list[tuple[str, int]], joint: np.ndarray | None,
                   estimated: set[str]) -> list[tuple[str, str, float]]:
     """Return pairs of estimated calibration components with |ρ| > 0.9."""
     if joint is None:
@@ -582,7 +582,7 @@ def _correlations(labels: list[tuple[str, int]], joint: np.ndarray | None,
     return out
 
 
-def _observability_notes(params: list[ParamEstimate]) -> list[str]:
+def observability_notes(params: list[ParamEstimate]) -> list[str]:
     """Return a note for every estimated parameter whose sigma is not clearly below its prior."""
     notes = []
     for p in params:
@@ -629,7 +629,7 @@ def _resolve(vg: gr.VehicleGraph, config: Config, values: gtsam.Values, r_bs: np
     """Rebuild the graph with another IMU rotation and re-solve, warm-started from ``values``."""
     inp = vg.inputs
     inp.imu.r_bs = r_bs
-    rot, pos = _poses(values)
+    rot, pos = poses_of(values)
     vel = gtsam.utilities.extractVectors(values, "v")
     series = np.array([values.atConstantBias(B(k)).vector() for k in range(vg.n_keyframes)])
     mean = series.mean(axis=0)
@@ -702,6 +702,18 @@ def refine_mounting(vg: gr.VehicleGraph, res: LMResult, config: Config,
     return vg, res, sigma, note
 
 
+def initial_graph(stream: MeasurementStream, config: Config, step: Progress
+                  ) -> tuple[gr.VehicleGraph, initmod.InitialGuess]:
+    """Prepare the inputs, check the IMU mounting, guess the start and build the graph."""
+    step("prepare", 0.0)
+    inp = gr.prepare(stream, config)
+    initmod.check_mounting(inp)
+    guess = initmod.initial_guess(inp)
+    step("build", 0.0)
+    vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    return vg, guess
+
+
 def calibrate(stream: MeasurementStream, config: Config,
               progress: Progress | None = None) -> Solution:
     """Calibrate a log with a position source: build the vehicle graph, solve, report.
@@ -710,12 +722,8 @@ def calibrate(stream: MeasurementStream, config: Config,
     """
     tic = time.perf_counter()
     step = progress or (lambda stage, frac: None)
-    step("prepare", 0.0)
-    inp = gr.prepare(stream, config)
-    initmod.check_mounting(inp)
-    guess = initmod.initial_guess(inp)
-    step("build", 0.0)
-    vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    vg, guess = initial_graph(stream, config, step)
+    inp = vg.inputs
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations, config.solver.relative_tolerance,
                               step)
@@ -733,16 +741,16 @@ def calibrate(stream: MeasurementStream, config: Config,
                              f"stretch")
     step("marginals", 0.0)
     try:
-        cov, labels, joint = _covariances(vg, res.linear)
+        cov, labels, joint = calibration_covariances(vg, res.linear)
     except RuntimeError as e:
-        raise _explain(e, vg) from None
-    bias = _bias_series(vg, res.values)
-    params = _params(vg, res.values, bias, cov, mounting_sigma, config)
-    residuals = _gnss_residuals(vg, res.values)
-    residuals.update(_twist_residuals(vg, res.values))
-    residuals[inp.imu.name] = _imu_residuals(vg, res.values)
+        raise explain_failure(e, vg) from None
+    bias = bias_table(vg, res.values)
+    params = param_estimates(vg, res.values, bias, cov, mounting_sigma, config)
+    residuals = gnss_residuals(vg, res.values)
+    residuals.update(twist_residuals(vg, res.values))
+    residuals[inp.imu.name] = imu_residuals(vg, res.values)
     notes = list(inp.notes)
-    notes.extend(_observability_notes(params))
+    notes.extend(observability_notes(params))
     for name, r in residuals.items():
         if r.kind == "gnss" and r.downweighted:
             notes.append(f"{name}: {r.downweighted} of {len(r.table)} fixes down-weighted by the "
@@ -754,13 +762,13 @@ def calibrate(stream: MeasurementStream, config: Config,
                             int(vg.nonlinear.size()) + vg.n_keyframes - 1,
                             "LevenbergMarquardt (hand-driven, explicit time ordering)")
     try:
-        traj = _trajectory(vg, res.values, res.linear)
+        traj = trajectory_table(vg, res.values, res.linear)
     except RuntimeError:
-        traj = _trajectory(vg, res.values, None)
+        traj = trajectory_table(vg, res.values, None)
     step("done", 1.0)
     return Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
                     datum=inp.datum, bias_series=bias, notes=notes,
-                    correlations=_correlations(labels, joint, estimated),
+                    correlations=correlated_pairs(labels, joint, estimated),
                     extras={"keyframes": vg.n_keyframes})
 
 

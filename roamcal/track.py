@@ -288,7 +288,7 @@ def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
         tree = linear.eliminateMultifrontal(vg.ordering)
     except RuntimeError:
         return None
-    rot, _ = sv._poses(values)
+    rot, _ = sv.poses_of(values)
     sig = np.empty((n, 3))
     for k in range(n):
         c = tree.marginalCovariance(X(k))[3:, 3:]
@@ -334,7 +334,7 @@ def dead_reckon(vg: gr.VehicleGraph, values: gtsam.Values, a: int, b: int,
     Rotation from the IMU preintegration (biases from ``values``), position from the calibrated
     odometry's motion per interval (the IMU's where the odometer has no readings).
     """
-    rot, pos = sv._poses(values)
+    rot, pos = sv.poses_of(values)
     t_key = vg.inputs.t_key
     r = [rot[a]]
     p = [pos[a]]
@@ -373,7 +373,7 @@ def _fix_span(inp: gr.Inputs) -> tuple[int, int] | None:
 def _reckon_back(vg: gr.VehicleGraph, values: gtsam.Values, b: int,
                  odo: tuple[gr.TwistSensor, np.ndarray]) -> None:
     """Replace the guess before keyframe b by dead reckoning backwards from b (odometry)."""
-    rot, pos = sv._poses(values)
+    rot, pos = sv.poses_of(values)
     t_key = vg.inputs.t_key
     s, delta = odo
     r_next, p_next = rot[b], pos[b]
@@ -400,7 +400,7 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
     """
     inp = vg.inputs
     values = vg.values
-    rot, pos = sv._poses(values)
+    rot, pos = sv.poses_of(values)
     odo = _odometry_delta(vg)
     changed = 0
     t_key = inp.t_key
@@ -468,34 +468,30 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     """
     tic = time.perf_counter()
     step = progress or (lambda stage, frac: None)
-    step("prepare", 0.0)
-    inp = gr.prepare(stream, config)
-    initmod.check_mounting(inp)
-    guess = initmod.initial_guess(inp)
-    step("build", 0.0)
-    vg = gr.build(inp, config, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    vg, guess = sv.initial_graph(stream, config, step)
+    inp = vg.inputs
     bridge_gaps(vg)
     step("solve", 0.0)
     res = sv.levenberg_marquardt(vg, config.solver.max_iterations,
                                  config.solver.relative_tolerance, step)
     step("marginals", 0.0)
     try:
-        cov, labels, joint = sv._covariances(vg, res.linear)
+        cov, labels, joint = sv.calibration_covariances(vg, res.linear)
     except RuntimeError as e:
-        raise sv._explain(e, vg) from None
-    bias = sv._bias_series(vg, res.values)
-    params = sv._params(vg, res.values, bias, cov, guess.mounting_sigma, config)
-    residuals = sv._gnss_residuals(vg, res.values)
-    residuals.update(sv._twist_residuals(vg, res.values))
-    residuals[inp.imu.name] = sv._imu_residuals(vg, res.values)
-    traj = sv._trajectory(vg, res.values, None)
+        raise sv.explain_failure(e, vg) from None
+    bias = sv.bias_table(vg, res.values)
+    params = sv.param_estimates(vg, res.values, bias, cov, guess.mounting_sigma, config)
+    residuals = sv.gnss_residuals(vg, res.values)
+    residuals.update(sv.twist_residuals(vg, res.values))
+    residuals[inp.imu.name] = sv.imu_residuals(vg, res.values)
+    traj = sv.trajectory_table(vg, res.values, None)
     traj.insert(1, "t_ns", inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64))
     if sigmas:
         sig = _position_sigmas(vg, res.linear, res.values)
         if sig is not None:
             traj["sigma_x"], traj["sigma_y"], traj["sigma_z"] = sig.T
     notes = list(inp.notes)
-    notes.extend(sv._observability_notes([p for p in params if p.estimated]))
+    notes.extend(sv.observability_notes([p for p in params if p.estimated]))
     estimated = {p.key for p in params if p.estimated}
     summary = SolverSummary(res.iterations, res.initial_error, res.final_error,
                             time.perf_counter() - tic, res.converged, vg.n_keyframes,
@@ -504,7 +500,7 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
                             f"{'refined' if estimated - _state_keys(config) else 'fixed'})")
     sol = Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
                    datum=inp.datum, bias_series=bias, notes=notes,
-                   correlations=sv._correlations(labels, joint, estimated),
+                   correlations=sv.correlated_pairs(labels, joint, estimated),
                    extras={"keyframes": vg.n_keyframes})
     step("done", 1.0)
     return BatchTrack(vg, res.values, sol)
