@@ -512,13 +512,20 @@ def twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sens
 
 
 def imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals:
-    """Return each IMU factor's whitened error norm (per keyframe interval)."""
+    """Return each IMU factor's whitened error per dimension (per keyframe interval).
+
+    sqrt(chi^2 / dim) of the preintegrated factor: about 1 when the IMU noise settings fit,
+    so it reads like the whitened RMS of the other sensors' components.
+    """
     n = vg.n_keyframes - 1
-    w = np.array([math.sqrt(2.0 * vg.nonlinear.at(k).error(values)) for k in range(n)])
+    w = np.empty(n)
+    for k in range(n):
+        factor = vg.nonlinear.at(k)
+        w[k] = math.sqrt(2.0 * factor.error(values) / factor.dim())
     tab = pd.DataFrame({"t_ns": vg.inputs.t0_ns + np.round(vg.inputs.t_key[1:] * 1e9)
-                        .astype(np.int64), "imu": w, "w_imu": w,
+                        .astype(np.int64), "preintegration": w, "w_preintegration": w,
                         "downweighted": np.zeros(n, bool)})
-    return SensorResiduals(vg.inputs.imu.name, "imu", ("imu",), ("1",), tab, 0)
+    return SensorResiduals(vg.inputs.imu.name, "imu", ("preintegration",), ("1",), tab, 0)
 
 
 def calibration_covariances(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph

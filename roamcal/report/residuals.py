@@ -104,6 +104,12 @@ def write_residuals(path: str | Path, solution: Solution) -> Path:
 NOISE_TIGHT, NOISE_LOOSE = 2.0, 0.5
 
 
+#: Components whose whitened RMS is not a noise check: an IMU interval's preintegrated error is
+#: mostly absorbed by the states it links (15 residual dims against 15 new state dims), so it
+#: sits well below 1 even when the noise settings are right.
+NO_HINT = frozenset({"preintegration"})
+
+
 def noise_hint(whitened_rms: float | None) -> str:
     """Return a hint when the whitened RMS says the noise sigma is clearly too tight or loose."""
     if whitened_rms is None or not math.isfinite(whitened_rms):
@@ -125,7 +131,7 @@ def stat_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
                          "whitened_rms": c.get("whitened_rms"), "p50": c.get("p50"),
                          "p95": c.get("p95"), "max": c.get("max"),
                          "downweighted": s.get("downweighted", 0),
-                         "hint": noise_hint(c.get("whitened_rms"))})
+                         "hint": "" if comp in NO_HINT else noise_hint(c.get("whitened_rms"))})
     return rows
 
 
