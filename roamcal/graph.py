@@ -266,6 +266,7 @@ class ImuInput:
     gyro_bias: np.ndarray
     accel_bias: np.ndarray
     estimate: tuple[str, ...]
+    gyro_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
 
 
 @dataclass
@@ -425,10 +426,16 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     accel = imu_data.values("accel_x", "accel_y", "accel_z")
     okr = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
     r_bs = fx.rpy_to_matrix(np.asarray(ic.param("rotation_rpy"), float))
-    iin = ImuInput(imus[0], t_imu[okr], gyro[okr], accel[okr], r_bs,
+    # The graph works on scaled rates (scale ∘ reading), so its bias is scale ∘ gyro_bias.
+    scale = np.asarray(ic.param("gyro_scale"), float)
+    if "gyro_scale" in ic.estimate:
+        notes.append(f"IMU {imus[0]}: gyro_scale is estimated only by the attitude-only graph "
+                     f"(logs without a position source); held at {scale.tolist()} here")
+    iin = ImuInput(imus[0], t_imu[okr], gyro[okr] * scale, accel[okr], r_bs,
                    np.asarray(ic.position, float), inoise,
-                   np.asarray(ic.param("gyro_bias"), float),
-                   np.asarray(ic.param("accel_bias"), float), ic.estimate)
+                   scale * np.asarray(ic.param("gyro_bias"), float),
+                   np.asarray(ic.param("accel_bias"), float),
+                   tuple(e for e in ic.estimate if e != "gyro_scale"), scale)
     return Inputs(t0, datum, t_key, iin, gins, poses, twist, notes, mags)
 
 

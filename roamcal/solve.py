@@ -372,6 +372,7 @@ def bias_table(vg: gr.VehicleGraph, values: gtsam.Values) -> pd.DataFrame:
         b = values.atConstantBias(B(k))
         arr[k, :3] = b.gyroscope()
         arr[k, 3:] = b.accelerometer()
+    arr[:, :3] /= vg.inputs.imu.gyro_scale  # back to reading units (graph rates are scaled)
     cols = [f"gyro_bias_{a}" for a in "xyz"] + [f"accel_bias_{a}" for a in "xyz"]
     df = pd.DataFrame(arr, columns=cols)
     df.insert(0, "t", vg.inputs.t0_ns * 1e-9 + vg.inputs.t_key)
@@ -398,6 +399,8 @@ def param_estimates(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFram
         est = name in im.estimate
         val = bias[cols].to_numpy().mean(axis=0)
         sig = np.sqrt(np.diag(bcov)[sl]) if (est and bcov is not None) else None
+        if sig is not None and name == "gyro_bias":
+            sig = sig / im.gyro_scale
         p = ispec.param(name)
         out.append(ParamEstimate(im.name, name, val, sig, p.unit, est,
                                  np.asarray(p.prior_sigma, float)))
@@ -408,6 +411,9 @@ def param_estimates(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFram
                              np.asarray(p.prior_sigma, float),
                              note="pre-solve alignment, then profiled (not a graph node)"
                              if rest else ""))
+    p = ispec.param("gyro_scale")
+    out.append(ParamEstimate(im.name, "gyro_scale", im.gyro_scale.copy(), None, p.unit, False,
+                             np.asarray(p.prior_sigma, float)))
     gspec = SPECS[SensorKind.GNSS].param("lever_arm")
     for gi in vg.inputs.gnss:
         lk = vg.lever_keys.get(gi.name)

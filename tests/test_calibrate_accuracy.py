@@ -215,3 +215,20 @@ def test_imu_mounting_contradicting_gravity_is_noticed_and_estimated() -> None:
     assert abs(err[0]) < 2.0, err  # roll: only as well as the vehicle stays level on average
     gyro = sol.param("imu", "gyro_bias").value - _truth(sim, "imu", "gyro_bias")
     assert np.all(np.abs(gyro) < 5e-5), gyro
+
+
+def test_configured_gyro_scale_is_applied_by_the_vehicle_graph() -> None:
+    """A gyro reading 2 % low is corrected by gyro_scale; the bias comes out in reading units."""
+    scale = np.array([1.02, 0.98, 1.02])
+    sim = simulate(SimOptions(duration_s=60.0, seed=5))
+    imu = sim.stream["imu"]
+    cols = ["gyro_x", "gyro_y", "gyro_z"]
+    imu.table[cols] = imu.table[cols].to_numpy() / scale  # true rate = scale ∘ (z − b/scale)
+    doc = sim.config
+    doc["sensors"]["imu"].setdefault("params", {})["gyro_scale"] = scale.tolist()
+    sol = calibrate(sim.stream, parse_config(doc))
+    p = sol.param("imu", "gyro_bias")
+    want = _truth(sim, "imu", "gyro_bias") / scale
+    assert np.all(np.abs(p.value - want) < 1e-4), (p.value, want)
+    assert np.allclose(sol.param("imu", "gyro_scale").value, scale)
+    assert sol.param("imu", "gyro_scale").estimated is False

@@ -95,11 +95,13 @@ def test_calibration_chains_into_the_next_run(handheld_csv, tmp_path, monkeypatc
     code, _, err = run(["calibrate", str(log), "-c", str(config), "-o", str(second),
                         "--calibration", str(first / "calibration.yaml")], monkeypatch, capsys)
     assert code == 0
-    assert "gyro_scale is not a parameter" in err  # reported, not fatal
+    assert "is not a parameter" not in err  # every calibrated parameter is a config key
     used = yaml.safe_load((second / "config.used.yaml").read_text())
     got = yaml.safe_load((first / "calibration.yaml").read_text())
     assert np.allclose(used["sensors"]["mag"]["params"]["hard_iron"],
                        got["sensors"]["mag"]["hard_iron"]["value"])
+    assert np.allclose(used["sensors"]["imu"]["params"]["gyro_scale"],
+                       got["sensors"]["imu"]["gyro_scale"]["value"])
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -46,7 +46,7 @@ def _solution() -> Solution:
         ParamEstimate("wheels", "k_speed", np.float64(0.0584), np.float64(2e-5),
                       "m/s per raw unit", True, prior_sigma=np.float64(0.5), observable=False,
                       note="barely observable"),
-        ParamEstimate("imu", "gyro_scale", np.ones(3), np.full(3, 1e-3), "1", True),
+        ParamEstimate("imu", "temperature_coeff", np.ones(3), np.full(3, 1e-3), "1", True),
     ]
     t_ns = T0_NS + np.arange(5, dtype=np.int64) * 100_000_000
     trajectory = pd.DataFrame({"t": t_ns * 1e-9, "t_ns": t_ns, "x": np.arange(5.0),
@@ -129,12 +129,12 @@ def test_calibration_round_trips_into_a_config(tmp_path: Path) -> None:
                        _solution().param("mag", "soft_iron").value)
     assert merged.sensors["wheels"].param("k_speed") == pytest.approx(0.0584)
     assert merged.sensors["imu"].estimate == ("gyro_bias",)  # only values change
-    assert skipped == ["imu.gyro_scale"]  # not a parameter the imu kind knows
+    assert skipped == ["imu.temperature_coeff"]  # not a parameter the imu kind knows
     # the file's entries are also valid config params: {value, sigma, ...} mappings
     doc = yaml.safe_load(path.read_text())
     cfg_doc = {"sensors": {name: {**CONFIG_DOC["sensors"][name],
                                   "params": {k: v for k, v in entries.items()
-                                             if isinstance(v, dict) and k != "gyro_scale"}}
+                                             if isinstance(v, dict) and k != "temperature_coeff"}}
                            for name, entries in doc["sensors"].items()}}
     again = parse_config(cfg_doc)
     assert again.sensors["mag"].param("hard_iron") == [3e-6, -2e-6, 1e-6]

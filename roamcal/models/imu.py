@@ -19,6 +19,8 @@ SPEC = ModelSpec(
         ParamSpec("gyro_bias", (3,), "rad/s", [0.0, 0.0, 0.0], [0.01] * 3, "gyro bias (mean)"),
         ParamSpec("accel_bias", (3,), "m/s^2", [0.0, 0.0, 0.0], [0.1] * 3, "accel bias (mean)"),
         ParamSpec("rotation_rpy", (3,), "rad", [0.0, 0.0, 0.0], [0.1] * 3, "mounting rotation"),
+        ParamSpec("gyro_scale", (3,), "1", [1.0, 1.0, 1.0], [0.05] * 3,
+                  "per-axis gyro scale: rate = gyro_scale ∘ (reading − gyro_bias)"),
     ),
     noise=(
         NoiseSpec("gyro", "rad/s/sqrt(Hz)", 1.0e-3, "gyro white noise density"),
