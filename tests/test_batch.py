@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -14,11 +13,11 @@ import fsspec
 import numpy as np
 import pytest
 import yaml
+from cliutil import run_cli
 from lxml import etree as lxml_etree
 
 from roamcal import batch as bt
 from roamcal import sim
-from roamcal.cli import main
 from roamcal.config import Config, load_config
 
 SEEDS = (1, 2, 3)
@@ -39,20 +38,6 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     corrupt.write_bytes(good[:64] + bytes(range(256)) * 8)  # MCAP magic, then garbage
     return {"root": root, "logs": logs, "corrupt": corrupt, "config": root / "car1/config.yaml",
             "truth": root / "car1/truth.yaml"}
-
-
-def run_cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: object
-            ) -> tuple[int, str, str]:
-    """Run ``roamcal ARGS`` through main (which maps errors to exit codes)."""
-    monkeypatch.setattr(sys, "argv", ["roamcal", *map(str, args)])
-    monkeypatch.setenv("COLUMNS", "200")
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def entries(out_dir: Path) -> dict[str, dict[str, Any]]:

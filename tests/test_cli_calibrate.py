@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from cliutil import run_cli
 from test_attitude import HANDHELD, HANDHELD_CONFIG, handheld_stream
-
-from roamcal import cli
 
 ROAMCAL = Path(sys.executable).with_name("roamcal")
 OUTPUTS = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.yaml")
@@ -20,14 +19,7 @@ OUTPUTS = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.
 def run(args: list[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
         ) -> tuple[int, str, str]:
     """Run roamcal.cli.main with these arguments; return (exit code, stdout, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["roamcal", *args])
-    code = 0
-    try:
-        cli.main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_cli(monkeypatch, capsys, *args, columns=None)
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from cliutil import run_cli
 
-from roamcal import cli
 from roamcal.report.diff import FLAG_SIGMAS, compare, compare_files, diff_doc
 
 
@@ -72,15 +71,7 @@ def test_shape_mismatch_is_reported_not_crashed() -> None:
 
 
 def _run(args: list[str], monkeypatch, capsys) -> tuple[int, str, str]:
-    monkeypatch.setattr(sys, "argv", ["roamcal", *args])
-    monkeypatch.setenv("COLUMNS", "160")
-    code = 0
-    try:
-        cli.main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_cli(monkeypatch, capsys, *args, columns=160)
 
 
 def test_cli_table_json_and_fail_above(tmp_path: Path, monkeypatch, capsys) -> None:

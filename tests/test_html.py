@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import re
-import sys
 import time
 from html.parser import HTMLParser
 from pathlib import Path
@@ -13,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from cliutil import run_cli
 from test_report_files import SimRun, simulated_run
 
-from roamcal import cli
 from roamcal.report.html import build_report
 from roamcal.report.plotdata import MAX_POINTS, read_plotdata, stride_index
 
@@ -112,14 +111,7 @@ def test_plotdata_is_decimated_and_holds_the_magnetometer_before_and_after(run: 
 
 def _cli(args: list[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
          ) -> tuple[int, str, str]:
-    monkeypatch.setattr(sys, "argv", ["roamcal", *args])
-    code = 0
-    try:
-        cli.main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    return run_cli(monkeypatch, capsys, *args, columns=None)
 
 
 def _page_text(text: str) -> _Page:

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import logfactory as lf
 import pytest
+from cliutil import run_cli
 from rich.console import Console
 
-from roamcal.cli import main
 from roamcal.config import load_config
 from roamcal.inspect import inspect_logs, print_drop_summary
 from roamcal.io import load_stream
@@ -25,20 +24,6 @@ REAL_LOGS = {
     "phidgets_imu_mag_nan.bag": {"/imu/data_raw": ("imu", 248.0),
                                  "/imu/mag": ("magnetometer", 248.0)},
 }
-
-
-def run_cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: object
-            ) -> tuple[int, str, str]:
-    """Run ``roamcal ARGS`` through main (which maps errors to exit codes)."""
-    monkeypatch.setattr(sys, "argv", ["roamcal", *map(str, args)])
-    monkeypatch.setenv("COLUMNS", "200")  # one table row per line
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.mark.parametrize("name", sorted(REAL_LOGS))

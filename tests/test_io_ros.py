@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import logfactory as lf
 import numpy as np
 import pandas as pd
 import pytest
+from cliutil import run_cli
 
-from roamcal.cli import main
 from roamcal.config import parse_config
 from roamcal.errors import LogReadError
 from roamcal.io import load_stream
@@ -45,19 +44,6 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The test log written once in every format."""
     root = tmp_path_factory.mktemp("logs")
     return {fmt: lf.write(root / f"drive_{fmt}{lf.suffix(fmt)}", fmt) for fmt in lf.FORMATS}
-
-
-def run_cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str
-            ) -> tuple[int, str, str]:
-    """Run ``roamcal ARGS`` through main (which maps errors to exit codes)."""
-    monkeypatch.setattr(sys, "argv", ["roamcal", *map(str, args)])
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # --- values -----------------------------------------------------------------------------------

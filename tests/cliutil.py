@@ -1,0 +1,28 @@
+"""Run the real ``roamcal`` entry point in-process, as the tests' one way to drive the CLI."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from roamcal.cli import main
+
+
+def run_cli(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: object,
+            columns: int | None = 200) -> tuple[int, str, str]:
+    """Run ``roamcal ARGS`` through main (which maps errors to exit codes).
+
+    Returns (exit code, stdout, stderr). ``columns`` widens rich's tables so that one table row
+    stays on one line (None keeps the default width).
+    """
+    monkeypatch.setattr(sys, "argv", ["roamcal", *map(str, args)])
+    if columns is not None:
+        monkeypatch.setenv("COLUMNS", str(columns))
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
