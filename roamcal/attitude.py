@@ -349,11 +349,12 @@ class _Problem:
         self.bias_prior_value = np.asarray(self.imu_cfg.param("gyro_bias"), float)
         self.bias_prior_sigma = np.asarray(SPECS[SensorKind.IMU].param("gyro_bias").prior_sigma)
         self.notes: list[str] = []
-        self.scale = np.ones(3)
+        self.scale = np.asarray(self.imu_cfg.param("gyro_scale"), float)
         self.max_rate = float(np.abs(self.gyro).max())
         self.kf_dt = float(np.max(np.diff(self.t_kf)))
         self.pass_log: list[tuple[bool, bool]] = []  # per full pass: (ΔR stale, gates changed)
-        self.estimate_scale = options.estimate_gyro_scale
+        self.estimate_scale = (options.estimate_gyro_scale
+                               and "gyro_scale" in self.imu_cfg.estimate)
         turned = np.abs(self.gyro[:-1] * np.diff(self.t)[:, None]).sum(axis=0)  # rad per axis
         self.scale_axes = turned >= options.gyro_scale_min_turn_rad
         self.scale_prior = np.where(self.scale_axes, options.gyro_scale_prior_sigma, 1e-6)
@@ -818,7 +819,8 @@ class _Problem:
             obs = bool(np.all(sig[self.scale_axes] < 0.5 * prior_s[self.scale_axes]))
             note = "true rate = gyro_scale ∘ (reading − gyro_bias)"
             if held:
-                note += (f"; held at 1 on {', '.join(held)}: the log turns less than "
+                values = ", ".join(f"{self.scale[i]:g}" for i in range(3) if not self.scale_axes[i])
+                note += (f"; held at {values} on {', '.join(held)}: the log turns less than "
                          f"{self.opt.gyro_scale_min_turn_rad / (2 * np.pi):g} full turns about "
                          f"{'it' if len(held) == 1 else 'them'}")
             if not obs:
@@ -828,8 +830,12 @@ class _Problem:
                                               True, prior_sigma=prior_s, observable=obs,
                                               note=note))
             else:
-                fixed.insert(0, ParamEstimate(name, "gyro_scale", np.ones(3), None, "1", False,
-                                              note=note))
+                fixed.insert(0, ParamEstimate(name, "gyro_scale", self.scale.copy(), None, "1",
+                                              False, note=note))
+        else:
+            fixed.insert(0, ParamEstimate(name, "gyro_scale", self.scale.copy(), None, "1", False,
+                                          note="held at its configured value (add gyro_scale "
+                                               "to estimate: to calibrate it)"))
         return [est, *fixed]
 
     def _mag_params(self, m: _Mag, result: gtsam.Values,

@@ -82,9 +82,12 @@ def check_out_dir(out_dir: Path, force: bool) -> None:
 def config_from_stream(stream: MeasurementStream) -> Config:
     """Return a config naming the stream's sensors (auto-mapped topics), estimating defaults."""
     doc: dict[str, object] = {"sensors": {}}
+    attitude_only = choose_pipeline(stream) == "attitude-only"
     for name, data in stream.items():
         entry: dict[str, object] = {"kind": data.kind.value,
                                     "estimate": list(DEFAULT_ESTIMATE[data.kind])}
+        if attitude_only and data.kind == SensorKind.IMU:
+            entry["estimate"] = [*DEFAULT_ESTIMATE[data.kind], "gyro_scale"]  # seen by turning
         if data.source.topic:
             entry["topic"] = data.source.topic
         else:

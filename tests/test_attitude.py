@@ -22,12 +22,13 @@ T0_NS = 1_700_000_000_000_000_000
 
 _AXES = {"gyro": "Gyroscope {} (deg/s)", "accel": "Accelerometer {} (g)",
          "mag": "Magnetometer {} (uT)"}
+IMU = {"kind": "imu", "estimate": ["gyro_bias", "gyro_scale"]}
 HANDHELD_CONFIG = {"sensors": {
     "imu": {"kind": "imu", "file": "imu_mag_handheld.csv",
             "columns": {"t": "Time (s)", **{f"{k}_{a.lower()}": v.format(a)
                                             for k, v in _AXES.items() if k != "mag"
                                             for a in "XYZ"}},
-            "units": {"gyro": "deg/s", "accel": "g"}},
+            "units": {"gyro": "deg/s", "accel": "g"}, "estimate": ["gyro_bias", "gyro_scale"]},
     "mag": {"kind": "magnetometer", "file": "imu_mag_handheld.csv",
             "columns": {"t": "Time (s)", **{f"mag_{a.lower()}": _AXES["mag"].format(a)
                                             for a in "XYZ"}},
@@ -92,7 +93,7 @@ def handheld_stream(duration: float = 60.0, seed: int = 1, mag_every: int = 4,
 def _config(**mag_extra: object):
     mag_cfg = {"kind": "magnetometer", "units": {"mag": "uT"},
                "estimate": ["hard_iron", "soft_iron", "field"], **mag_extra}
-    return parse_config({"sensors": {"imu": {"kind": "imu"}, "mag": mag_cfg}})
+    return parse_config({"sensors": {"imu": IMU, "mag": mag_cfg}})
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +153,7 @@ def test_trajectory_and_bias_series_cover_the_log(synthetic) -> None:
 
 def test_imu_only_log_still_gives_gyro_bias() -> None:
     stream, truth = handheld_stream(duration=40.0, with_mag=False)
-    sol = att.calibrate_attitude(stream, parse_config({"sensors": {"imu": {"kind": "imu"}}}))
+    sol = att.calibrate_attitude(stream, parse_config({"sensors": {"imu": IMU}}))
     b = sol.param("imu", "gyro_bias")
     assert np.all(np.abs(b.value - truth["bias"]) < 1e-3)
     assert any("yaw pinned" in n for n in sol.notes)
@@ -226,7 +227,7 @@ def test_two_magnetometers_share_one_world() -> None:
     stream.add(SensorData("mag2", SensorKind.MAGNETOMETER, second, Source("b.csv"),
                           units={"mag": "uT"}))
     est = ["hard_iron", "soft_iron", "field"]
-    cfg = parse_config({"sensors": {"imu": {"kind": "imu"},
+    cfg = parse_config({"sensors": {"imu": IMU,
                                     "mag": {"kind": "magnetometer", "estimate": est},
                                     "mag2": {"kind": "magnetometer", "estimate": est}}})
     sol = att.calibrate_attitude(stream, cfg)
@@ -234,3 +235,15 @@ def test_two_magnetometers_share_one_world() -> None:
     np.testing.assert_allclose(s2, 0.9 * s1 + 3.0, atol=0.05)
     h1, h2 = sol.param("mag", "field").value, sol.param("mag2", "field").value
     np.testing.assert_allclose(h2 / np.linalg.norm(h2), h1 / np.linalg.norm(h1), atol=1e-3)
+
+
+def test_gyro_scale_is_estimated_only_when_listed() -> None:
+    """`estimate:` decides: without gyro_scale there, the configured value is held and reported."""
+    stream, _ = handheld_stream(duration=30.0, with_mag=False)
+    held = [1.01, 0.99, 1.0]
+    cfg = parse_config({"sensors": {"imu": {"kind": "imu", "estimate": ["gyro_bias"],
+                                            "params": {"gyro_scale": held}}}})
+    p = att.calibrate_attitude(stream, cfg).param("imu", "gyro_scale")
+    assert p.estimated is False and p.sigma is None and np.allclose(p.value, held)
+    free = att.calibrate_attitude(stream, parse_config({"sensors": {"imu": IMU}}))
+    assert free.param("imu", "gyro_scale").estimated is True
