@@ -45,7 +45,7 @@ import numpy as np
 import pandas as pd
 import pymap3d
 
-from roamcal import __version__
+from roamcal import __version__, units
 from roamcal.config import parse_config
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
@@ -164,17 +164,13 @@ class SimResult:
 
 def parse_window(text: str) -> tuple[float, float]:
     """Parse ``T0:T1`` (seconds from the start) into a (t0, t1) pair."""
-    parts = text.split(":")
     try:
-        if len(parts) != 2:
-            raise ValueError
-        t0, t1 = float(parts[0]), float(parts[1])
-    except ValueError:
-        raise SimError(f"--gnss-outage: expected T0:T1 in seconds, e.g. 60:90, got {text!r}"
-                       ) from None
-    if not (math.isfinite(t0) and math.isfinite(t1) and 0 <= t0 < t1):
-        raise SimError(f"--gnss-outage: expected 0 <= T0 < T1, got {text!r}")
-    return t0, t1
+        return units.parse_window(text)
+    except ValueError as err:
+        if str(err) == "format":
+            raise SimError(f"--gnss-outage: expected T0:T1 in seconds, e.g. 60:90, got {text!r}"
+                           ) from None
+        raise SimError(f"--gnss-outage: expected 0 <= T0 < T1, got {text!r}") from None
 
 
 def _period_ms(rate_hz: float, name: str) -> int:

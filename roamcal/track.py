@@ -35,6 +35,7 @@ from roamcal.models import SPECS
 from roamcal.models import factors as fx
 from roamcal.solution import Solution, SolverSummary
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
+from roamcal.units import parse_window
 
 Progress = Callable[[str, float | None], None]
 
@@ -128,18 +129,14 @@ def parse_windows(texts: Sequence[str]) -> tuple[tuple[float, float], ...]:
     """Parse ``T0:T1`` windows (seconds from the log start); TrackError naming a bad one."""
     out = []
     for text in texts:
-        parts = str(text).split(":")
         try:
-            if len(parts) != 2:
-                raise ValueError
-            t0, t1 = float(parts[0]), float(parts[1])
-        except ValueError:
-            raise TrackError(f"--drop-gnss {text!r}: expected T0:T1 in seconds from the log "
-                             f"start, e.g. 120:150") from None
-        if not (math.isfinite(t0) and math.isfinite(t1)) or t0 < 0 or t1 <= t0:
+            out.append(parse_window(text))
+        except ValueError as err:
+            if str(err) == "format":
+                raise TrackError(f"--drop-gnss {text!r}: expected T0:T1 in seconds from the log "
+                                 f"start, e.g. 120:150") from None
             raise TrackError(f"--drop-gnss {text!r}: expected 0 <= T0 < T1 (seconds from the "
-                             f"log start)")
-        out.append((t0, t1))
+                             f"log start)") from None
     return tuple(sorted(out))
 
 

@@ -135,3 +135,21 @@ def to_ns(values: np.ndarray, unit: str) -> np.ndarray:
     if np.issubdtype(arr.dtype, np.integer):
         return arr.astype(np.int64) * np.int64(scale)
     return np.rint(arr.astype(np.float64) * scale).astype(np.int64)
+
+
+def parse_window(text: str) -> tuple[float, float]:
+    """Parse ``T0:T1`` (seconds) into (t0, t1) with 0 <= t0 < t1.
+
+    Raises ValueError("format") when the text is not two numbers, ValueError("order") when
+    they are not finite or not in order; callers turn these into their own option's message.
+    """
+    parts = str(text).split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        t0, t1 = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError("format") from None
+    if not (math.isfinite(t0) and math.isfinite(t1) and 0 <= t0 < t1):
+        raise ValueError("order")
+    return t0, t1
