@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from husky import HUSKY_CONFIG, REAL  # bench/ is on sys.path when a bench script runs
 
-REAL = Path(__file__).resolve().parents[2] / "shared/data/real/husky_gps_imu_odom.bag"
 LOGS = Path(__file__).resolve().parent / "logs"
 
 
@@ -79,15 +79,7 @@ def run_husky(holdout_s: float = 60.0) -> dict:
     from roamcal.solve import calibrate
     from roamcal.stream import SensorData
 
-    cfg = parse_config({"datum": "auto", "sensors": {
-        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
-                "rotation_rpy": [-1.5707963, 0, 1.5707963],
-                "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
-                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
-                          "accel_bias_walk": 1e-3}},
-        "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
-        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
-                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
+    cfg = parse_config(HUSKY_CONFIG)
     t0 = time.perf_counter()
     stream = load_stream([REAL], cfg)
     gps = stream["gps"]

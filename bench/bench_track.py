@@ -16,11 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
-
-REAL = Path(__file__).resolve().parents[2] / "shared/data/real/husky_gps_imu_odom.bag"
+from husky import HUSKY_CONFIG, REAL  # bench/ is on sys.path when a bench script runs
 
 
 def _truth_error(traj, truth) -> np.ndarray:
@@ -75,15 +73,7 @@ def run_husky(lag_s: float, smoother: str, holdout_s: float = 60.0) -> dict:
     from roamcal.solve import calibrate
     from roamcal.track import TrackMode, TrackOptions, drop_gnss, track_stream, tracking_config
 
-    cfg = parse_config({"datum": "auto", "sensors": {
-        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
-                "rotation_rpy": [-1.5707963, 0, 1.5707963],
-                "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
-                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
-                          "accel_bias_walk": 1e-3}},
-        "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
-        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
-                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
+    cfg = parse_config(HUSKY_CONFIG)
     stream = load_stream([REAL], cfg)
     t_rel = (stream["gps"].t_ns - stream.t0_ns) * 1e-9
     mid = 0.5 * (t_rel[0] + t_rel[-1])
