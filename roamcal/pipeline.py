@@ -20,6 +20,7 @@ from pathlib import Path
 
 from roamcal.config import Config, parse_config
 from roamcal.errors import RoamcalError, SolveError
+from roamcal.fsutil import writable_folder_problem
 from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, write_outputs
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorKind
@@ -36,6 +37,10 @@ DEFAULT_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
     SensorKind.ODOMETRY: ("speed_scale", "yaw_rate_scale"),
     SensorKind.POSE: (),
 }
+
+
+class OutputError(RoamcalError):
+    """The output folder cannot be made or written into."""
 
 
 class OutputExists(RoamcalError):
@@ -71,8 +76,9 @@ def default_out_dir(logs: Sequence[str | Path]) -> Path:
 
 def check_out_dir(out_dir: Path, force: bool) -> None:
     """Refuse an output folder holding an earlier run's calibration.yaml unless ``force``."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputExists(f"{out_dir}: exists and is not a folder; pass another --out")
+    problem = writable_folder_problem(out_dir)
+    if problem is not None:
+        raise OutputError(f"--out {out_dir}: {problem}; pass --out a folder you can write to")
     if (out_dir / CALIBRATION_FILE).exists() and not force:
         present = ", ".join(f for f in OUTPUT_FILES if (out_dir / f).exists())
         raise OutputExists(f"{out_dir} already holds an earlier run's outputs ({present}); pass "

@@ -243,6 +243,13 @@ class MeasurementStream(Mapping[str, SensorData]):
                 f"sensor {data.name!r} has units {old.units or 'unstated'} in {old.source} "
                 f"but {data.units or 'unstated'} in {data.source}; give the same units"
             )
+        shared = np.intersect1d(old.t_ns, data.t_ns).size
+        if shared and shared >= 0.5 * min(len(old), len(data)):
+            raise ValueError(
+                f"sensor {data.name!r} ({data.source}) repeats {shared} of its {len(data)} "
+                f"stamps already read from {old.source}: the same recording given twice "
+                f"(one drive in two formats?); pass only one of them"
+            )
         merged = pd.concat([old.table, data.table], ignore_index=True)
         for key, value in data.drops.as_dict().items():
             setattr(old.drops, key, getattr(old.drops, key) + value)

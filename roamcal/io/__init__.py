@@ -58,8 +58,33 @@ def _reader(fmt: str) -> Reader:
     return mod.read
 
 
+def check_distinct(logs: Sequence[str | Path]) -> None:
+    """Refuse a log given twice: two arguments with the same content (by size, then SHA-256)."""
+    from roamcal.fsutil import content_digest, content_size
+
+    paths = [Path(x) for x in logs]
+    for p in paths:
+        detect_format(p)  # a missing file is named as such, before any hashing
+    by_size: dict[int, list[Path]] = {}
+    for p in paths:
+        by_size.setdefault(content_size(p), []).append(p)
+    for group in by_size.values():
+        if len(group) < 2:
+            continue
+        seen: dict[str, Path] = {}
+        for p in group:
+            sha = content_digest(p)[1]
+            if sha in seen:
+                same = ("the same file" if seen[sha].resolve() == p.resolve()
+                        else f"the same content as {seen[sha]}")
+                raise LogReadError(str(p), f"given twice ({same}, SHA-256 {sha[:12]}); "
+                                           f"name each log once")
+            seen[sha] = p
+
+
 def load_stream(logs: Sequence[str | Path], config: Config | None = None) -> MeasurementStream:
     """Read every log and merge them into one stream (same sensor names append in time)."""
+    check_distinct(logs)
     stream = MeasurementStream()
     for log in logs:
         path = Path(log)

@@ -23,7 +23,6 @@ config as initial values (``--calibration``, chaining runs).
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import replace
@@ -37,7 +36,7 @@ import yaml
 from roamcal import __version__
 from roamcal.config import Config
 from roamcal.errors import ConfigError
-from roamcal.fsutil import atomic_write_text
+from roamcal.fsutil import atomic_write_text, content_digest
 from roamcal.models import SPECS
 from roamcal.solution import ParamEstimate, Solution
 from roamcal.stream import MeasurementStream
@@ -69,18 +68,8 @@ def plain(value: Any) -> Any:
 def file_identity(path: str | Path) -> dict[str, Any]:
     """Return name, path, size and SHA-256 of a log (a ROS 2 bag folder: over its files)."""
     p = Path(path)
-    digest = hashlib.sha256()
-    size = 0
-    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-    for f in files:
-        if p.is_dir():
-            digest.update(f.relative_to(p).as_posix().encode() + b"\0")
-        with f.open("rb") as fh:
-            while chunk := fh.read(1 << 20):
-                digest.update(chunk)
-                size += len(chunk)
-    return {"name": p.name, "path": str(p.resolve()), "bytes": size,
-            "sha256": digest.hexdigest()}
+    size, sha = content_digest(p)
+    return {"name": p.name, "path": str(p.resolve()), "bytes": size, "sha256": sha}
 
 
 def param_entry(p: ParamEstimate) -> dict[str, Any]:
