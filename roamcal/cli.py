@@ -11,13 +11,13 @@ import sys
 from pathlib import Path
 
 import click
-from rich.console import Console
 
 from roamcal import __version__
+from roamcal.console import make_console, print_table
 from roamcal.errors import GateFailed, RoamcalError
 
-err_console = Console(stderr=True, highlight=False)
-console = Console(highlight=False)
+err_console = make_console(stderr=True)
+console = make_console()
 
 LOGS = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 CONFIG = click.option("--config", "-c", "config_path", type=click.Path(path_type=Path),
@@ -100,7 +100,7 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
         click.echo(insp.to_json(reports))
     else:
         for table in insp.topic_tables(reports):
-            console.print(table)
+            print_table(console, table)
     if config is not None:
         from roamcal.io import load_stream
 
@@ -122,8 +122,11 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
               help="Replace the outputs of an earlier run in --out (each file atomically).")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
               default=None, help="Start from an earlier calibration.yaml's values.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print a machine-readable summary (parameters, sigmas, convergence, checks) "
+                   "to stdout instead of the tables.")
 def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Path | None,
-                  force: bool, calibration_path: Path | None) -> None:
+                  force: bool, calibration_path: Path | None, as_json: bool) -> None:
     """Calibrate the sensors of one run (one or more logs) and write the results.
 
     Logs with GNSS or poses use the vehicle graph; an IMU with a magnetometer and no position
@@ -161,24 +164,33 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
         result = pipeline.calibrate(logs, config, out, progress=progress,
                                     calibration=calibration_path, on_stream=show_stream)
     sol = result.solution
-    if result.auto_config:
+    if result.auto_config and not as_json:
         console.print("no --config: sensors mapped by message type "
                       f"({', '.join(result.config.sensors)})", markup=False)
     for key in result.skipped:
         err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter of "
                           f"this config; ignored", markup=False, soft_wrap=True)
-    console.print(terminal_table(sol))
+    if as_json:
+        import json
+
+        click.echo(json.dumps(pipeline.summary_doc(result), indent=2))
+        return
+    print_table(console, terminal_table(sol))
     from roamcal.report.residuals import residuals_doc
     from roamcal.report.residuals import terminal_table as residual_table
 
-    console.print(residual_table(residuals_doc(sol)))
+    print_table(console, residual_table(residuals_doc(sol)))
     spread = sol.extras.get("field_norm_spread")
     if isinstance(spread, dict):
         for name, s in spread.items():
-            console.print(f"{name}: field-norm spread {s['before']:.2%} before, "
-                          f"{s['after']:.2%} after ({s['rejected']} of {s['readings']} "
-                          f"readings rejected as disturbance; noise floor "
-                          f"{s['noise_floor']:.2%})", markup=False)
+            a, u = s["all"], s["undisturbed"]
+            console.print(f"{name}: field-norm spread, all {a['count']} readings: "
+                          f"{a['before']:.2%} raw → {a['after']:.2%} calibrated (sphere fit "
+                          f"{a['sphere_fit']:.2%}); undisturbed {u['count']} (rule: "
+                          f"{u['rule']}): {u['before']:.2%} → {u['after']:.2%} (sphere fit "
+                          f"{u['sphere_fit']:.2%}); noise floor {s['noise_floor']:.2%}; "
+                          f"{s['rejected']} readings left out of the solve as disturbance",
+                          markup=False, soft_wrap=True)
     for note in sol.notes:
         console.print(f"note: {note}", markup=False, soft_wrap=True)
     t = result.seconds
@@ -298,7 +310,7 @@ def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
     if as_json:
         click.echo(json.dumps(doc, indent=2))
     else:
-        console.print(diff.terminal_table(diffs, calibration_a, calibration_b))
+        print_table(console, diff.terminal_table(diffs, calibration_a, calibration_b))
     worst = max((d.max_sigmas for d in diffs if d.max_sigmas is not None), default=None)
     if fail_above is not None and worst is not None and worst > fail_above:
         over = [d.key for d in diffs if (d.max_sigmas or 0) > fail_above]

@@ -17,17 +17,20 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from roamcal.config import Config, parse_config
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.fsutil import writable_folder_problem
+from roamcal.models import SPECS
 from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, write_outputs
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorKind
 
 Progress = Callable[[str, float | None], None]
 
-#: What a run without a config estimates, per kind (wheelbase stays fixed: it trades with k_steer).
+#: What a run without a config (and a starter config) estimates, per kind: the one table
+#: (wheelbase stays fixed: it trades with k_steer). See :func:`default_estimate`.
 DEFAULT_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
     SensorKind.IMU: ("gyro_bias", "accel_bias"),
     SensorKind.GNSS: ("lever_arm",),
@@ -41,6 +44,17 @@ DEFAULT_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
 
 class OutputError(RoamcalError):
     """The output folder cannot be made or written into."""
+
+
+def default_estimate(kind: SensorKind, attitude_only: bool = False) -> tuple[str, ...]:
+    """Return what a config made for the user estimates for a kind.
+
+    An attitude-only log (IMU, no position source) also estimates the IMU's gyro_scale: turning
+    the sensor shows it.
+    """
+    if attitude_only and kind == SensorKind.IMU:
+        return (*DEFAULT_ESTIMATE[kind], "gyro_scale")
+    return DEFAULT_ESTIMATE[kind]
 
 
 class OutputExists(RoamcalError):
@@ -67,6 +81,44 @@ class RunResult:
         return self.stream.n_messages
 
 
+def summary_doc(result: RunResult) -> dict[str, Any]:
+    """Return what ``calibrate --json`` prints: parameters, sigmas, convergence and checks.
+
+    Parameter entries are calibration.yaml's (value, sigma, unit, estimated, observable,
+    note), keyed ``sensor.param``; ``checks`` lists what a reviewer should look at: the
+    notes, strong correlations, noise hints from the residuals and the magnetometer spread.
+    """
+    from roamcal.report.calibration import param_entry, plain
+    from roamcal.report.residuals import residuals_doc, stat_rows
+
+    sol = result.solution
+    res = residuals_doc(sol)
+    s = sol.solver
+    return {
+        "pipeline": result.pipeline,
+        "converged": bool(s.converged),
+        "solver": {"method": s.method, "iterations": int(s.iterations),
+                   "initial_error": plain(s.initial_error), "final_error": plain(s.final_error),
+                   "keyframes": int(s.n_keyframes), "factors": int(s.n_factors)},
+        "parameters": {p.key: param_entry(p) for p in sol.params},
+        "residuals": res["sensors"],
+        "checks": {
+            "notes": list(sol.notes),
+            "correlations": [{"a": a, "b": b, "rho": round(float(r), 4)}
+                             for a, b, r in sol.correlations],
+            "noise_hints": [{"sensor": r["sensor"], "component": r["component"],
+                             "hint": r["hint"]} for r in stat_rows(res) if r["hint"]],
+            "field_norm_spread": plain(sol.extras.get("field_norm_spread")),
+            "ignored_calibration_keys": list(result.skipped),
+        },
+        "auto_config": result.auto_config,
+        "sensors": {n: sc.kind.value for n, sc in result.config.sensors.items()},
+        "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+        "out_dir": None if result.out_dir is None else str(result.out_dir),
+        "files": [str(f) for f in result.files],
+    }
+
+
 def default_out_dir(logs: Sequence[str | Path]) -> Path:
     """Return ``./roamcal_out/<stem of the first log>``."""
     first = Path(logs[0])
@@ -91,9 +143,7 @@ def config_from_stream(stream: MeasurementStream) -> Config:
     attitude_only = choose_pipeline(stream) == "attitude-only"
     for name, data in stream.items():
         entry: dict[str, object] = {"kind": data.kind.value,
-                                    "estimate": list(DEFAULT_ESTIMATE[data.kind])}
-        if attitude_only and data.kind == SensorKind.IMU:
-            entry["estimate"] = [*DEFAULT_ESTIMATE[data.kind], "gyro_scale"]  # seen by turning
+                                    "estimate": list(default_estimate(data.kind, attitude_only))}
         if data.source.topic:
             entry["topic"] = data.source.topic
         else:
@@ -116,6 +166,65 @@ def choose_pipeline(stream: MeasurementStream) -> str:
     kinds = ", ".join(sorted({d.kind.value for d in stream.values()})) or "none"
     raise SolveError(f"nothing to calibrate: the log holds no IMU and no GNSS/pose (sensors: "
                      f"{kinds}); add them to the config or check the topics with roamcal inspect")
+
+
+@dataclass
+class Readiness:
+    """What calibrate would make of a log and config, found before any solve."""
+
+    pipeline: str | None  # "vehicle" | "attitude-only" | None (refused before choosing)
+    problems: list[str] = field(default_factory=list)  # what calibrate would refuse
+    notes: list[str] = field(default_factory=list)  # what it would do that the config lacks
+
+    @property
+    def ok(self) -> bool:
+        """True when calibrate would start the solve."""
+        return not self.problems
+
+
+def config_notes(config: Config) -> list[str]:
+    """Return what the graphs would do that the config does not say (no silent guesses)."""
+    notes = [sc.field_note() for sc in config.sensors.values() if sc.field_unset]
+    for sc in config.sensors.values():
+        if sc.kind == SensorKind.ACKERMANN and "wheelbase" not in sc.params \
+                and "wheelbase" not in sc.estimate:
+            notes.append(f"{sc.name}.wheelbase: not given; held at the default "
+                         f"{SPECS[sc.kind].param('wheelbase').default:g} m, and k_steer and "
+                         f"steer_offset are relative to it: set params.wheelbase (m)")
+    return notes
+
+
+def check(stream: MeasurementStream, config: Config) -> Readiness:
+    """Run every check calibrate makes before the solve, without solving.
+
+    ``calibrate`` refuses a log on the first problem found here; ``inspect --config`` lists
+    them all. Vehicle logs: the graph inputs, the IMU mounting against gravity and the motion
+    check of the initial guess; attitude-only logs: the IMU and magnetometer inputs.
+    """
+    notes = config_notes(config)
+    problems = [f"sensor {n!r} ({sc.kind.value}, {sc.source_label}) has no usable readings "
+                f"in the log: check its topic/file in the config"
+                for n, sc in config.sensors.items() if n not in stream or not len(stream[n])]
+    try:
+        which: str | None = choose_pipeline(stream)
+    except SolveError as err:
+        return Readiness(None, [*problems, str(err)], notes)
+    try:
+        if which == "vehicle":
+            from roamcal import graph, init
+
+            inp = graph.prepare(stream, config)
+            init.check_mounting(inp)
+            init.initial_guess(inp)
+            notes.extend(inp.notes)
+        else:
+            from roamcal.attitude import check_inputs
+
+            notes.extend(check_inputs(stream, config))
+    except SolveError as err:
+        if str(err) not in " ".join(problems):
+            problems.append(str(err))
+    return Readiness(which, problems, list(dict.fromkeys(notes)))
 
 
 def solve(stream: MeasurementStream, config: Config, progress: Progress | None = None
@@ -181,6 +290,9 @@ def calibrate(logs: Sequence[str | Path], config: Config | None = None,
 
         config, skipped = merge_calibration(config, calibration)
     config = _sensor_units(config, stream)
+    ready = check(stream, config)
+    if ready.problems:
+        raise SolveError(ready.problems[0])
     seconds = {"load": time.perf_counter() - tic}
     if on_stream is not None:
         on_stream(stream)

@@ -1,4 +1,4 @@
-"""Inputs ``roamcal calibrate`` must refuse up front: one line, exit 2, no solve, nothing written."""
+"""What ``roamcal calibrate`` refuses up front: one line, exit 2, no solve, nothing written."""
 
 from __future__ import annotations
 
