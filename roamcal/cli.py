@@ -278,10 +278,11 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
 @click.option("--out", "-o", "out_path", type=click.Path(path_type=Path), default=None,
               help="Where to write the HTML [default: RUN_DIR/report.html].")
 def report_cmd(run_dir: Path, out_path: Path | None) -> None:
-    """Rebuild report.html from the files of an earlier calibrate run in RUN_DIR.
+    """Rebuild report.html from the files of an earlier calibrate or track run in RUN_DIR.
 
-    Reads calibration.yaml, residuals.json, trajectory.csv, residuals.csv and plotdata.npz;
-    the page is one self-contained file (figures embedded, no external links).
+    Reads calibration.yaml (a track run: track.json), residuals.json, trajectory.csv,
+    residuals.csv and plotdata.npz; the page is one self-contained file (figures embedded, no
+    external links).
     """
     from roamcal.report.html import write_report
 
@@ -324,7 +325,8 @@ def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
               required=True, help="calibration.yaml from roamcal calibrate (held fixed).")
 @CONFIG
 @click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Folder for trajectory.csv/.tum/.kml, residuals.json, track.json "
+              help="Folder for trajectory.csv/.tum/.kml/.geojson, residuals.json/.csv, "
+                   "track.json, report.html, plotdata.npz and config.used.yaml "
                    "[default: ./roamcal_out/<log-stem>-track].")
 @click.option("--refine", is_flag=True,
               help="Let the calibration move, starting from the file's values.")
@@ -346,9 +348,11 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
     """Rebuild the trajectory of a drive with a known calibration.
 
     Without --config, the config.used.yaml beside the calibration is used (else ROS topics are
-    mapped by message type). Writes trajectory.csv, trajectory.tum (evo), trajectory.kml,
-    residuals.json and track.json (GNSS gaps and drift; fixed-lag latency and departure from
-    the batch track); fixed-lag mode adds trajectory_causal.csv/.tum.
+    mapped by message type). Writes trajectory.csv, trajectory.tum (evo), trajectory.kml and
+    .geojson, residuals.json/.csv, track.json (GNSS gaps and drift; fixed-lag latency and
+    departure from the batch track) and report.html, atomically as calibrate does; fixed-lag
+    mode adds trajectory_causal.csv/.tum. With --drop-gnss the drift is given against the
+    held-out fixes (beside their own noise) and against the batch track that kept every fix.
     """
     from roamcal import track as tk
 

@@ -74,8 +74,13 @@ class GapReport:
     """One GNSS gap: when, how long, how far driven, and how far the track drifted in it.
 
     Times are seconds from the log start. ``held_out`` counts the fixes cut from the window
-    (``drop_gnss``); the errors are horizontal, antenna position against those fixes. For real
-    gaps nothing is known inside, and only the track's own sigma says how uncertain it is.
+    (``drop_gnss``); the errors are horizontal, antenna position against those fixes, so they
+    hold the fixes' own noise: ``fix_sigma_m`` (the fixes' median horizontal sigma) and
+    ``fix_residual_rms_m`` (horizontal RMS of the kept fixes' residuals) stand beside them.
+    ``full_*_m`` are the horizontal departure, inside the window, of the base position from the
+    batch track that kept every fix (same calibration): the drift without the fixes' noise.
+    For real gaps nothing is known inside, and only the track's own sigma says how uncertain
+    it is.
     """
 
     sensor: str
@@ -92,6 +97,11 @@ class GapReport:
     max_sigma_m: float | None = None
     causal_end_m: float | None = None  # fixed-lag: causal error at the gap's last held-out fix
     dead_reckoning_m: float | None = None  # pure dead reckoning's error at the first fix after
+    fix_sigma_m: float | None = None  # cut: the fixes' median horizontal sigma
+    fix_residual_rms_m: float | None = None  # cut: horizontal RMS of the kept fixes' residuals
+    full_rms_m: float | None = None  # cut: departure from the all-fixes batch track, RMS
+    full_max_m: float | None = None  # ... its maximum
+    full_end_m: float | None = None  # ... at the window's end
 
     def as_dict(self) -> dict[str, Any]:
         """Return the report as plain JSON values (None for unknowns)."""
@@ -116,6 +126,9 @@ class TrackResult:
     held_out: dict[str, SensorData] = field(default_factory=dict)
     fixed_lag: Any = None  # roamcal.fixedlag.FixedLagResult in fixed-lag mode
     batch: Solution | None = None  # the batch track (fixed-lag mode compares against it)
+    full: Solution | None = None  # with drop_gnss: the batch track that used every fix
+    calibration_path: Path | None = None  # the calibration.yaml the run held fixed
+    logs: list[Path] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     out_dir: Path | None = None
@@ -527,13 +540,51 @@ def antenna_positions(traj: pd.DataFrame, lever: np.ndarray, t_s: np.ndarray) ->
     return pos + rot @ np.asarray(lever, float)
 
 
+def fix_noise(solution: Solution, sensor: str) -> tuple[float | None, float | None]:
+    """Return the fixes' median horizontal sigma and their horizontal residual RMS (m).
+
+    Both from the solution's GNSS residuals (sigma = residual / whitened residual per axis).
+    """
+    res = solution.residuals.get(sensor)
+    if res is None or not len(res.table):
+        return None, None
+    tab = res.table
+    e, n = tab["e"].to_numpy(float), tab["n"].to_numpy(float)
+    rms = float(np.sqrt(np.mean(e ** 2 + n ** 2)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sig = np.hypot(e / tab["w_e"].to_numpy(float), n / tab["w_n"].to_numpy(float))
+    sig = np.abs(sig[np.isfinite(sig)])
+    return (float(np.median(sig)) if len(sig) else None), rms
+
+
+def window_departure(traj: pd.DataFrame, ref: pd.DataFrame, ta: float, tb: float
+                     ) -> tuple[float, float, float] | None:
+    """Return the horizontal RMS, max and last departure (m) of ``traj`` from ``ref`` in [ta, tb].
+
+    Base positions at ``traj``'s keyframes inside the window (epoch seconds), ``ref``
+    interpolated to them; None when no keyframe falls inside.
+    """
+    t = traj["t"].to_numpy(float)
+    inside = (t >= ta) & (t <= tb)
+    if not inside.any():
+        return None
+    ts = t[inside]
+    tr = ref["t"].to_numpy(float)
+    d = np.hypot(*(traj.loc[inside, a].to_numpy(float) - np.interp(ts, tr, ref[a].to_numpy(float))
+                   for a in "xy"))
+    return float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(d[-1])
+
+
 def drift_report(solution: Solution, stream: MeasurementStream,
                  held: dict[str, SensorData], windows: Sequence[tuple[float, float]],
                  causal: pd.DataFrame | None = None,
-                 dead: Sequence[tuple[float, float, float]] = ()) -> list[GapReport]:
+                 dead: Sequence[tuple[float, float, float]] = (),
+                 full: pd.DataFrame | None = None) -> list[GapReport]:
     """Return one :class:`GapReport` per GNSS gap of the tracked stream.
 
-    ``dead`` is :func:`dead_reckoning_drift` of the batch track (first GNSS sensor's gaps).
+    ``dead`` is :func:`dead_reckoning_drift` of the batch track (first GNSS sensor's gaps);
+    ``full`` is the trajectory of the batch track that kept every fix (cut windows are
+    compared with it).
     """
     traj = solution.trajectory
     t0_log = stream.t0_ns * 1e-9
@@ -572,14 +623,20 @@ def drift_report(solution: Solution, stream: MeasurementStream,
                         ce = np.hypot(*(antenna_positions(causal, lever, ts[-1:])[:, :2]
                                         - enu[-1:, :2]).T)
                         rep.causal_end_m = float(ce[0])
+                    rep.fix_sigma_m, rep.fix_residual_rms_m = fix_noise(solution, data.name)
+            dep = window_departure(traj, full, ta, tb) if cut and full is not None else None
+            if dep is not None:
+                rep.full_rms_m, rep.full_max_m, rep.full_end_m = dep
             out.append(rep)
     return out
 
 
 # ----------------------------------------------------------------------------- outputs
 
+#: Every file a track run may write (those it does not make this time are removed).
 TRACK_FILES = ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
-               "track.json", "config.used.yaml", "trajectory_causal.csv", "trajectory_causal.tum")
+               "track.json", "config.used.yaml", "trajectory_causal.csv", "trajectory_causal.tum",
+               "trajectory.geojson", "residuals.csv", "plotdata.npz", "report.html")
 
 
 def report_doc(result: TrackResult) -> dict[str, Any]:
@@ -593,6 +650,9 @@ def report_doc(result: TrackResult) -> dict[str, Any]:
         "roamcal_version": __version__,
         "mode": result.options.mode.value,
         "calibration": "refined" if result.options.refine else "fixed",
+        "calibration_file": (str(result.calibration_path) if result.calibration_path is not None
+                             else None),
+        "logs": [p.name for p in result.logs],
         "keyframes": int(s.n_keyframes),
         "span_s": float(sol.trajectory["t"].iloc[-1] - sol.trajectory["t"].iloc[0]),
         "solver": {"method": s.method, "iterations": int(s.iterations),
@@ -614,6 +674,16 @@ def report_doc(result: TrackResult) -> dict[str, Any]:
                             "departure_from_batch_m": {k: round(v, 4)
                                                        for k, v in fl.departure.items()}}
     return doc
+
+
+def fix_noise_text(g: GapReport) -> str:
+    """Return '(fixes' own noise: ...)' for a cut window's figures, or '' without them."""
+    parts = []
+    if g.fix_sigma_m is not None:
+        parts.append(f"sigma {g.fix_sigma_m:.2f} m")
+    if g.fix_residual_rms_m is not None:
+        parts.append(f"residual rms {g.fix_residual_rms_m:.2f} m")
+    return f" (the fixes' own horizontal noise: {', '.join(parts)})" if parts else ""
 
 
 def summary_lines(result: TrackResult) -> list[str]:
@@ -640,11 +710,16 @@ def summary_lines(result: TrackResult) -> list[str]:
                 line += f" ({g.drift_pct:.2f} % of distance)"
             if g.causal_end_m is not None:
                 line += f"; causal at the end {g.causal_end_m:.2f} m"
+            line += fix_noise_text(g)
         elif g.max_sigma_m is not None:
             line += f": position sigma up to {g.max_sigma_m:.2f} m"
         if g.dead_reckoning_m is not None:
             line += f"; dead reckoning alone {g.dead_reckoning_m:.2f} m off at the next fix"
         lines.append(line)
+        if g.full_max_m is not None:
+            lines.append(f"  vs the batch track with every fix (same calibration): max "
+                         f"{g.full_max_m:.3f} m, rms {g.full_rms_m:.3f} m, at the end "
+                         f"{g.full_end_m:.3f} m")
     fl = result.fixed_lag
     if fl is not None:
         lat = fl.latency_stats()
@@ -661,42 +736,41 @@ def summary_lines(result: TrackResult) -> list[str]:
 
 
 def write_outputs(out_dir: str | Path, result: TrackResult) -> list[Path]:
-    """Write the track's files into ``out_dir`` (each atomically); return their paths.
+    """Write the track's files into ``out_dir`` through a staging folder; return their paths.
 
-    trajectory.csv/.tum/.kml hold the smoothed track (batch, or the fixed-lag smoother's final
-    estimates); in fixed-lag mode trajectory_causal.csv/.tum hold what was known at each instant.
+    trajectory.csv/.tum/.kml/.geojson hold the smoothed track (batch, or the fixed-lag
+    smoother's final estimates); in fixed-lag mode trajectory_causal.csv/.tum hold what was
+    known at each instant. The same writers and staging as calibrate
+    (:func:`roamcal.report.write_staged`), plus track.json and the track's report.html; a
+    calibrate run's calibration.yaml in the folder is left alone.
     """
-    import json
-
-    from roamcal.config import dump_config
-    from roamcal.fsutil import atomic_write_text
-    from roamcal.report import kml, residuals, trajectory, tum
-    from roamcal.report.plotdata import gnss_fixes
+    from roamcal.report import write_staged
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise TrackError(f"{out}: exists and is not a folder; pass another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    return write_staged(out, lambda stage: _write_track(stage, result), TRACK_FILES)
+
+
+def _write_track(stage: Path, result: TrackResult) -> list[str]:
+    """Write every track file into the staging folder; return their names, track.json last."""
+    import json
+
+    from roamcal.fsutil import atomic_write_text
+    from roamcal.report import TRACK_FILE, html, tum, write_run_files
+    from roamcal.report import trajectory as trajfile
+
     sol = result.solution
-    paths = [trajectory.write_trajectory(out / "trajectory.csv", sol.trajectory),
-             tum.write_tum(out / "trajectory.tum", sol.trajectory)]
-    k = kml.write_kml(out / "trajectory.kml", sol.trajectory,
-                      gnss_fixes(result.stream, sol, sol.datum))
-    if k is not None:
-        paths.append(k)
-    paths.append(residuals.write_residuals(out / "residuals.json", sol))
+    write_run_files(stage, sol, result.config, result.stream)
     if result.fixed_lag is not None:
         causal = result.fixed_lag.causal
-        paths.append(trajectory.write_trajectory(out / "trajectory_causal.csv", causal))
-        paths.append(tum.write_tum(out / "trajectory_causal.tum", causal))
-    else:
-        for name in ("trajectory_causal.csv", "trajectory_causal.tum"):
-            (out / name).unlink(missing_ok=True)
-    atomic_write_text(out / "config.used.yaml", dump_config(result.config))
-    paths.append(out / "config.used.yaml")
-    atomic_write_text(out / "track.json", json.dumps(report_doc(result), indent=2) + "\n")
-    paths.append(out / "track.json")
-    return paths
+        trajfile.write_trajectory(stage / "trajectory_causal.csv", causal)
+        tum.write_tum(stage / "trajectory_causal.tum", causal)
+    # estimate.mcap: call roamcal.report's estimate writer here once it exists (issue 10)
+    atomic_write_text(stage / TRACK_FILE, json.dumps(report_doc(result), indent=2) + "\n")
+    html.write_report(stage)
+    names = [n for n in TRACK_FILES if (stage / n).exists() and n != TRACK_FILE]
+    return [*names, TRACK_FILE]
 
 
 # ----------------------------------------------------------------------------- entry point
@@ -741,8 +815,26 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
         result.solution = fixedlag.as_solution(fl, vg, bt.solution)
         causal = fl.causal
     dead = dead_reckoning_drift(bt.vg, bt.values)
-    result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal, dead)
+    if held:
+        tic = time.perf_counter()
+        result.full = full_track(stream, config, bt.solution, options.refine)
+        seconds["full_batch"] = time.perf_counter() - tic
+    result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal, dead,
+                               result.full.trajectory if result.full is not None else None)
     return result
+
+
+def full_track(stream: MeasurementStream, config: Config, cut: Solution, refine: bool
+               ) -> Solution:
+    """Return the batch track of the whole stream, every fix kept, with the same calibration.
+
+    With ``refine`` the calibration the cut run refined is held fixed, so both tracks share it.
+    """
+    if refine:
+        from roamcal.report.calibration import calibration_doc
+
+        config, _ = tracking_config(config, calibration_doc(cut, config=config))
+    return batch_track(stream, config, sigmas=False).solution
 
 
 def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | None = None,
@@ -777,6 +869,8 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
     result = track_stream(stream, cfg, options, progress)
     result.skipped = skipped
     result.seconds["load"] = load_s
+    result.calibration_path = Path(calibration)
+    result.logs = [Path(p) for p in logs]
     if out_dir is not None:
         tic = time.perf_counter()
         result.out_dir = Path(out_dir)

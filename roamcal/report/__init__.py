@@ -5,7 +5,8 @@
 (trajectory.kml), ``geojson`` (trajectory.geojson), ``residuals_csv`` (residuals.csv),
 ``plotdata`` (plotdata.npz: what the report plots), ``html`` (report.html, with ``plots``),
 ``diff`` (comparing two calibrations); ``summary`` and ``junit`` serve batch runs.
-:func:`write_outputs` writes a run's files, each atomically (roamcal.fsutil).
+:func:`write_outputs` writes a calibrate run's files through :func:`write_staged`, which
+``roamcal track`` uses too (roamcal.track.write_outputs).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from roamcal.config import Config, dump_config
@@ -34,33 +35,31 @@ PLOTDATA_FILE = "plotdata.npz"
 REPORT_FILE = "report.html"
 OUTPUT_FILES = (CALIBRATION_FILE, TRAJECTORY_FILE, RESIDUALS_FILE, CONFIG_USED_FILE, TUM_FILE,
                 KML_FILE, GEOJSON_FILE, RESIDUALS_CSV_FILE, PLOTDATA_FILE, REPORT_FILE)
+TRACK_FILE = "track.json"
+CAUSAL_FILES = ("trajectory_causal.csv", "trajectory_causal.tum")
+#: What only ``roamcal track`` writes (a calibrate run into the folder removes them).
+TRACK_ONLY_FILES = (TRACK_FILE, *CAUSAL_FILES)
 _STAGE_PREFIX = ".roamcal-stage-"
 
 
-def _clear_debris(out: Path) -> None:
+def _clear_debris(out: Path, names: Sequence[str]) -> None:
     """Remove what a killed earlier run left: staging folders and atomic-write temporaries."""
     for path in out.glob(f"{_STAGE_PREFIX}*"):
         shutil.rmtree(path, ignore_errors=True)
-    for name in OUTPUT_FILES:
+    for name in names:
         for tmp in out.glob(f".{name}.*.tmp"):
             with contextlib.suppress(OSError):
                 tmp.unlink()
 
 
-def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[str | Path],
-               stream: MeasurementStream | None) -> list[str]:
-    """Write every output file into the staging folder; return their names, calibration last."""
-    from roamcal.report import (
-        calibration,
-        geojson,
-        html,
-        kml,
-        plotdata,
-        residuals,
-        residuals_csv,
-        trajectory,
-        tum,
-    )
+def write_run_files(stage: Path, solution: Solution, config: Config,
+                    stream: MeasurementStream | None) -> None:
+    """Write what calibrate and track runs share: trajectories, map files, residuals, plot data.
+
+    Into ``stage`` (a staging folder): trajectory.csv/.tum/.kml/.geojson, residuals.json/.csv,
+    plotdata.npz and config.used.yaml (the KML and GeoJSON only where positions are geodetic).
+    """
+    from roamcal.report import geojson, kml, plotdata, residuals, residuals_csv, trajectory, tum
 
     trajectory.write_trajectory(stage / TRAJECTORY_FILE, solution.trajectory)
     tum.write_tum(stage / TUM_FILE, solution.trajectory)
@@ -72,6 +71,14 @@ def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[s
     residuals_csv.write_residuals_csv(stage / RESIDUALS_CSV_FILE, solution)
     plotdata.write_plotdata(stage / PLOTDATA_FILE, plotdata.plot_data(solution, stream))
     atomic_write_text(stage / CONFIG_USED_FILE, dump_config(config))
+
+
+def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[str | Path],
+               stream: MeasurementStream | None) -> list[str]:
+    """Write every output file into the staging folder; return their names, calibration last."""
+    from roamcal.report import calibration, html
+
+    write_run_files(stage, solution, config, stream)
     calibration.write_calibration(stage / CALIBRATION_FILE, solution, config=config,
                                   logs=logs, stream=stream)
     html.write_report(stage)
@@ -79,23 +86,23 @@ def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[s
     return [*names, CALIBRATION_FILE]
 
 
-def write_outputs(out_dir: str | Path, solution: Solution, config: Config,
-                  logs: Sequence[str | Path] = (),
-                  stream: MeasurementStream | None = None) -> list[Path]:
-    """Write the run's output files (OUTPUT_FILES, those that apply); list them.
+def write_staged(out_dir: str | Path, write: Callable[[Path], Sequence[str]],
+                 owned: Sequence[str]) -> list[Path]:
+    """Write a run's files through a staging folder inside ``out_dir``; list them.
 
-    All files are first written into a hidden staging folder inside ``out_dir``, then renamed
-    into place one by one, calibration.yaml last: a run that fails while writing leaves the
-    folder as it was, and an earlier run's file that this run does not make (e.g. the KML of
-    a vehicle run, replaced by an attitude-only one) is removed, so two runs never mix.
+    ``write`` writes the files into the staging folder it is given and returns their names in
+    the order they are to be renamed into place (the one that marks a finished run last). A run
+    that fails while writing leaves the folder as it was; a file of ``owned`` that this run does
+    not make (e.g. the KML of a vehicle run, replaced by an attitude-only one) is removed, so
+    two runs never mix.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _clear_debris(out)
+    _clear_debris(out, owned)
     stage = Path(tempfile.mkdtemp(prefix=_STAGE_PREFIX, dir=out))
     try:
-        names = _write_all(stage, solution, config, logs, stream)
-        for name in OUTPUT_FILES:
+        names = list(write(stage))
+        for name in owned:
             if name not in names:
                 with contextlib.suppress(FileNotFoundError, IsADirectoryError):
                     (out / name).unlink()
@@ -106,6 +113,19 @@ def write_outputs(out_dir: str | Path, solution: Solution, config: Config,
     return [out / n for n in names]
 
 
-__all__ = ["CALIBRATION_FILE", "CONFIG_USED_FILE", "GEOJSON_FILE", "KML_FILE", "OUTPUT_FILES",
-           "PLOTDATA_FILE", "REPORT_FILE", "RESIDUALS_CSV_FILE", "RESIDUALS_FILE",
-           "TRAJECTORY_FILE", "TUM_FILE", "write_outputs"]
+def write_outputs(out_dir: str | Path, solution: Solution, config: Config,
+                  logs: Sequence[str | Path] = (),
+                  stream: MeasurementStream | None = None) -> list[Path]:
+    """Write the calibrate run's output files (OUTPUT_FILES, those that apply); list them.
+
+    Through :func:`write_staged`, calibration.yaml last; a track run's own files left in the
+    folder (track.json, trajectory_causal.*) are removed.
+    """
+    return write_staged(out_dir, lambda stage: _write_all(stage, solution, config, logs, stream),
+                        (*OUTPUT_FILES, *TRACK_ONLY_FILES))
+
+
+__all__ = ["CALIBRATION_FILE", "CAUSAL_FILES", "CONFIG_USED_FILE", "GEOJSON_FILE", "KML_FILE",
+           "OUTPUT_FILES", "PLOTDATA_FILE", "REPORT_FILE", "RESIDUALS_CSV_FILE", "RESIDUALS_FILE",
+           "TRACK_FILE", "TRACK_ONLY_FILES", "TRAJECTORY_FILE", "TUM_FILE", "write_outputs",
+           "write_run_files", "write_staged"]

@@ -233,7 +233,8 @@ def magnetometer_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
     return png_bytes(fig)
 
 
-def odometry_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
+def odometry_figure(data: PlotData, sensor: str, t0: float, gains: str = "estimated"
+                    ) -> bytes | None:
     """Plot the odometry-predicted speed (calibrated gains) against the estimated speed."""
     pred = data.get(f"odom/{sensor}/predicted")
     est = data.get(f"odom/{sensor}/estimated")
@@ -245,7 +246,7 @@ def odometry_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
                             gridspec_kw={"hspace": 0.12})
     ax1.plot(t, est, color=COLORS[0], lw=1.2, label="estimated forward speed")
     ax1.plot(t, pred, color=COLORS[4], lw=0.8, alpha=0.8,
-             label="odometry with estimated gains")
+             label=f"odometry with {gains} gains")
     ax1.set_ylabel("speed [m/s]")
     ax1.set_title(f"{sensor}: odometry-predicted vs estimated speed")
     ax1.legend(fontsize=8, loc="best")
@@ -257,9 +258,12 @@ def odometry_figure(data: PlotData, sensor: str, t0: float) -> bytes | None:
     return png_bytes(fig)
 
 
-def all_figures(trajectory: pd.DataFrame, residuals: pd.DataFrame | None, data: PlotData
-                ) -> list[tuple[str, str, bytes]]:
-    """Return (section, caption, png) for every figure the inputs allow, in report order."""
+def all_figures(trajectory: pd.DataFrame, residuals: pd.DataFrame | None, data: PlotData,
+                gains: str = "estimated") -> list[tuple[str, str, bytes]]:
+    """Return (section, caption, png) for every figure the inputs allow, in report order.
+
+    ``gains`` says where the calibration came from ("estimated"; a track run: "held fixed").
+    """
     t0 = _t_ref(trajectory)
     out: list[tuple[str, str, bytes]] = []
 
@@ -278,11 +282,12 @@ def all_figures(trajectory: pd.DataFrame, residuals: pd.DataFrame | None, data: 
                 residual_figure(residuals, str(sensor), t0))
     add("imu", "IMU bias over time.", bias_figure(data, t0))
     for sensor in sensors_of(data, "mag"):
-        add("magnetometer", f"{sensor}: readings before and after calibration.",
+        cal = "" if gains == "estimated" else f" ({gains})"
+        add("magnetometer", f"{sensor}: readings before and after calibration{cal}.",
             magnetometer_figure(data, sensor, t0))
     for sensor in sensors_of(data, "odom"):
-        add("odometry", f"{sensor}: speed from the odometry with the estimated gains vs the "
-                        "estimated trajectory.", odometry_figure(data, sensor, t0))
+        add("odometry", f"{sensor}: speed from the odometry with the {gains} gains vs the "
+                        "estimated trajectory.", odometry_figure(data, sensor, t0, gains))
     return out
 
 
