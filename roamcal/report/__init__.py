@@ -4,7 +4,8 @@
 (trajectory.csv), ``residuals`` (residuals.json), ``tum`` (trajectory.tum), ``kml``
 (trajectory.kml), ``geojson`` (trajectory.geojson), ``residuals_csv`` (residuals.csv),
 ``plotdata`` (plotdata.npz: what the report plots), ``html`` (report.html, with ``plots``),
-``diff`` (comparing two calibrations); ``summary`` and ``junit`` serve batch runs.
+``foxglove`` (estimate.mcap: the estimate in Foxglove's schemas, beside the log), ``diff``
+(comparing two calibrations); ``summary`` and ``junit`` serve batch runs.
 :func:`write_outputs` writes a calibrate run's files through :func:`write_staged`, which
 ``roamcal track`` uses too (roamcal.track.write_outputs).
 """
@@ -33,8 +34,10 @@ GEOJSON_FILE = "trajectory.geojson"
 RESIDUALS_CSV_FILE = "residuals.csv"
 PLOTDATA_FILE = "plotdata.npz"
 REPORT_FILE = "report.html"
+ESTIMATE_MCAP_FILE = "estimate.mcap"
 OUTPUT_FILES = (CALIBRATION_FILE, TRAJECTORY_FILE, RESIDUALS_FILE, CONFIG_USED_FILE, TUM_FILE,
-                KML_FILE, GEOJSON_FILE, RESIDUALS_CSV_FILE, PLOTDATA_FILE, REPORT_FILE)
+                KML_FILE, GEOJSON_FILE, RESIDUALS_CSV_FILE, PLOTDATA_FILE, REPORT_FILE,
+                ESTIMATE_MCAP_FILE)
 TRACK_FILE = "track.json"
 CAUSAL_FILES = ("trajectory_causal.csv", "trajectory_causal.tum")
 #: What only ``roamcal track`` writes (a calibrate run into the folder removes them).
@@ -76,9 +79,10 @@ def write_run_files(stage: Path, solution: Solution, config: Config,
 def _write_all(stage: Path, solution: Solution, config: Config, logs: Sequence[str | Path],
                stream: MeasurementStream | None) -> list[str]:
     """Write every output file into the staging folder; return their names, calibration last."""
-    from roamcal.report import calibration, html
+    from roamcal.report import calibration, foxglove, html
 
     write_run_files(stage, solution, config, stream)
+    foxglove.write_estimate_mcap(stage / ESTIMATE_MCAP_FILE, solution, stream, config)
     calibration.write_calibration(stage / CALIBRATION_FILE, solution, config=config,
                                   logs=logs, stream=stream)
     html.write_report(stage)
@@ -125,7 +129,8 @@ def write_outputs(out_dir: str | Path, solution: Solution, config: Config,
                         (*OUTPUT_FILES, *TRACK_ONLY_FILES))
 
 
-__all__ = ["CALIBRATION_FILE", "CAUSAL_FILES", "CONFIG_USED_FILE", "GEOJSON_FILE", "KML_FILE",
-           "OUTPUT_FILES", "PLOTDATA_FILE", "REPORT_FILE", "RESIDUALS_CSV_FILE", "RESIDUALS_FILE",
+__all__ = ["CALIBRATION_FILE", "CAUSAL_FILES", "CONFIG_USED_FILE", "ESTIMATE_MCAP_FILE",
+           "GEOJSON_FILE", "KML_FILE", "OUTPUT_FILES", "PLOTDATA_FILE", "REPORT_FILE",
+           "RESIDUALS_CSV_FILE", "RESIDUALS_FILE",
            "TRACK_FILE", "TRACK_ONLY_FILES", "TRAJECTORY_FILE", "TUM_FILE", "write_outputs",
            "write_run_files", "write_staged"]
