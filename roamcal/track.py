@@ -28,6 +28,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import graph as gr
 from roamcal import init as initmod
+from roamcal import report as rp
 from roamcal import solve as sv
 from roamcal.config import Config, Datum, load_config
 from roamcal.errors import RoamcalError, SolveError
@@ -634,9 +635,9 @@ def drift_report(solution: Solution, stream: MeasurementStream,
 # ----------------------------------------------------------------------------- outputs
 
 #: Every file a track run may write (those it does not make this time are removed).
-TRACK_FILES = ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
-               "track.json", "config.used.yaml", "trajectory_causal.csv", "trajectory_causal.tum",
-               "trajectory.geojson", "residuals.csv", "plotdata.npz", "report.html")
+TRACK_FILES = (rp.TRAJECTORY_FILE, rp.TUM_FILE, rp.KML_FILE, rp.GEOJSON_FILE, rp.RESIDUALS_FILE,
+               rp.RESIDUALS_CSV_FILE, rp.PLOTDATA_FILE, rp.CONFIG_USED_FILE,
+               rp.ESTIMATE_MCAP_FILE, *rp.CAUSAL_FILES, rp.REPORT_FILE, rp.TRACK_FILE)
 
 
 def report_doc(result: TrackResult) -> dict[str, Any]:
@@ -741,15 +742,13 @@ def write_outputs(out_dir: str | Path, result: TrackResult) -> list[Path]:
     trajectory.csv/.tum/.kml/.geojson hold the smoothed track (batch, or the fixed-lag
     smoother's final estimates); in fixed-lag mode trajectory_causal.csv/.tum hold what was
     known at each instant. The same writers and staging as calibrate
-    (:func:`roamcal.report.write_staged`), plus track.json and the track's report.html; a
-    calibrate run's calibration.yaml in the folder is left alone.
+    (:func:`roamcal.report.write_staged`), estimate.mcap included, plus track.json and the
+    track's report.html; a calibrate run's calibration.yaml in the folder is left alone.
     """
-    from roamcal.report import write_staged
-
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise TrackError(f"{out}: exists and is not a folder; pass another --out")
-    return write_staged(out, lambda stage: _write_track(stage, result), TRACK_FILES)
+    return rp.write_staged(out, lambda stage: _write_track(stage, result), TRACK_FILES)
 
 
 def _write_track(stage: Path, result: TrackResult) -> list[str]:
@@ -757,20 +756,22 @@ def _write_track(stage: Path, result: TrackResult) -> list[str]:
     import json
 
     from roamcal.fsutil import atomic_write_text
-    from roamcal.report import TRACK_FILE, html, tum, write_run_files
+    from roamcal.report import foxglove, html, tum
     from roamcal.report import trajectory as trajfile
 
     sol = result.solution
-    write_run_files(stage, sol, result.config, result.stream)
+    rp.write_run_files(stage, sol, result.config, result.stream)
+    foxglove.write_estimate_mcap(stage / rp.ESTIMATE_MCAP_FILE, sol, result.stream,
+                                 result.config)
     if result.fixed_lag is not None:
         causal = result.fixed_lag.causal
-        trajfile.write_trajectory(stage / "trajectory_causal.csv", causal)
-        tum.write_tum(stage / "trajectory_causal.tum", causal)
-    # estimate.mcap: call roamcal.report's estimate writer here once it exists (issue 10)
-    atomic_write_text(stage / TRACK_FILE, json.dumps(report_doc(result), indent=2) + "\n")
+        csv_name, tum_name = rp.CAUSAL_FILES
+        trajfile.write_trajectory(stage / csv_name, causal)
+        tum.write_tum(stage / tum_name, causal)
+    atomic_write_text(stage / rp.TRACK_FILE, json.dumps(report_doc(result), indent=2) + "\n")
     html.write_report(stage)
-    names = [n for n in TRACK_FILES if (stage / n).exists() and n != TRACK_FILE]
-    return [*names, TRACK_FILE]
+    names = [n for n in TRACK_FILES if (stage / n).exists() and n != rp.TRACK_FILE]
+    return [*names, rp.TRACK_FILE]
 
 
 # ----------------------------------------------------------------------------- entry point

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
 from click.testing import CliRunner
@@ -123,6 +124,35 @@ def test_drop_gnss_reports_drift_against_held_out_fixes() -> None:
     assert float(err[(t_rel >= 50.0) & (t_rel <= 80.0)].max()) < 0.5
 
 
+def _horizontal_error(traj, truth, t0: float, t1: float) -> np.ndarray:
+    """Return the horizontal base-position error against truth at keyframes in [t0, t1]."""
+    tt = truth.t_ns.to_numpy() * 1e-9
+    t = traj.t.to_numpy()
+    inside = (t >= t0) & (t <= t1)
+    return np.hypot(*(traj[a].to_numpy()[inside] - np.interp(t[inside], tt, truth[a])
+                      for a in "xy"))
+
+
+def test_drop_gnss_drift_stands_beside_the_fixes_noise_and_the_full_batch_track() -> None:
+    """The held-out figure is mostly fix noise; the full-batch figure is the drift truth shows."""
+    sim = simulate(SimOptions(duration_s=60.0, seed=31))
+    cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
+    res = track_stream(sim.stream, cfg, TrackOptions(drop_gnss=((20.0, 35.0),), sigmas=False))
+    [g] = res.gaps
+    noise_h = 0.3 * np.sqrt(2.0)  # the simulator's 0.3 m per axis, horizontally
+    assert g.fix_sigma_m == pytest.approx(noise_h, rel=0.02)
+    assert g.fix_residual_rms_m == pytest.approx(noise_h, rel=0.2)
+    assert g.rms_m == pytest.approx(g.fix_residual_rms_m, rel=0.3)  # explained by the noise
+    t0 = sim.stream.t0_ns * 1e-9
+    err = _horizontal_error(res.solution.trajectory, sim.truth, t0 + 20.0, t0 + 35.0)
+    assert float(err.max()) < 0.1
+    assert g.full_max_m == pytest.approx(float(err.max()), abs=0.03)
+    assert g.full_rms_m == pytest.approx(float(np.sqrt(np.mean(err ** 2))), abs=0.03)
+    assert g.full_end_m == pytest.approx(float(err[-1]), abs=0.03)
+    assert g.full_max_m < 0.25 * g.rms_m
+    assert res.full is not None and len(res.full.trajectory) == len(res.solution.trajectory)
+
+
 @pytest.mark.parametrize("text", ["10", "a:b", "20:10", "-1:5", "1:2:3"])
 def test_bad_drop_window_is_refused(text: str) -> None:
     with pytest.raises(TrackError, match="--drop-gnss"):
@@ -190,8 +220,6 @@ def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tmp_
     for name in ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
                  "track.json", "config.used.yaml"):
         assert (out / name).is_file(), name
-    import pandas as pd
-
     traj = pd.read_csv(out / "trajectory.csv")
     assert list(traj.columns) == ["t", "x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
                                   "lat", "lon", "alt", "sigma_x", "sigma_y", "sigma_z"]
@@ -213,6 +241,47 @@ def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tmp_
     assert report["mode"] == "batch" and report["gnss_gaps"][0]["held_out"] > 0
     res = json.loads((out / "residuals.json").read_text())
     assert {"gnss", "wheels", "mag", "imu"} <= set(res["sensors"])
+    [gap] = report["gnss_gaps"]
+    assert "fixes' own horizontal noise: sigma 0.42 m" in r.output
+    assert f"vs the batch track with every fix (same calibration): max {gap['full_max_m']:.3f}" \
+        in r.output
+    assert gap["full_max_m"] < gap["fix_sigma_m"] / 4
+
+
+def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_dir: Path, tmp_path: Path
+                                                                 ) -> None:
+    out = tmp_path / "track"
+    cal = drive_dir / "truth.yaml"
+    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration", str(cal), "--config",
+              str(drive_dir / "config.yaml"), "--out", str(out), "--drop-gnss", "20:35"])
+    assert r.exit_code == 0, r.output
+    geo = json.loads((out / "trajectory.geojson").read_text())
+    traj = pd.read_csv(out / "trajectory.csv")
+    [line] = [f for f in geo["features"] if f["geometry"]["type"] == "LineString"]
+    assert len(line["geometry"]["coordinates"]) == len(traj)
+    lon, lat, _ = line["geometry"]["coordinates"][0]
+    assert (lat, lon) == pytest.approx((traj.lat[0], traj.lon[0]), abs=1e-7)
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no staging debris
+    from mcap.reader import make_reader
+
+    with (out / "estimate.mcap").open("rb") as fh:
+        poses = [m.log_time for _, _, m in make_reader(fh).iter_messages(
+            topics=["/roamcal/pose"])]
+    assert len(poses) == len(traj)  # the track's estimate, one pose per keyframe
+    assert poses[0] * 1e-9 == pytest.approx(traj.t[0], abs=1e-6)
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert f"calibration held fixed from <code>{cal}</code>" in page
+    assert "value ± sigma" not in page and "estimated gains" not in page  # nothing estimated
+    gap = json.loads((out / "track.json").read_text())["gnss_gaps"][0]
+    for key in ("rms_m", "fix_sigma_m", "full_max_m"):
+        assert f"<td>{gap[key]:.3g}</td>" in page, key
+    assert page.count("data:image/png;base64,") >= 6
+    (out / "report.html").unlink()
+    r = _run(["report", str(out)])
+    assert r.exit_code == 0, r.output
+    rebuilt = (out / "report.html").read_text(encoding="utf-8")
+    assert f"calibration held fixed from <code>{cal}</code>" in rebuilt
+    assert f"<td>{gap['full_max_m']:.3g}</td>" in rebuilt
 
 
 def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_dir: Path, tmp_path: Path
@@ -230,6 +299,15 @@ def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_dir: Path, tmp_
     assert (out / "trajectory_causal.tum").is_file()
     report = json.loads((out / "track.json").read_text())
     assert report["fixed_lag"]["lag_s"] == 3.0
+    page = (out / "report.html").read_text(encoding="utf-8")
+    lat = report["fixed_lag"]["latency_ms"]
+    assert "Fixed-lag replay" in page and f"p50 {lat['p50_ms']:.3g} ms" in page
+    # a calibrate run into a track folder leaves no track files behind (two runs never mix)
+    r = _run(["calibrate", str(drive_dir / "drive.mcap"), "-c", str(drive_dir / "config.yaml"),
+              "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert not (out / "track.json").exists() and not (out / "trajectory_causal.csv").exists()
+    assert "roamcal calibration" in (out / "report.html").read_text(encoding="utf-8")
     # a calibrate folder is not overwritten by accident
     r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
               str(cal_dir / "calibration.yaml"), "--out", str(cal_dir)])
