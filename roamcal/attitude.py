@@ -146,16 +146,6 @@ def _windowed_spread(t: np.ndarray, vectors: np.ndarray, window_s: float = 1.0) 
     return float(means.std() / means.mean())
 
 
-def _noise_floor(t: np.ndarray, vectors: np.ndarray, keep: np.ndarray,
-                 window_s: float = 2.0) -> float:
-    """Return the median norm spread within short windows: what sensor noise alone gives."""
-    norms = np.linalg.norm(vectors, axis=1)
-    bins = np.floor((t - t[0]) / window_s).astype(np.int64)
-    spreads = [norms[sel].std() / norms[sel].mean()
-               for b in np.unique(bins) if (sel := (bins == b) & keep).sum() >= 10]
-    return float(np.median(spreads)) if spreads else float("nan")
-
-
 def _tilt_rotation(a: np.ndarray) -> np.ndarray:
     """Return a rotation R (body→world) with R·a/|a| = up and no yaw."""
     up = a / np.linalg.norm(a)
@@ -744,22 +734,16 @@ class _Problem:
         extras: dict[str, object] = {"pipeline": "attitude-only",
                                      "mag_reading_sigma": {m.data.name: m.sigma
                                                            for m in self.mags}}
-        spreads: dict[str, dict[str, float]] = {}
+        spreads: dict[str, dict[str, object]] = {}
         for m in self.mags:
             params.extend(self._mag_params(m, result, marginals))
             s, mm, _ = m.params.values_from(result)
             corrected = mag.corrected_field(m.z, s, mm)
             spreads[m.data.name] = {
-                "before": mag.norm_spread(m.z),
-                "after": mag.norm_spread(corrected[m.keep]),
-                "before_inliers": mag.norm_spread(m.z[m.keep]),
-                "after_all": mag.norm_spread(corrected),
+                **mag.spread_summary(m.t, m.z, corrected, m.keep),
                 "initial_guess": mag.norm_spread(mag.corrected_field(
                     m.z[m.keep], m.fit.hard_iron, m.fit.soft_iron)),
                 "after_1s_means": _windowed_spread(m.t[m.keep], corrected[m.keep]),
-                "noise_floor": _noise_floor(m.t, corrected, m.keep),
-                "readings": len(m.z),
-                "rejected": int(np.count_nonzero(~m.keep)),
             }
         if spreads:
             first = spreads[self.mags[0].data.name]

@@ -32,7 +32,7 @@ from roamcal import graph as gr
 from roamcal import init as initmod
 from roamcal.config import Config
 from roamcal.errors import SolveError
-from roamcal.models import SPECS
+from roamcal.models import SPECS, magnetometer
 from roamcal.models import factors as fx
 from roamcal.solution import ParamEstimate, SensorResiduals, Solution, SolverSummary
 from roamcal.stream import MeasurementStream, SensorKind
@@ -517,6 +517,22 @@ def twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sens
     return out
 
 
+def field_norm_spreads(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, object]:
+    """Return each magnetometer's field-norm spread figures (raw, calibrated, sphere fit).
+
+    Every reading in the keyframe span is used by the vehicle graph (no residual gate), so
+    ``rejected`` is 0; the undisturbed set is chosen from the raw readings alone.
+    """
+    c = _cvec(vg, values)
+    out: dict[str, object] = {}
+    for s in vg.py_sensors:
+        if isinstance(s, gr.MagSensor):
+            p = s.params(c)
+            corrected = magnetometer.corrected_field(s.z, p["hard_iron"], p["soft_iron"])
+            out[s.name] = magnetometer.spread_summary(s.t_s, s.z, corrected)
+    return out
+
+
 def imu_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> SensorResiduals:
     """Return each IMU factor's whitened error per dimension (per keyframe interval).
 
@@ -782,7 +798,19 @@ def calibrate(stream: MeasurementStream, config: Config,
     return Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
                     datum=inp.datum, bias_series=bias, notes=notes,
                     correlations=correlated_pairs(labels, joint, estimated),
-                    extras={"keyframes": vg.n_keyframes})
+                    extras=_extras(vg, res.values))
+
+
+def _extras(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, object]:
+    """Return the vehicle graph's extras: keyframe count, field-norm spread if any."""
+    extras: dict[str, object] = {"keyframes": vg.n_keyframes}
+    spreads = field_norm_spreads(vg, values)
+    if spreads:
+        first = next(iter(spreads.values()))
+        extras["field_norm_spread_before"] = first["before"]
+        extras["field_norm_spread_after"] = first["after"]
+        extras["field_norm_spread"] = spreads
+    return extras
 
 
 __all__ = ["calibrate", "levenberg_marquardt"]

@@ -496,8 +496,7 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     residuals.update(sv.twist_residuals(vg, res.values))
     residuals[inp.imu.name] = sv.imu_residuals(vg, res.values)
     traj = sv.trajectory_table(vg, res.values, None)
-    if "t_ns" not in traj.columns:  # solve.trajectory_table may already give the exact stamps
-        traj.insert(1, "t_ns", inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64))
+    traj.insert(1, "t_ns", inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64))
     if sigmas:
         sig = _position_sigmas(vg, res.linear, res.values)
         if sig is not None:

@@ -127,7 +127,9 @@ def test_synthetic_field_norm_spread_drops_to_the_noise(synthetic) -> None:
     sol, _ = synthetic
     spread = sol.extras["field_norm_spread"]["mag"]
     assert spread["before"] > 0.1
-    assert spread["after"] < 0.012  # reading noise 0.3 uT on |h| 45 uT: about 0.7 %
+    # on the readings the solve kept: reading noise 0.3 uT on |h| 45 uT, about 0.7 %
+    assert spread["after_inliers"] < 0.012
+    assert spread["after"] == spread["all"]["after"]  # same readings as "before"
     assert sol.extras["field_norm_spread_after"] == spread["after"]
 
 

@@ -143,8 +143,10 @@ def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
     # A still sensor's own noise spreads the norm by about 0.7 %: no calibration goes below
     # that; the honest bound reached is about 0.9 % over the undisturbed readings.
     assert spread["noise_floor"] == pytest.approx(0.0073, abs=0.001)
-    assert spread["after"] < 0.0095
-    assert spread["after"] < spread["before_inliers"]
+    assert spread["after_inliers"] < 0.0095
+    assert spread["after_inliers"] < spread["before_inliers"]
+    quiet = spread["undisturbed"]  # the same raw-chosen readings before and after
+    assert quiet["after"] < quiet["before"] and quiet["count"] < spread["all"]["count"]
     sensors = doc["sensors"]
     assert np.all(np.abs(np.array(sensors["imu"]["gyro_bias"]["value"])) < 1e-3)
     assert np.all(np.abs(np.array(sensors["mag"]["soft_iron"]["value"]) - np.eye(3)) < 0.1)

@@ -503,3 +503,122 @@ def norm_spread(vectors: np.ndarray) -> float:
     v = np.asarray(vectors, float)
     n = np.linalg.norm(v[np.all(np.isfinite(v), axis=1)], axis=1)
     return float(n.std() / n.mean()) if len(n) else float("nan")
+
+
+# --- headline numbers: field-norm spread before and after, on the same readings ---------------
+
+#: Readings whose raw norm about a robust sphere fit lies this many scaled MADs from its radius
+#: or further are treated as disturbed when the spread is reported (not in the solve).
+UNDISTURBED_MADS = 3.0
+UNDISTURBED_GAP_S = 2.0
+UNDISTURBED_RULE = (f"raw |z - c| within {UNDISTURBED_MADS:g} MAD of r (c, r: robust sphere fit "
+                    f"of the raw readings), and not in a gap under {UNDISTURBED_GAP_S:g} s "
+                    f"between readings outside")
+
+
+def fit_sphere(readings: np.ndarray, robust: bool = False) -> tuple[np.ndarray, float]:
+    """Fit a sphere |z − c| = r to the readings (hard iron only); return (c, r).
+
+    Geometric least squares, from the algebraic fit: it minimises the spread of |z − c|, so it
+    is the yardstick a full calibration has to beat. ``robust`` fits one mean reading per voxel
+    with a Cauchy loss scaled to the residuals' MAD, so long still or disturbed stretches
+    barely move c and r.
+    """
+    from scipy.optimize import least_squares
+
+    z = np.asarray(readings, float)
+    z = z[np.all(np.isfinite(z), axis=1)]
+    if len(z) < 4:
+        raise ValueError("a sphere fit needs at least 4 finite magnetometer readings")
+    if robust:  # one reading per voxel: still periods, disturbed or not, do not dominate
+        z = _spread_evenly(z)
+    c0 = _sphere_centre(z)
+    x0 = np.append(c0, np.median(np.linalg.norm(z - c0, axis=1)))
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(z - x[:3], axis=1) - x[3]
+
+    x = x0
+    for _ in range(3 if robust else 1):  # rescale the loss to the residuals of the last fit
+        dev = residual(x)
+        scale = 1.4826 * float(np.median(np.abs(dev - np.median(dev))))
+        loss = "cauchy" if robust and scale > 0 else "linear"
+        sol = least_squares(residual, x, loss=loss, f_scale=scale if scale > 0 else 1.0,
+                            x_scale=np.full(4, max(x0[3], 1e-300)))
+        x = sol.x
+    return sol.x[:3], float(sol.x[3])
+
+
+def undisturbed_mask(readings: np.ndarray, t_s: np.ndarray | None = None,
+                     mads: float = UNDISTURBED_MADS,
+                     gap_s: float = UNDISTURBED_GAP_S) -> np.ndarray:
+    """Return the readings that look undisturbed by :data:`UNDISTURBED_RULE` (raw data only).
+
+    The rule sees the raw readings alone, never a calibration result, so the set is the same
+    for the raw, sphere-fit and calibrated figures. A disturbance that changes the reading's
+    direction but not its norm is not seen; soft iron spreads the raw norm, which widens the
+    MAD and so the band, rather than cutting one side of the ellipsoid off.
+    """
+    z = np.asarray(readings, float)
+    ok = np.all(np.isfinite(z), axis=1)
+    centre, radius = fit_sphere(z[ok], robust=True)
+    dev = np.linalg.norm(z - centre, axis=1) - radius
+    mad = 1.4826 * float(np.median(np.abs(dev[ok] - np.median(dev[ok]))))
+    quiet = ok & (np.abs(dev - np.median(dev[ok])) <= mads * mad)
+    if t_s is None or not np.any(~quiet):
+        return quiet
+    t = np.asarray(t_s, float)
+    flagged = t[~quiet]
+    nxt = np.searchsorted(flagged, t)  # readings in a short gap inside a disturbed stretch
+    after = np.where(nxt < len(flagged), flagged[np.minimum(nxt, len(flagged) - 1)], np.inf)
+    before = np.where(nxt > 0, flagged[np.maximum(nxt - 1, 0)], -np.inf)
+    return quiet & (after - before > gap_s)
+
+
+def noise_floor(t_s: np.ndarray, vectors: np.ndarray, keep: np.ndarray,
+                window_s: float = 2.0) -> float:
+    """Return the median norm spread within short windows: what sensor noise alone gives."""
+    norms = np.linalg.norm(vectors, axis=1)
+    bins = np.floor((t_s - t_s[0]) / window_s).astype(np.int64)
+    spreads = [norms[sel].std() / norms[sel].mean()
+               for b in np.unique(bins) if (sel := (bins == b) & keep).sum() >= 10]
+    return float(np.median(spreads)) if spreads else float("nan")
+
+
+def _set_spread(raw: np.ndarray, corrected: np.ndarray) -> dict[str, float | int]:
+    """Return raw, calibrated and sphere-fit norm spread over one set of readings."""
+    try:
+        centre, _ = fit_sphere(raw)
+        sphere = norm_spread(raw - centre)
+    except ValueError:
+        sphere = float("nan")
+    return {"before": norm_spread(raw), "after": norm_spread(corrected),
+            "sphere_fit": sphere, "count": len(raw)}
+
+
+def spread_summary(t_s: np.ndarray, raw: np.ndarray, corrected: np.ndarray,
+                   used: np.ndarray | None = None) -> dict[str, object]:
+    """Return the field-norm spread figures of one magnetometer (``extras.field_norm_spread``).
+
+    ``all`` and ``undisturbed`` each hold ``before`` (raw), ``after`` (calibrated) and
+    ``sphere_fit`` (hard iron only, fitted to that set) over one identical set of readings,
+    and its ``count``; ``undisturbed`` also its ``rule`` (:func:`undisturbed_mask`). ``used``
+    marks the readings the solve kept (False: rejected by its residual gate); ``before`` and
+    ``after`` at the top are the all-readings pair, ``after_inliers`` the calibrated spread on
+    the solve's kept readings only.
+    """
+    raw = np.asarray(raw, float)
+    corrected = np.asarray(corrected, float)
+    used = np.ones(len(raw), dtype=bool) if used is None else np.asarray(used, bool)
+    quiet = undisturbed_mask(raw, t_s)
+    every = _set_spread(raw, corrected)
+    clean = {**_set_spread(raw[quiet], corrected[quiet]), "rule": UNDISTURBED_RULE}
+    return {
+        "before": every["before"], "after": every["after"],
+        "after_all": every["after"],
+        "before_inliers": norm_spread(raw[used]),
+        "after_inliers": norm_spread(corrected[used]),
+        "noise_floor": noise_floor(t_s, corrected, used),
+        "readings": len(raw), "rejected": int(np.count_nonzero(~used)),
+        "all": every, "undisturbed": clean,
+    }
