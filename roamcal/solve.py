@@ -353,8 +353,9 @@ def trajectory_table(vg: gr.VehicleGraph, values: gtsam.Values,
     q = rot_to_quat(rot)
     lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
                                          inp.datum.lon, inp.datum.alt)
-    t = inp.t0_ns * 1e-9 + inp.t_key
-    df = pd.DataFrame({"t": t, "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
+    t_ns = inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64)  # exact log stamps
+    df = pd.DataFrame({"t": inp.t0_ns * 1e-9 + inp.t_key, "t_ns": t_ns,
+                       "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
                        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
                        "vx": vel[:, 0], "vy": vel[:, 1], "vz": vel[:, 2],
                        "lat": lat, "lon": lon, "alt": alt})
