@@ -363,3 +363,28 @@ def test_log_starting_without_gnss_is_reckoned_back_from_the_first_fix() -> None
     assert float(err[t_rel <= 10.0].max()) < 0.5
     assert float(err[t_rel >= 50.0].max()) < 0.5  # and the end, with no fix after 50 s
     assert [g.cut for g in res.gaps] == [True, True]
+
+
+def test_a_track_write_that_fails_leaves_the_earlier_track_folder_as_it_was(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from roamcal.report import html
+    from roamcal.track import write_outputs
+
+    sim = simulate(SimOptions(duration_s=30.0, seed=8))
+    cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
+    out = tmp_path / "track"
+    first = track_stream(sim.stream, cfg, TrackOptions(sigmas=False))
+    written = write_outputs(out, first)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {p.name for p in written} == set(before) >= {"report.html", "trajectory.geojson",
+                                                        "estimate.mcap", "track.json"}
+    second = track_stream(sim.stream, cfg, TrackOptions(drop_gnss=((10.0, 20.0),),
+                                                        sigmas=False))
+
+    def broken(run_dir: Path, out: Path | None = None) -> Path:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(html, "write_report", broken)
+    with pytest.raises(OSError, match="disk full"):
+        write_outputs(out, second)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
