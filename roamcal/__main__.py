@@ -1,0 +1,5 @@
+"""Run the command line as ``python -m roamcal``."""
+
+from roamcal.cli import main
+
+main()
