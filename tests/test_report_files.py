@@ -289,5 +289,8 @@ def test_calibrate_prints_the_residual_statistics(run: SimRun, tmp_path: Path,
     for sensor, entry in doc["sensors"].items():
         for comp in entry["components"]:
             assert f"{sensor}.{comp}" in out
-    rows = [line for line in out.splitlines() if line.lstrip().startswith(("gnss.e ", "wheels."))]
-    assert rows and max(len(line) for line in rows) <= 80
+    # piped (not a terminal): every row whole on one line, with its count, even at COLUMNS=80
+    for sensor, entry in doc["sensors"].items():
+        for comp, stats in entry["components"].items():
+            row = [ln.split() for ln in out.splitlines() if ln.split()[:1] == [f"{sensor}.{comp}"]]
+            assert len(row) == 1 and str(stats["count"]) in row[0], (sensor, comp)
