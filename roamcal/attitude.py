@@ -550,7 +550,9 @@ class _Problem:
         yaw = 0.0
         rots = np.array([values.atRot3(R(k)).matrix() for k in range(self.n_kf)])
         for m in self.mags:
-            est = set(m.cfg.estimate)
+            est = set(m.cfg.effective_estimate)
+            if m.cfg.field_unset and m.cfg.field_note() not in self.notes:
+                self.notes.append(m.cfg.field_note())
             s_cfg = np.asarray(m.cfg.param("hard_iron"), float)
             m_cfg = np.asarray(m.cfg.param("soft_iron"), float)
             idx, d_r = mag.gyro_delta_rotations(self.t_kf, self.t, self._rates(biases),
@@ -584,11 +586,6 @@ class _Problem:
             world = np.einsum("nab,nb->na", r_s, b0)
             heading = float(np.median(np.arctan2(world[:, 0], world[:, 1])))
             h_cfg = np.asarray(m.cfg.param("field"), float)
-            if "field" not in est and not np.any(h_cfg):
-                raise SolveError(
-                    f"sensors.{m.data.name}.params.field: the field is neither estimated nor "
-                    f"given; add 'field' to estimate: or set params.field [E, N, U] "
-                    f"in {m.unit}")
             if m.index == 0:
                 yaw = heading if "field" in est else float(
                     heading - np.arctan2(h_cfg[0], h_cfg[1]))
@@ -946,3 +943,11 @@ def calibrate_attitude(stream: MeasurementStream, config: Config | None = None,
     """Calibrate gyro bias and magnetometer hard/soft iron from IMU + magnetometer alone."""
     problem = _Problem(stream, config, options or AttitudeOptions(), progress)
     return problem.solve()
+
+
+def check_inputs(stream: MeasurementStream, config: Config | None = None) -> list[str]:
+    """Run the attitude-only graph's input checks without solving; return its notes so far.
+
+    Raises SolveError as :func:`calibrate_attitude` would (IMU count, samples, magnetometers).
+    """
+    return list(_Problem(stream, config, AttitudeOptions(), None).notes)

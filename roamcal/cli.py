@@ -80,13 +80,16 @@ def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...]
 @LOGS
 @click.option("--json", "as_json", is_flag=True, help="Print the topic list as JSON.")
 @click.option("--write-config", "config_out", type=click.Path(path_type=Path), default=None,
-              help="Write a starter config naming every readable topic.")
+              help="Write a starter config naming every readable topic (placements from "
+                   "/tf_static).")
+@click.option("--force", is_flag=True, help="Let --write-config replace an existing file.")
 @CONFIG
-def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
+def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None, force: bool,
                 config_path: Path | None) -> None:
     """List each topic of the logs: type, count, rate, span, gaps, and its role.
 
-    With --config, also import the logs as the config says and print what was read and dropped.
+    With --config, also import the logs as the config says, print what was read and dropped,
+    and run every check calibrate makes before solving (exit 2 if it would refuse).
     """
     from roamcal import inspect as insp
 
@@ -106,8 +109,19 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None,
 
         stream = load_stream(logs, config)
         insp.print_drop_summary(stream, err_console if as_json else console)
+        ready = insp.check_config(stream, config)
+        for text in ready.notes:
+            err_console.print(f"roamcal: note: {text}", markup=False, soft_wrap=True)
+        for text in ready.problems[:-1]:
+            err_console.print(f"roamcal: error: {config_path}: calibrate would refuse: {text}",
+                              markup=False, soft_wrap=True)
+        if ready.problems:
+            raise RoamcalError(f"{config_path}: calibrate would refuse: {ready.problems[-1]}")
+        (err_console if as_json else console).print(
+            f"{config_path}: calibrate's checks pass ({ready.pipeline} graph)")
     if config_out is not None:
-        insp.write_starter_config(reports, config_out)
+        for text in insp.write_starter_config(reports, config_out, force=force):
+            err_console.print(f"roamcal: warning: {text}", markup=False, soft_wrap=True)
         (err_console if as_json else console).print(f"wrote {config_out}")
 
 

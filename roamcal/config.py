@@ -70,6 +70,29 @@ class SensorConfig:
         """Topic or file, for messages."""
         return self.topic or self.file or self.name
 
+    @property
+    def field_unset(self) -> bool:
+        """True for a magnetometer whose field is neither estimated nor given (params.field).
+
+        An all-zero params.field counts as not given: no real field is zero.
+        """
+        return (self.kind == SensorKind.MAGNETOMETER and "field" not in self.estimate
+                and not np.any(np.asarray(self.params.get("field", 0.0), float)))
+
+    @property
+    def effective_estimate(self) -> tuple[str, ...]:
+        """What the graphs estimate: ``estimate:``, plus a magnetometer field that is unset.
+
+        No graph holds a value guessed from the data fixed; see :func:`field_note`.
+        """
+        return (*self.estimate, "field") if self.field_unset else self.estimate
+
+    def field_note(self) -> str:
+        """The note a graph adds when it estimates an unset magnetometer field."""
+        return (f"{self.name}.field: estimated although estimate: does not list it, because "
+                f"params.field does not give it (a guessed field held fixed biases hard iron "
+                f"and the lever arm); set params.field [E, N, U] to hold it fixed")
+
 
 @dataclass(frozen=True)
 class SolverConfig:

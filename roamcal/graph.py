@@ -476,7 +476,7 @@ def _mag_initial(inp: Inputs, data: SensorData, c: SensorConfig, rot: np.ndarray
     """Return a magnetometer's readings in the keyframe span, initial s, M, h and priors.
 
     An all-zero configured field is initialised from the data: the mean of R(t)·R_bs·M⁻¹(z − s)
-    over the readings, with the initial attitude.
+    over the readings, with the initial attitude (and then estimated, never held fixed).
     """
     t_key = inp.t_key
     t_s = (data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9
@@ -589,8 +589,10 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
                            np.asarray(p.prior_sigma, float))
     mag_init = [_mag_initial(inp, data, c, rot) for data, c in inp.mags]
     for (_data, c), (_t, _z, init, prior) in zip(inp.mags, mag_init, strict=True):
+        if c.field_unset and c.field_note() not in inp.notes:
+            inp.notes.append(c.field_note())
         for name in ("hard_iron", "soft_iron", "field"):
-            if name in c.estimate:
+            if name in c.effective_estimate:
                 layout.add(c.name, name, init[name], prior[name])
     py: list[TwistSensor | MagSensor] = []
     for data, c in inp.twist:

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -19,21 +19,19 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from roamcal.errors import LogReadError
+from roamcal.errors import LogReadError, RoamcalError
 from roamcal.io import detect_format
-from roamcal.io.rosmsg import TopicScan, default_kind, sensor_name
+from roamcal.io.rosmsg import TopicInfo, TopicScan, default_kind, sensor_name
+from roamcal.io.tf import LogFrames
+from roamcal.pipeline import DEFAULT_ESTIMATE, Readiness
 from roamcal.stream import MeasurementStream, SensorKind
 
-#: Parameters a starter config proposes to estimate, per kind.
-STARTER_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
-    SensorKind.IMU: ("gyro_bias", "accel_bias"),
-    SensorKind.GNSS: ("lever_arm",),
-    SensorKind.MAGNETOMETER: ("hard_iron", "soft_iron"),
-    SensorKind.ACKERMANN: ("k_speed", "k_steer", "steer_offset"),
-    SensorKind.DIFF_DRIVE: ("wheel_radius_left", "wheel_radius_right", "track_width"),
-    SensorKind.ODOMETRY: ("speed_scale", "yaw_rate_scale"),
-    SensorKind.POSE: (),
-}
+if TYPE_CHECKING:
+    from roamcal.config import Config
+
+#: Parameters a starter config proposes to estimate, per kind: the pipeline's one table (an
+#: IMU-only log adds gyro_scale, see :func:`roamcal.pipeline.default_estimate`).
+STARTER_ESTIMATE: dict[SensorKind, tuple[str, ...]] = DEFAULT_ESTIMATE
 
 
 @dataclass(frozen=True)
@@ -54,8 +52,9 @@ class TopicReport:
     sensor: str | None  # sensor name it gets without a config
 
 
-def _report(file: str, scan: TopicScan, name: str | None) -> TopicReport:
-    """Summarise one topic's log times."""
+def _report(file: str, scan: TopicScan, name: str | None,
+            kind: SensorKind | None = None) -> TopicReport:
+    """Summarise one topic's log times (``kind``: the role, else from the message type)."""
     t = np.sort(scan.log_ns)
     n = len(t)
     span = float(t[-1] - t[0]) * 1e-9 if n > 1 else 0.0
@@ -67,7 +66,7 @@ def _report(file: str, scan: TopicScan, name: str | None) -> TopicReport:
         gaps = int(np.count_nonzero(dt > 3 * median)) if median > 0 else 0
     elif n == 2:
         largest = span
-    kind = default_kind(scan.info.msgtype, scan.info.topic)
+    kind = kind or default_kind(scan.info.msgtype, scan.info.topic)
     return TopicReport(
         file=file, topic=scan.info.topic, msgtype=scan.info.msgtype, count=n,
         rate_hz=(n - 1) / span if span > 0 else 0.0,
@@ -87,9 +86,29 @@ def scan_log(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     elif fmt == "ros2":
         from roamcal.io import ros2 as mod  # type: ignore[no-redef]
     else:
-        raise LogReadError(str(path), "inspect reads MCAP files and ROS bags; a CSV file has no "
-                                      "topics (map its columns in the config instead)")
+        raise LogReadError(str(path), "a CSV file has no topics; inspect_logs reads its header")
     return mod.scan(path, warnings)
+
+
+def _csv_reports(path: Path) -> list[TopicReport]:
+    """One report per sensor recognised in a CSV header (stamps read through the importer)."""
+    from roamcal.config import parse_config
+    from roamcal.io import load_stream
+    from roamcal.io.csv import guess_sensors
+
+    guesses = guess_sensors(path)
+    if not guesses:
+        return []
+    doc = {"sensors": {g.plan.name: {"kind": g.plan.kind.value, "file": path.name,
+                                     "columns": dict(g.plan.columns), "units": dict(g.plan.units)}
+                       for g in guesses}}
+    stream = load_stream([path], parse_config(doc, f"<guessed from {path.name}>"))
+    out = []
+    for g in guesses:
+        data = stream[g.plan.name]
+        scan = TopicScan(TopicInfo(g.plan.name, "csv", len(data)), np.asarray(data.t_ns))
+        out.append(_report(str(path), scan, g.plan.name, g.plan.kind))
+    return out
 
 
 def inspect_logs(paths: Sequence[str | Path], warnings: list[str] | None = None
@@ -97,6 +116,9 @@ def inspect_logs(paths: Sequence[str | Path], warnings: list[str] | None = None
     """Summarise every topic of every log; damage warnings are appended to ``warnings``."""
     reports: list[TopicReport] = []
     for log in paths:
+        if detect_format(Path(log)) == "csv":
+            reports.extend(_csv_reports(Path(log)))
+            continue
         scans = sorted(scan_log(Path(log), warnings), key=lambda s: s.info.topic)
         for scan in scans:
             reports.append(_report(str(log), scan, sensor_name(scan.info.topic)))
@@ -127,46 +149,266 @@ def topic_tables(reports: Sequence[TopicReport]) -> list[Table]:
     return tables
 
 
-def starter_config(reports: Iterable[TopicReport]) -> dict[str, Any]:
-    """Return a config (contract schema) naming every topic roamcal can read, to edit."""
-    from roamcal.models import SPECS
+BASE_FRAMES = ("base_link", "base_footprint", "base")  # tried in order as the base frame
 
-    sensors: dict[str, Any] = {}
+
+class ConfigExists(RoamcalError):
+    """``--write-config`` names an existing file and ``--force`` was not given."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """A sensor's position and rotation_rpy in the base frame, and where they came from."""
+
+    position: tuple[float, float, float]
+    rotation_rpy: tuple[float, float, float]
+    comment: str
+    known: bool
+
+
+def _chain(frames: LogFrames, base: str, frame: str) -> tuple[np.ndarray, np.ndarray, list[str]
+                                                            ] | None:
+    """Compose the transforms from ``base`` down to ``frame``: (R, p, frames on the way)."""
+    from roamcal.models.magnetometer import quat_to_matrix
+
+    parent = {}
+    for t in frames.transforms:  # /tf_static wins over /tf for the same child
+        if t.child not in parent or t.topic.endswith("tf_static"):
+            parent[t.child] = t
+    path, at = [frame], frame
+    rot, pos = np.eye(3), np.zeros(3)
+    while at != base:
+        t = parent.get(at)
+        if t is None or len(path) > 32:
+            return None
+        r = quat_to_matrix(np.asarray(t.rotation, float))
+        rot, pos = r @ rot, r @ pos + np.asarray(t.translation, float)
+        at = t.parent
+        path.append(at)
+    return rot, pos, path[::-1]
+
+
+def placement(frames: LogFrames, topic: str) -> Placement:
+    """Place a topic's sensor from the log's transforms (base frame to its header.frame_id)."""
+    from roamcal.models.factors import matrix_to_rpy
+
+    frame = frames.frame_ids.get(topic)
+    unset = Placement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "", False)
+    if not frame:
+        return replace(unset, comment="set me: position/rotation_rpy in the base frame (FLU, m, "
+                                      "rad); the log has no frame id for this topic")
+    for base in BASE_FRAMES:
+        if frame == base:
+            return Placement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                             f"placement: header.frame_id {frame} is the base frame", True)
+        got = _chain(frames, base, frame)
+        if got is not None:
+            rot, pos, path = got
+            topics = sorted({t.topic for t in frames.transforms
+                             if t.child in path[1:]})
+            return Placement(tuple(_round(pos)), tuple(_round(matrix_to_rpy(rot))),
+                             f"placement from {' + '.join(topics)}: "
+                             f"{' -> '.join(path)} (header.frame_id of {topic})", True)
+    return replace(unset, comment=f"set me: position/rotation_rpy of frame {frame} in the base "
+                                  f"frame (FLU, m, rad); the log's tf does not link it to "
+                                  f"{' or '.join(BASE_FRAMES)}")
+
+
+def _round(v: np.ndarray) -> list[float]:
+    """Plain floats with 9 decimals (tf holds float64; no -0.0)."""
+    return [float(round(float(x), 9)) + 0.0 for x in v]
+
+
+@dataclass
+class _Entry:
+    """One sensor of the starter config, with the comments written above its keys."""
+
+    name: str
+    doc: dict[str, Any]
+    comments: dict[str, str] = field(default_factory=dict)  # key -> comment line above it
+    header: list[str] = field(default_factory=list)  # comment lines above the sensor
+
+
+def _pipeline_kinds(reports: Iterable[TopicReport]) -> set[SensorKind]:
+    return {SensorKind(r.kind) for r in reports if r.kind}
+
+
+def readiness_warnings(kinds: set[SensorKind], custom: Sequence[str]) -> list[str]:
+    """Say why a log with these sensor kinds cannot be calibrated as it is, and what to add."""
+    out = []
+    position = kinds & {SensorKind.GNSS, SensorKind.POSE}
+    wheels = kinds & {SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE, SensorKind.ODOMETRY}
+    if SensorKind.IMU not in kinds:
+        out.append("no IMU: roamcal's motion model is the IMU; add a sensor_msgs/Imu topic (or a "
+                   "CSV with gyro_x..accel_z) as kind: imu, or nothing can be calibrated")
+    if not position and (wheels or custom):
+        out.append("no position source (GNSS or pose): the vehicle graph cannot run, so wheel "
+                   "odometry is not calibrated (only the attitude-only graph: gyro bias and "
+                   "scale, hard/soft iron); add a NavSatFix or pose topic to calibrate the vehicle")
+    return out
+
+
+def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames],
+                    fields: dict[str, dict[str, list[str]]]) -> tuple[list[_Entry], list[str]]:
+    """Build the starter entries of every readable topic, and stub lines for the others."""
+    from roamcal.models import SPECS
+    from roamcal.pipeline import default_estimate
+
+    kinds = _pipeline_kinds(reports)
+    attitude_only = not kinds & {SensorKind.GNSS, SensorKind.POSE}
+    entries: list[_Entry] = []
+    stubs: list[str] = []
+    seen: set[str] = set()
     for r in reports:
-        if r.kind is None or r.sensor is None or r.sensor in sensors:
+        if r.kind is None or r.sensor is None:
+            if r.msgtype != "csv" and not r.topic.lstrip("/").startswith("tf"):
+                stubs.extend(_stub(r, fields.get(r.file, {}).get(r.topic)))
             continue
+        if r.sensor in seen:
+            continue
+        seen.add(r.sensor)
         kind = SensorKind(r.kind)
         names = SPECS[kind].param_names
-        sensors[r.sensor] = {
-            "kind": kind.value,
-            "topic": r.topic,
-            "msgtype": r.msgtype,
-            "position": [0.0, 0.0, 0.0],
-            "rotation_rpy": [0.0, 0.0, 0.0],
-            "estimate": [p for p in STARTER_ESTIMATE[kind] if p in names],
-        }
-    return {"datum": "auto", "keyframe_rate": 10, "sensors": sensors}
+        entry = _Entry(r.sensor, {"kind": kind.value})
+        if r.msgtype == "csv":
+            guess = _csv_guess(r)
+            entry.doc["file"] = Path(r.file).name
+            entry.doc["columns"] = dict(guess.plan.columns)
+            entry.doc["units"] = dict(guess.plan.units)
+            entry.comments["columns"] = (f"recognised by {guess.how}: "
+                                         + ", ".join(f"{k} <- {v!r}"
+                                                     for k, v in guess.plan.columns.items()))
+            guessed = [k for k, v in guess.unit_sources.items() if v == "default"]
+            from_head = [k for k, v in guess.unit_sources.items() if v == "header"]
+            entry.comments["units"] = "; ".join(
+                [*([f"from the header: {', '.join(from_head)}"] if from_head else []),
+                 *([f"GUESSED (not in the header, check): {', '.join(guessed)}"]
+                   if guessed else [])])
+            place = Placement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                              "set me: position/rotation_rpy in the base frame (FLU, m, rad); "
+                              "a CSV log carries no tf", False)
+        else:
+            entry.doc["topic"] = r.topic
+            entry.doc["msgtype"] = r.msgtype
+            place = placement(frames.get(r.file, LogFrames()), r.topic)
+        if kind != SensorKind.MAGNETOMETER or place.known:
+            entry.doc["position"] = list(place.position)
+        entry.doc["rotation_rpy"] = list(place.rotation_rpy)
+        entry.comments["position" if "position" in entry.doc else "rotation_rpy"] = place.comment
+        estimate = [p for p in default_estimate(kind, attitude_only) if p in names]
+        entry.doc["estimate"] = estimate
+        if kind == SensorKind.MAGNETOMETER:
+            entry.comments["estimate"] = ("field (world ENU, the reading's unit) is estimated; "
+                                          "to hold it fixed, drop it and set params.field")
+        if kind == SensorKind.GNSS:
+            entry.comments["estimate"] = ("lever_arm starts at position: (the antenna in the "
+                                          "base frame)")
+        entries.append(entry)
+    return entries, stubs
 
 
-def write_starter_config(reports: Sequence[TopicReport], path: str | Path) -> None:
-    """Validate and write the starter config atomically (LogReadError if nothing is readable)."""
+def _stub(r: TopicReport, leaves: list[str] | None) -> list[str]:
+    """Commented-out sensor entry for a topic roamcal cannot map by itself."""
+    name = sensor_name(r.topic)
+    lines = [f"  # {name}:   # {r.topic} ({r.msgtype}) is not a type roamcal maps by itself;",
+             "  #   uncomment, pick kind: and map the fields: (see docs/config.md)",
+             "  #   kind: ackermann   # imu | gnss | magnetometer | ackermann | diff_drive | "
+             "odometry | pose",
+             f"  #   topic: {r.topic}",
+             f"  #   msgtype: {r.msgtype}"]
+    if leaves:
+        lines.append("  #   fields: {speed: ..., steer: ...}   # column: field path; this "
+                     "message has:")
+        lines.extend(f"  #     {leaf}" for leaf in leaves)
+    else:
+        lines.append("  #   fields: {...}   # the log holds no definition of this type")
+    lines.append("  #   position: [0.0, 0.0, 0.0]   # set me")
+    return lines
+
+
+def _csv_guess(r: TopicReport) -> Any:
+    from roamcal.io.csv import guess_sensors
+
+    return next(g for g in guess_sensors(Path(r.file)) if g.plan.name == r.sensor)
+
+
+def _flow(value: Any) -> str:
+    """One YAML value in flow style (lists and mappings on one line)."""
+    return yaml.safe_dump(value, default_flow_style=True, width=10_000, sort_keys=False).strip() \
+        .removesuffix("...").strip()
+
+
+def starter_text(reports: Sequence[TopicReport], frames: dict[str, LogFrames] | None = None,
+                 fields: dict[str, dict[str, list[str]]] | None = None
+                 ) -> tuple[str, dict[str, Any], list[str]]:
+    """Return the starter config's text, its document and the warnings it carries."""
+    entries, stubs = _sensor_entries(reports, frames or {}, fields or {})
+    custom = [line for line in stubs if line.startswith("  # ") and line.endswith(";")]
+    warnings = readiness_warnings({SensorKind(e.doc["kind"]) for e in entries}, custom)
+    files = ", ".join(dict.fromkeys(Path(r.file).name for r in reports))
+    lines = [f"# roamcal starter config for {files}",
+             "# Check each sensor's position/rotation_rpy (base frame: FLU, metres, rad), add",
+             "# noise: and params:, and what to estimate:. Comments say where values came from.",
+             *(f"# WARNING: {w}" for w in warnings),
+             "datum: auto", "keyframe_rate: 10", "sensors:"]
+    doc: dict[str, Any] = {"datum": "auto", "keyframe_rate": 10, "sensors": {}}
+    for e in entries:
+        doc["sensors"][e.name] = e.doc
+        lines.append(f"  {e.name}:")
+        for key, value in e.doc.items():
+            if e.comments.get(key):
+                lines.append(f"    # {e.comments[key]}")
+            lines.append(f"    {key}: {_flow(value)}")
+    if not entries:
+        lines[-1] = "sensors: {}"
+    lines.extend(stubs)
+    return "\n".join(lines) + "\n", doc, warnings
+
+
+def starter_config(reports: Iterable[TopicReport]) -> dict[str, Any]:
+    """Return a config (contract schema) naming every topic roamcal can read, to edit."""
+    return starter_text(list(reports))[1]
+
+
+def write_starter_config(reports: Sequence[TopicReport], path: str | Path, *,
+                         force: bool = False) -> list[str]:
+    """Validate and write the starter config atomically; return its warnings.
+
+    Sensor placements come from each log's /tf_static and /tf; custom topics become commented
+    stubs listing their fields. LogReadError if nothing is readable, ConfigExists if ``path``
+    exists and not ``force``.
+    """
     from roamcal.config import parse_config
     from roamcal.fsutil import atomic_write_text
+    from roamcal.io.tf import message_fields, read_frames
 
-    doc = starter_config(reports)
-    if not doc["sensors"]:
+    target = Path(path)
+    if target.exists() and not force:
+        raise ConfigExists(f"{target}: exists; pass --force to replace it, or --write-config "
+                           f"another file")
+    if not any(r.kind for r in reports):
         files = ", ".join(dict.fromkeys(r.file for r in reports)) or str(path)
         raise LogReadError(files, "no topic of a type roamcal reads by itself (Imu, NavSatFix, "
                                   "MagneticField, Odometry, Twist*, Pose*, AckermannDrive); "
                                   "write the config by hand with fields:")
+    frames, fields = {}, {}
+    for file in dict.fromkeys(r.file for r in reports if r.msgtype != "csv"):
+        mine = [r for r in reports if r.file == file]
+        frames[file] = read_frames(file, [r.topic for r in mine if r.kind])
+        fields[file] = message_fields(file, [r.topic for r in mine if not r.kind])
+    text, doc, warnings = starter_text(reports, frames, fields)
     parse_config(doc, str(path))
-    files = ", ".join(dict.fromkeys(Path(r.file).name for r in reports))
-    header = (f"# roamcal starter config for {files}\n"
-              "# Set each sensor's position/rotation_rpy in the base frame (FLU, metres, rad),\n"
-              "# its noise: and params:, and what to estimate:. Custom message types need\n"
-              "# a sensor entry with kind:, topic: and fields: {column: field.path}.\n")
-    atomic_write_text(path, header + yaml.safe_dump(doc, sort_keys=False,
-                                                      default_flow_style=None))
+    if yaml.safe_load(text) != doc:  # the comments must not change what the file says
+        raise AssertionError("starter config text and document differ")
+    atomic_write_text(target, text)
+    return warnings
+
+
+def check_config(stream: MeasurementStream, config: Config) -> Readiness:
+    """Run calibrate's up-front checks (:func:`roamcal.pipeline.check`) without solving."""
+    from roamcal.pipeline import check
+
+    return check(stream, config)
 
 
 def drop_table(stream: MeasurementStream) -> Table:

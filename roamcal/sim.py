@@ -49,6 +49,8 @@ from roamcal import __version__, units
 from roamcal.config import parse_config
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
+from roamcal.io.writer import StaticTransform
+from roamcal.report.tum import write_tum
 from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
 from roamcal.units import G0
 
@@ -398,6 +400,31 @@ _MSGTYPES = {"imu": "sensor_msgs/msg/Imu", "gnss": "sensor_msgs/msg/NavSatFix",
              "diff": "sensor_msgs/msg/JointState"}
 FRAME_IDS = {"imu": "imu_link", "gnss": "gnss_link", "mag": "imu_link", "wheels": "base_link",
              "diff": "base_link"}
+BASE_FRAME = "base_link"
+
+
+def frame_ids(opts: SimOptions) -> dict[str, str]:
+    """Header frame ids: FRAME_IDS, with the magnetometer in its own frame if it is turned
+    relative to the IMU."""
+    if tuple(opts.mag_rotation_rpy) == tuple(opts.imu_rotation_rpy):
+        return dict(FRAME_IDS)
+    return {**FRAME_IDS, "mag": "mag_link"}
+
+
+def static_transforms(opts: SimOptions) -> list[StaticTransform]:
+    """The true sensor mountings as /tf_static transforms from base_link to each sensor frame.
+
+    The magnetometer shares the IMU's position (its model has none); the GNSS antenna frame is
+    at the lever arm, not turned.
+    """
+    out = [StaticTransform(BASE_FRAME, FRAME_IDS["imu"], tuple(opts.imu_position),
+                           tuple(opts.imu_rotation_rpy)),
+           StaticTransform(BASE_FRAME, FRAME_IDS["gnss"], tuple(opts.lever_arm))]
+    mag_frame = frame_ids(opts)["mag"]
+    if mag_frame != FRAME_IDS["imu"]:
+        out.append(StaticTransform(BASE_FRAME, mag_frame, tuple(opts.imu_position),
+                                   tuple(opts.mag_rotation_rpy)))
+    return out
 _SOURCE_FILE = "<simulated>"
 
 
@@ -721,11 +748,13 @@ def write_truth_csv(path: Path, truth: pd.DataFrame) -> None:
 
 def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str] = ("mcap",),
                     name: str = "drive") -> list[Path]:
-    """Simulate a drive and write its log(s), truth.yaml, truth.csv and config.yaml into out_dir.
+    """Simulate a drive; write its log(s), truth.yaml, truth.csv, truth.tum and config.yaml.
 
     Logs: ``<name>.mcap``, ``<name>.bag``, ``<name>_ros2/`` (sqlite3) and ``<name>_csv/`` (one
-    CSV per sensor plus its own config.yaml). config.yaml reads the bag/MCAP logs by topic (or,
-    when CSV is the only format, the CSV files). Every file is written atomically.
+    CSV per sensor plus its own config.yaml); bag/MCAP logs carry the true sensor mountings on
+    ``/tf_static``. truth.tum is the true base-frame trajectory in TUM format (as roamcal's
+    trajectory.tum). config.yaml reads the bag/MCAP logs by topic (or, when CSV is the only
+    format, the CSV files). Every file is written atomically.
     """
     from roamcal.io import writer
 
@@ -747,10 +776,12 @@ def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str
         if fmt == "csv":
             writer.write_csv_dir(target, result.stream, base_config=result.config, header=header)
         else:
-            writer.write_log(target, result.stream, fmt, frame_ids=FRAME_IDS)
+            writer.write_log(target, result.stream, fmt, frame_ids=frame_ids(opts),
+                             static_tf=static_transforms(opts))
         written.append(target)
     atomic_write_text(out / "truth.yaml", _yaml(result.calibration, "true calibration, " + header))
     write_truth_csv(out / "truth.csv", result.truth)
+    write_tum(out / "truth.tum", result.truth)
     if set(formats) == {"csv"}:  # only CSV: the top-level config reads the CSV files too
         from roamcal.io.writer import csv_config
 
@@ -758,7 +789,7 @@ def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str
     else:
         top, what = result.config, "the bag/MCAP log(s) of this folder"
     atomic_write_text(out / "config.yaml", _yaml(top, f"config for {what}, {header}"))
-    written += [out / "truth.yaml", out / "truth.csv", out / "config.yaml"]
+    written += [out / "truth.yaml", out / "truth.csv", out / "truth.tum", out / "config.yaml"]
     return written
 
 

@@ -167,11 +167,17 @@ def test_too_short_log_is_a_clear_error() -> None:
         att.calibrate_attitude(stream, _config())
 
 
-def test_field_neither_estimated_nor_given_is_a_clear_error() -> None:
-    stream, _ = handheld_stream(duration=20.0)
-    cfg = _config(estimate=["hard_iron", "soft_iron"])
-    with pytest.raises(SolveError, match=r"params\.field"):
-        att.calibrate_attitude(stream, cfg)
+def test_field_neither_estimated_nor_given_is_estimated_with_a_note() -> None:
+    stream, truth = handheld_stream(duration=30.0)
+    sol = att.calibrate_attitude(stream, _config(estimate=["hard_iron", "soft_iron"]))
+    h = sol.param("mag", "field")
+    assert h.estimated
+    assert any("mag.field: estimated although estimate: does not list it" in n
+               for n in sol.notes)
+    s = sol.param("mag", "hard_iron")
+    _within(s.value, s.sigma, truth["s"], 0.01 * np.linalg.norm(truth["h"]))
+    assert np.linalg.norm(h.value) * np.linalg.norm(sol.param("mag", "soft_iron").value[0]) \
+        == pytest.approx(np.linalg.norm(truth["h"]) * np.linalg.norm(truth["M"][0]), rel=0.01)
 
 
 def test_gyro_preintegration_jacobians_match_numerical_derivatives() -> None:

@@ -91,9 +91,10 @@ def test_inspect_with_config_prints_drop_summary(tmp_path: Path,
     cfg = tmp_path / "c.yaml"
     cfg.write_text("sensors:\n  imu: {kind: imu, topic: /imu/data}\n"
                    "  gps: {kind: gnss, topic: /gnss/fix}\n")
-    code, out, _ = run_cli(monkeypatch, capsys, "inspect", path, "-c", cfg)
-    assert code == 0
+    code, out, err = run_cli(monkeypatch, capsys, "inspect", path, "-c", cfg)
     assert "import summary" in out and "NO_FIX" in out and "NaN/inf" in out
+    # the 2 s log is too short: inspect says what calibrate would refuse, and exits 2 as it does
+    assert code == 2 and "calibrate would refuse" in err and "covers only" in err
 
 
 def test_drop_summary_table(tmp_path: Path) -> None:

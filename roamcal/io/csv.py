@@ -480,3 +480,47 @@ def _build(path: Path, layout: Layout, frame: pd.DataFrame, plan: Plan) -> Senso
     return SensorData(name=plan.name, kind=plan.kind, table=table,
                       source=Source(file=str(path), topic=None, msgtype="csv"), drops=drops,
                       warnings=notes, units=dict(plan.record_units))
+
+
+@dataclass(frozen=True)
+class Guess:
+    """A sensor ``roamcal inspect`` recognises in a CSV file: its columns and unit guesses."""
+
+    plan: Plan
+    unit_sources: dict[str, str]  # unit key -> "header" (written in it) or "default" (a guess)
+    how: str  # "stream names" or "aliases"
+
+
+def guess_sensors(path: Path) -> list[Guess]:
+    """Recognise the sensors of a CSV file by its header (stream names, then aliases).
+
+    Each header column goes to at most one sensor; kinds that claim more columns go first.
+    """
+    layout = sniff(path)
+    claims = []
+    for kind in SensorKind:
+        cols, how = _stream_named(kind, layout.header), "stream names"
+        if cols is None:
+            cols, how = _guess_columns(kind, layout.header), "aliases"
+        if cols:
+            claims.append((len(cols), kind, cols, how))
+    claims.sort(key=lambda c: -c[0])
+    taken: set[str] = set()
+    chosen = []
+    for _, kind, cols, how in claims:
+        free = {k: v for k, v in cols.items() if k == "t" or v not in taken}
+        if any(set(g) <= set(free) for g in KIND_COLUMNS[kind].required):
+            chosen.append((kind, free, how))
+            taken |= {v for k, v in free.items() if k != "t"}
+    out = []
+    for kind, cols, how in chosen:
+        name = path.stem if len(chosen) == 1 else f"{path.stem}_{kind.value}"
+        plan = _resolve_units(name, kind, cols, {}, [])
+        key_of = U.COLUMN_UNIT_KEYS[kind.value]
+        sources = {}
+        for ukey in plan.units:
+            heads = [cols[c] for c in cols if (c == "t" if ukey == "t" else key_of.get(c) == ukey)]
+            sources[ukey] = ("header" if any(header_unit(h) for h in heads)
+                             or (cols.get("t") == "t_ns" and ukey == "t") else "default")
+        out.append(Guess(plan, sources, how))
+    return out

@@ -18,7 +18,7 @@ import heapq
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -41,11 +41,28 @@ class LogWriteError(RoamcalError):
 
 
 QUAD_ODOMETRY = "quadrivio/msg/QuadOdometry"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+TF_STATIC_TOPIC = "/tf_static"
 
-#: Message definitions (ROS .msg syntax) of custom types the writers know, by full type name.
+#: Message definitions (ROS .msg syntax) of types the writers know beyond the standard stores
+#: (TFMessage is standard in ROS 2 Humble, not in rosbags' ROS 1 Noetic store).
 CUSTOM_TYPES: dict[str, str] = {
     QUAD_ODOMETRY: "std_msgs/Header header\nfloat64 speed\nfloat64 steer\nfloat64 brake\n",
+    TF_MESSAGE: "geometry_msgs/TransformStamped[] transforms\n",
 }
+
+
+@dataclass(frozen=True)
+class StaticTransform:
+    """One fixed transform of ``/tf_static``: the child frame's pose in the parent frame.
+
+    ``rotation_rpy`` follows the config's convention (R = Rz·Ry·Rx, child to parent).
+    """
+
+    parent: str
+    child: str
+    translation: tuple[float, float, float]
+    rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 #: Message types each kind can be written as; the first is the default.
 MSGTYPES: dict[SensorKind, tuple[str, ...]] = {
@@ -69,9 +86,39 @@ def typestore(ros_version: int) -> Any:
     store = get_typestore(Stores.ROS2_HUMBLE if ros_version == 2 else Stores.ROS1_NOETIC)
     types: dict[str, Any] = {}
     for name, text in CUSTOM_TYPES.items():
-        types.update(get_types_from_msg(text, name))
+        if name not in store.types:
+            types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
+
+
+def _rpy_quat(rpy: tuple[float, float, float]) -> tuple[float, float, float, float]:
+    """Return the Hamilton quaternion (w, x, y, z) of R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    r, p, y = (0.5 * a for a in rpy)
+    cr, sr, cp, sp, cy, sy = (np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y))
+    return (float(cr * cp * cy + sr * sp * sy), float(sr * cp * cy - cr * sp * sy),
+            float(cr * sp * cy + sr * cp * sy), float(cr * cp * sy - sr * sp * cy))
+
+
+def tf_message(ros_version: int, transforms: list[StaticTransform], stamp_ns: int) -> Message:
+    """Build one tf2_msgs/TFMessage holding ``transforms``, all stamped ``stamp_ns``."""
+    types = typestore(ros_version).types
+    ts, tf = types["geometry_msgs/msg/TransformStamped"], types["geometry_msgs/msg/Transform"]
+    vec, quat = types["geometry_msgs/msg/Vector3"], types["geometry_msgs/msg/Quaternion"]
+    out = []
+    for t in transforms:
+        head = _headers(types, np.array([stamp_ns]), t.parent, ros_version == 1)[0]
+        w, x, y, z = _rpy_quat(t.rotation_rpy)
+        out.append(ts(header=head, child_frame_id=t.child,
+                      transform=tf(translation=vec(*map(float, t.translation)),
+                                   rotation=quat(x=x, y=y, z=z, w=w))))
+    return types[TF_MESSAGE](transforms=out)
+
+
+def _first_stamp(stream: MeasurementStream) -> int:
+    """The earliest measurement time of the stream (0 for an empty one)."""
+    firsts = [int(d.t_ns.min()) for d in stream.values() if len(d)]
+    return min(firsts) if firsts else 0
 
 
 @dataclass(frozen=True)
@@ -336,10 +383,12 @@ class _LogWriter:
     """Common context-manager logic: write to a temporary path, rename on success."""
 
     def __init__(self, path: str | Path, *, frame_ids: Mapping[str, str] | None = None,
-                 datum: tuple[float, float, float] | None = None) -> None:
+                 datum: tuple[float, float, float] | None = None,
+                 static_tf: Sequence[StaticTransform] = ()) -> None:
         self.path = Path(path)
         self.frame_ids = dict(frame_ids or {})
         self.datum = datum
+        self.static_tf = list(static_tf)  # written as one /tf_static message at the first stamp
         self._tmp: Path | None = None
         self._holder: Path | None = None  # temporary parent folder of folder-shaped logs
         self.count = 0
@@ -426,6 +475,15 @@ class McapLogWriter(_LogWriter):
         seq = [0] * len(plan)
         add, ser = self._writer.add_message, store.serialize_cdr
         types = [top.msgtype for top in plan]
+        if self.static_tf:
+            msgdef, _ = store.generate_msgdef(TF_MESSAGE, ros_version=2)
+            sid = self._writer.register_schema(name=TF_MESSAGE, encoding="ros2msg",
+                                               data=msgdef.encode())
+            cid = self._writer.register_channel(topic=TF_STATIC_TOPIC, message_encoding="cdr",
+                                                schema_id=sid)
+            t0 = _first_stamp(stream)
+            add(cid, t0, bytes(ser(tf_message(2, self.static_tf, t0), TF_MESSAGE)), t0, 0)
+            self.count += 1
         for stamp, i, msg in iter_messages(stream, plan, 2, self.datum):
             add(channels[i], stamp, bytes(ser(msg, types[i])), stamp, seq[i])
             seq[i] += 1
@@ -466,6 +524,12 @@ class Ros1LogWriter(_LogWriter):
                                              callerid="/roamcal_sim") for top in plan]
         write, ser = self._writer.write, store.serialize_ros1
         types = [top.msgtype for top in plan]
+        if self.static_tf:
+            conn = self._writer.add_connection(TF_STATIC_TOPIC, TF_MESSAGE, typestore=store,
+                                               callerid="/roamcal_sim", latching=1)
+            t0 = _first_stamp(stream)
+            write(conn, t0, ser(tf_message(1, self.static_tf, t0), TF_MESSAGE))
+            self.count += 1
         for stamp, i, msg in iter_messages(stream, plan, 1, self.datum):
             write(conns[i], stamp, ser(msg, types[i]))
             self.count += 1
@@ -492,6 +556,11 @@ class Ros2LogWriter(_LogWriter):
                  for top in plan]
         write, ser = self._writer.write, store.serialize_cdr
         types = [top.msgtype for top in plan]
+        if self.static_tf:
+            conn = self._writer.add_connection(TF_STATIC_TOPIC, TF_MESSAGE, typestore=store)
+            t0 = _first_stamp(stream)
+            write(conn, t0, ser(tf_message(2, self.static_tf, t0), TF_MESSAGE))
+            self.count += 1
         for stamp, i, msg in iter_messages(stream, plan, 2, self.datum):
             write(conns[i], stamp, ser(msg, types[i]))
             self.count += 1
@@ -587,11 +656,16 @@ WRITERS: dict[str, type[_LogWriter]] = {
 
 def write_log(path: str | Path, stream: MeasurementStream, fmt: str, *,
               frame_ids: Mapping[str, str] | None = None,
-              datum: tuple[float, float, float] | None = None, **kwargs: Any) -> Path:
-    """Write ``stream`` to ``path`` in format ``fmt`` (mcap, ros1, ros2, csv); return the path."""
+              datum: tuple[float, float, float] | None = None,
+              static_tf: Sequence[StaticTransform] = (), **kwargs: Any) -> Path:
+    """Write ``stream`` to ``path`` in format ``fmt`` (mcap, ros1, ros2, csv); return the path.
+
+    ``static_tf``: sensor mountings written as one ``/tf_static`` message (not in CSV).
+    """
     if fmt not in WRITERS:
         raise LogWriteError(f"unknown log format {fmt!r}; expected one of {', '.join(WRITERS)}")
-    with WRITERS[fmt](path, frame_ids=frame_ids, datum=datum, **kwargs) as writer:
+    with WRITERS[fmt](path, frame_ids=frame_ids, datum=datum, static_tf=static_tf,
+                      **kwargs) as writer:
         writer.write(stream)
     return Path(path)
 
