@@ -25,7 +25,8 @@ covariances (sensor_msgs' convention for "no estimate"). The sensor frames come 
 FrameTransforms message, so Foxglove still has them all after a seek (it replays the last
 message of each topic). Residuals are JSON with a JSON schema, the encoding Foxglove's Plot
 panel reads field by field (``/roamcal/residuals/gnss.whitened.e``); foxglove has no scalar
-protobuf schema, and KeyValuePair values are strings, which do not plot.
+protobuf schema, and KeyValuePair values are strings, which do not plot. Residuals keep 7
+significant digits (float32's, as residuals.csv).
 """
 
 from __future__ import annotations
@@ -381,7 +382,16 @@ def residual_schema(res: SensorResiduals) -> dict[str, Any]:
     }
 
 
+def _seven_digits(a: np.ndarray) -> np.ndarray:
+    """Round to 7 significant digits (float32's, as residuals.csv keeps): short JSON numbers."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = 10.0 ** (6 - np.floor(np.log10(np.abs(a))))
+        rounded = np.round(a * scale) / scale
+    return np.where(np.isfinite(rounded), rounded, a)
+
+
 def _finite_or_none(a: np.ndarray) -> list[list[float | None]]:
+    a = _seven_digits(a)
     obj = a.astype(object)
     obj[~np.isfinite(a)] = None
     return obj.tolist()
