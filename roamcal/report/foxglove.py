@@ -21,7 +21,8 @@ topic                              schema (encoding)                one message 
 Attitude-only runs have no position: poses, transforms and odometry carry the orientation at
 the origin, ``/roamcal/fix`` is left out. Variances that are not estimated (orientation,
 velocity; position in attitude-only runs) are written as -1 on the diagonal of the Odometry
-covariances (sensor_msgs' convention for "no estimate"). The sensor frames come in one
+covariances (sensor_msgs' convention for "no estimate"); its twist is the estimated velocity
+in base_link, its angular rate is not estimated (0). The sensor frames come in one
 FrameTransforms message, so Foxglove still has them all after a seek (it replays the last
 message of each topic). Residuals are JSON with a JSON schema, the encoding Foxglove's Plot
 panel reads field by field (``/roamcal/residuals/gnss.whitened.e``); foxglove has no scalar
