@@ -496,7 +496,6 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     residuals.update(sv.twist_residuals(vg, res.values))
     residuals[inp.imu.name] = sv.imu_residuals(vg, res.values)
     traj = sv.trajectory_table(vg, res.values, None)
-    traj.insert(1, "t_ns", inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64))
     if sigmas:
         sig = _position_sigmas(vg, res.linear, res.values)
         if sig is not None:
