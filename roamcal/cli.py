@@ -372,10 +372,13 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
 
     options = tk.TrackOptions(mode=tk.TrackMode(mode), refine=refine, lag_s=lag_s,
                               smoother=smoother, drop_gnss=tk.parse_windows(drop))
-    config = tk.load_tracking_config(calibration_path, config_path)
+    from roamcal.pipeline import check_out_folder
+
     first = logs[0]
     out = out_dir if out_dir is not None else (
         Path("roamcal_out") / f"{first.name if first.is_dir() else first.stem}-track")
+    check_out_folder(out)
+    config = tk.load_tracking_config(calibration_path, config_path)
     if (out / "calibration.yaml").exists() and not force:
         raise tk.TrackError(f"{out} holds a calibrate run (calibration.yaml): its "
                             f"trajectory.csv would be replaced; pass another --out, or --force")

@@ -19,6 +19,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from roamcal.console import print_table
 from roamcal.errors import LogReadError, RoamcalError
 from roamcal.io import detect_format
 from roamcal.io.rosmsg import TopicInfo, TopicScan, default_kind, sensor_name
@@ -435,7 +436,7 @@ def drop_table(stream: MeasurementStream) -> Table:
 def print_drop_summary(stream: MeasurementStream, console: Console, warnings: bool = True
                        ) -> None:
     """Print the import summary table, then each sensor's warnings (once each)."""
-    console.print(drop_table(stream))
+    print_table(console, drop_table(stream))
     if warnings:
         for data in stream.values():
             for text in dict.fromkeys(data.warnings):

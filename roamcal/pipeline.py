@@ -126,11 +126,16 @@ def default_out_dir(logs: Sequence[str | Path]) -> Path:
     return Path("roamcal_out") / stem
 
 
-def check_out_dir(out_dir: Path, force: bool) -> None:
-    """Refuse an output folder holding an earlier run's calibration.yaml unless ``force``."""
+def check_out_folder(out_dir: Path) -> None:
+    """Refuse an output folder that is a file, lies under one, or cannot be made or written."""
     problem = writable_folder_problem(out_dir)
     if problem is not None:
         raise OutputError(f"--out {out_dir}: {problem}; pass --out a folder you can write to")
+
+
+def check_out_dir(out_dir: Path, force: bool) -> None:
+    """Refuse an output folder holding an earlier run's calibration.yaml unless ``force``."""
+    check_out_folder(out_dir)
     if (out_dir / CALIBRATION_FILE).exists() and not force:
         present = ", ".join(f for f in OUTPUT_FILES if (out_dir / f).exists())
         raise OutputExists(f"{out_dir} already holds an earlier run's outputs ({present}); pass "

@@ -104,3 +104,13 @@ def test_same_drive_in_two_formats(drive, tmp_path, monkeypatch, capsys, no_solv
     assert "drive.bag" in line and "the same recording given twice" in line
     assert "pass only one of them" in line
     assert not (tmp_path / "run").exists()
+
+
+def test_track_out_under_a_file(drive, tmp_path, monkeypatch, capsys) -> None:
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("keep me")
+    code, _, err = run_cli(monkeypatch, capsys, "track", drive / "drive.mcap", "--calibration",
+                           drive / "truth.yaml", "--out", blocker / "track")
+    line = one_line(err)
+    assert code == 2 and "notes.txt is a file" in line and "--out" in line
+    assert blocker.read_text() == "keep me"
