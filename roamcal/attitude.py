@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 from gtsam.symbol_shorthand import B, F, H, M, R, S
 
+from roamcal import geometry as geo
 from roamcal.config import Config, SensorConfig
 from roamcal.errors import SolveError
 from roamcal.models import SPECS
@@ -83,11 +84,6 @@ class _Mag:
     keep: np.ndarray | None = None  # readings used (False: rejected as disturbance)
     prior: dict[str, np.ndarray] = field(default_factory=dict)
     init: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # s, M, h initial guess
-
-
-def _rot_rpy(rpy: object) -> np.ndarray:
-    r, p, y = np.asarray(rpy, float)
-    return gtsam.Rot3.RzRyRx(r, p, y).matrix()
 
 
 def _imu(stream: MeasurementStream) -> SensorData:
@@ -156,51 +152,6 @@ def _tilt_rotation(a: np.ndarray) -> np.ndarray:
 
 # --- gyro between keyframes: preintegrated rotation with bias and per-axis scale -------------
 
-def _so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrices of rotation vectors (..., 3)."""
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = mag.skew(phi)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe ** 2)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-def _so3_log(rot: np.ndarray) -> np.ndarray:
-    """Rotation vectors of rotation matrices (..., 3, 3) (angles below π)."""
-    cos = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
-    v = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-                  rot[..., 1, 0] - rot[..., 0, 1]], axis=-1)
-    small = theta < 1e-6
-    scale = np.where(small, 0.5 + theta ** 2 / 12.0,
-                     theta / (2.0 * np.sin(np.where(small, 1.0, theta))))
-    return v * scale[..., None]
-
-
-def _jr(phi: np.ndarray) -> np.ndarray:
-    """Right Jacobians of SO(3) at rotation vectors (..., 3)."""
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = mag.skew(phi)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe ** 2)
-    b = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe ** 3)
-    return np.eye(3) - a * k + b * (k @ k)
-
-
-def _jr_inv(phi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobians of SO(3) at rotation vectors (..., 3)."""
-    theta = np.linalg.norm(phi, axis=-1)[..., None, None]
-    k = mag.skew(phi)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    c = np.where(small, 1.0 / 12.0,
-                 1.0 / safe ** 2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
-    return np.eye(3) + 0.5 * k + c * (k @ k)
-
-
 @dataclass
 class GyroPreint:
     """Preintegrated gyro of every keyframe interval at a nominal bias and scale.
@@ -240,8 +191,8 @@ def preintegrate(t: np.ndarray, gyro: np.ndarray, t_kf: np.ndarray, bias_kf: np.
         raw = z[:, j] - bias_kf
         omega = scale * raw
         theta = omega * dts[:, j, None]
-        step = _so3_exp(theta)
-        jr = _jr(theta) * dts[:, j, None, None]
+        step = geo.so3_exp(theta)
+        jr = geo.so3_jr(theta) * dts[:, j, None, None]
         step_t = np.transpose(step, (0, 2, 1))
         j_b = step_t @ j_b - jr * scale[None, None, :]
         j_s = step_t @ j_s + jr * raw[:, None, :]
@@ -262,12 +213,12 @@ def _gyro_chunk_error(pre: GyroPreint, lo: int, hi: int, seg: np.ndarray, bias_k
            + np.einsum("nab,b->na", pre.j_s[lo:hi], s - pre.scale))
     x = np.einsum("nba,nbc->nac", rots[:-1], rots[1:])  # R_kᵀ R_{k+1}
     e0 = np.einsum("nba,nbc->nac", pre.d_r[lo:hi], x)
-    err = _so3_log(_so3_exp(-phi) @ e0)
+    err = geo.so3_log(geo.so3_exp(-phi) @ e0)
     if jacobians is not None:
-        jri = _jr_inv(err) / sigma[:, None, None]
+        jri = geo.so3_jr_inv(err) / sigma[:, None, None]
         d_next = jri
         d_prev = -jri @ np.transpose(x, (0, 2, 1))
-        d_phi = -jri @ np.transpose(e0, (0, 2, 1)) @ _jr(-phi)
+        d_phi = -jri @ np.transpose(e0, (0, 2, 1)) @ geo.so3_jr(-phi)
         for i in range(n + 1):
             jac = np.zeros((n, 3, 3))
             if i < n:
@@ -331,7 +282,7 @@ class _Problem:
         self.n_kf = len(self.t_kf)
         self.n_bias = max(1, int(np.ceil(self.t[-1] / options.bias_interval_s)))
         self.kf_seg = np.minimum((self.t_kf / options.bias_interval_s).astype(int), self.n_bias - 1)
-        self.r_bi = _rot_rpy(self.imu_cfg.param("rotation_rpy"))
+        self.r_bi = geo.rpy_to_matrix(self.imu_cfg.param("rotation_rpy"))
         noise = {**SPECS[SensorKind.IMU].noise_defaults, **self.imu_cfg.noise}
         self.sigma_gyro = float(noise["gyro"])
         self.sigma_accel = float(noise["accel"])
@@ -373,7 +324,7 @@ class _Problem:
                              f"readings; a calibration needs at least 50")
         unit = data.units.get("mag", "T")
         noise = cfg.noise.get("mag")
-        r_is = self.r_bi.T @ _rot_rpy(cfg.rotation_rpy)
+        r_is = self.r_bi.T @ geo.rpy_to_matrix(cfg.rotation_rpy)
         return _Mag(data=data, cfg=cfg, index=index, t=(data.t_ns[ok] - self.t0_ns) * 1e-9,
                     z=z[ok], unit=unit, sigma=mag.default_sigma(unit, noise), r_is=r_is)
 
@@ -405,7 +356,7 @@ class _Problem:
         if self.estimate_scale:
             graph.add(gtsam.PriorFactorVector(S(0), np.ones(3), gtsam.noiseModel.Diagonal.Sigmas(
                 self.scale_prior)))
-        rots = mag.quat_to_matrix(mag.integrate_gyro(
+        rots = geo.quat_to_matrix(mag.integrate_gyro(
             self.t, self._rates(biases), np.zeros(3), self.t))
         up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
         for k in range(self.n_kf):
@@ -496,7 +447,7 @@ class _Problem:
 
     def _initial_rotations(self, biases: np.ndarray) -> np.ndarray:
         q = mag.integrate_gyro(self.t, self._rates(biases), np.zeros(3), self.t_kf)
-        rel = mag.quat_to_matrix(q)
+        rel = geo.quat_to_matrix(q)
         head = self.t <= self.t[0] + 0.2
         r0 = _tilt_rotation(self.accel[head].mean(axis=0))
         return np.einsum("ab,nbc->nac", r0, rel)

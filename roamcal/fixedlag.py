@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 import pandas as pd
-import pymap3d
 from gtsam.symbol_shorthand import B, V, X
 
+from roamcal import geometry as geo
 from roamcal import graph as gr
 from roamcal import solve as sv
 from roamcal.errors import RoamcalError
@@ -157,7 +157,7 @@ def _pose_factors(vg: gr.VehicleGraph) -> dict[int, list[gtsam.NoiseModelFactor]
     for _name, ts, vals, sig, c in vg.inputs.poses:
         kidx = gr.key_index(t_key, ts)
         near = np.abs(t_key[kidx] - ts) < 2e-3
-        t_bs = gtsam.Pose3(gtsam.Rot3(fx.rpy_to_matrix(np.asarray(c.rotation_rpy))),
+        t_bs = gtsam.Pose3(gtsam.Rot3(geo.rpy_to_matrix(np.asarray(c.rotation_rpy))),
                            np.asarray(c.position, float))
         g = gtsam.NonlinearFactorGraph()
         keys = [int(k) for k in kidx[near]]
@@ -350,9 +350,8 @@ def _table(vg: gr.VehicleGraph, rot: np.ndarray, pos: np.ndarray, vel: np.ndarra
            sigma: np.ndarray | None = None) -> pd.DataFrame:
     """Return a trajectory table (contract columns) of keyframe states."""
     inp = vg.inputs
-    q = sv.rot_to_quat(rot)
-    lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
-                                         inp.datum.lon, inp.datum.alt)
+    q = geo.matrix_to_quat(rot)
+    lat, lon, alt = geo.enu_to_geodetic(pos, (inp.datum.lat, inp.datum.lon, inp.datum.alt))
     t_ns = inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64)
     df = pd.DataFrame({"t": inp.t0_ns * 1e-9 + inp.t_key, "t_ns": t_ns,
                        "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],

@@ -21,9 +21,9 @@ from typing import Protocol
 
 import gtsam
 import numpy as np
-import pymap3d
 from gtsam.symbol_shorthand import B, V, X
 
+from roamcal import geometry as geo
 from roamcal.config import Config, Datum, SensorConfig
 from roamcal.errors import SolveError
 from roamcal.models import SPECS, ackermann, diff_drive, gnss, imu, magnetometer, odometry, pose
@@ -203,7 +203,7 @@ class MagSensor:
         e = (pred - self.z[sel]) * w
         n = len(e)
         rth = np.einsum("nji,j->ni", rt, p["field"])
-        dde = (p["soft_iron"] @ self.r_bs.T) @ fx.hat(rth) * w
+        dde = (p["soft_iron"] @ self.r_bs.T) @ geo.hat(rth) * w
         jx0 = np.zeros((n, 3, 6))
         jx1 = np.zeros((n, 3, 6))
         jx0[:, :, :3] = dde @ d0
@@ -292,8 +292,7 @@ def gnss_enu(data: SensorData, datum: Datum) -> np.ndarray:
     if data.has("x", "y", "z"):
         return data.values("x", "y", "z")
     lat, lon, alt = (data.values("lat", "lon", "alt")[:, i] for i in range(3))
-    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, datum.lat, datum.lon, datum.alt)
-    return np.column_stack([e, n, u])
+    return geo.geodetic_to_enu(lat, lon, alt, (datum.lat, datum.lon, datum.alt))
 
 
 def _gnss_sigma(data: SensorData, cfg: SensorConfig) -> np.ndarray:
@@ -425,7 +424,7 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     gyro = imu_data.values("gyro_x", "gyro_y", "gyro_z")
     accel = imu_data.values("accel_x", "accel_y", "accel_z")
     okr = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
-    r_bs = fx.rpy_to_matrix(np.asarray(ic.param("rotation_rpy"), float))
+    r_bs = geo.rpy_to_matrix(np.asarray(ic.param("rotation_rpy"), float))
     # The graph works on scaled rates (scale ∘ reading), so its bias is scale ∘ gyro_bias.
     scale = np.asarray(ic.param("gyro_scale"), float)
     if "gyro_scale" in ic.estimate:
@@ -493,7 +492,7 @@ def _mag_initial(inp: Inputs, data: SensorData, c: SensorConfig, rot: np.ndarray
         k = np.clip(np.searchsorted(t_key, t_s, side="right") - 1, 0, len(t_key) - 2)
         frac = (t_s - t_key[k]) / (t_key[k + 1] - t_key[k])
         rt, _, _ = fx.interpolate_rotation(rot, k, frac)
-        r_bs = fx.rpy_to_matrix(np.asarray(c.rotation_rpy, float))
+        r_bs = geo.rpy_to_matrix(np.asarray(c.rotation_rpy, float))
         local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
         init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
     prior = magnetometer.prior_sigmas(float(np.linalg.norm(init["field"])))
@@ -576,7 +575,7 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
     for _name, ts, vals, sig, c in inp.poses:
         kidx = key_index(t_key, ts)
         near = np.abs(t_key[kidx] - ts) < 2e-3
-        t_bs = gtsam.Pose3(gtsam.Rot3(fx.rpy_to_matrix(np.asarray(c.rotation_rpy))),
+        t_bs = gtsam.Pose3(gtsam.Rot3(geo.rpy_to_matrix(np.asarray(c.rotation_rpy))),
                            np.asarray(c.position, float))
         pose.add_factors(g, [X(int(k)) for k in kidx[near]], vals[near], sig[near], t_bs)
     # odometry-type sensors: calibration vector layout first, then the sensors
@@ -606,7 +605,7 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
             names=spec.param_names,
             fixed=np.array([float(c.param(p)) for p in spec.param_names]),
             slots=[layout.find(c.name, p) for p in spec.param_names],
-            r_bs=fx.rpy_to_matrix(np.asarray(c.rotation_rpy, float)),
+            r_bs=geo.rpy_to_matrix(np.asarray(c.rotation_rpy, float)),
             t_bs=np.asarray(c.position, float),
             sigma=np.array([noise["speed"], noise["lateral"], noise["vertical"],
                             noise["yaw_rate"]]),
@@ -617,7 +616,7 @@ def build(inp: Inputs, config: Config, rot: np.ndarray, pos: np.ndarray, vel: np
         py.append(MagSensor(
             name=c.name, kind=c.kind, t_s=t_s, z=z, interval=k,
             frac=(t_s - t_key[k]) / (t_key[k + 1] - t_key[k]),
-            r_bs=fx.rpy_to_matrix(np.asarray(c.rotation_rpy, float)),
+            r_bs=geo.rpy_to_matrix(np.asarray(c.rotation_rpy, float)),
             sigma=magnetometer.default_sigma(unit, c.noise.get("mag")), unit=unit, fixed=init,
             slots={nm: layout.find(c.name, nm) for nm in init}, n_calib=layout.dim))
     if layout.dim:

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
+from roamcal import geometry as geo
 from roamcal.errors import SolveError
 from roamcal.graph import Inputs
-from roamcal.models import factors as fx
 from roamcal.models import imu as imu_model
 from roamcal.units import G0
 
@@ -53,31 +53,15 @@ def check_mounting(inp: Inputs) -> None:
     ang = _angle_deg(f_b, up)
     if ang <= 20.0:
         return
-    fix = _rotation_between(f_b, up) @ im.r_bs
-    old = np.degrees(fx.matrix_to_rpy(im.r_bs)).round(1).tolist()
-    new = fx.matrix_to_rpy(fix)
+    fix = geo.rotation_between(f_b, up) @ im.r_bs
+    old = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
+    new = geo.matrix_to_rpy(fix)
     hint = "" if "rotation_rpy" in im.estimate else " (add rotation_rpy to estimate: to refine it)"
     inp.notes.append(
         f"IMU {im.name}: the configured rotation_rpy {old} deg puts gravity {ang:.0f} deg from "
         f"up (mean specific force {np.round(f_s, 2).tolist()} m/s^2 in the sensor frame); using "
         f"the gravity-consistent rotation {np.degrees(new).round(1).tolist()} deg instead{hint}")
     im.r_bs = fix
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return the smallest rotation taking direction a to direction b."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    if s < 1e-9:
-        if np.dot(a, b) > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0.0, 1.0, 0.0])
-        return fx.so3_exp(np.pi * perp / np.linalg.norm(perp))
-    return fx.so3_exp(axis / s * np.arctan2(s, float(np.dot(a, b))))
 
 
 def _window(n: int, rate_pts: float, seconds: float) -> int:
@@ -176,7 +160,7 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     pitch_geo = np.where(good, -np.arctan2(vz, spd), 0.0)
     mounting_sigma = None
     if "rotation_rpy" in im.estimate:
-        rot_geo = fx.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
+        rot_geo = geo.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
         mounting_sigma = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
         w_b = (im.gyro - gyro_bias) @ im.r_bs.T
     # roll/pitch from gravity: accel averaged ±0.5 s, minus the motion's acceleration
@@ -186,7 +170,7 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     gb = f_b - np.column_stack([along, hspeed * sign * wz, np.zeros(n)])
     roll = np.arctan2(gb[:, 1], gb[:, 2])
     pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
-    rot = fx.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
+    rot = geo.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
     pos = ant_s - rot @ lever
     return InitialGuess(rot, pos, vel, gyro_bias, accel_bias, mounting_sigma)
 
@@ -238,7 +222,7 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     t_key = inp.t_key
     dt = np.diff(t_key)
     mid = 0.5 * (t_key[:-1] + t_key[1:])
-    w_geo = fx.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / dt[:, None]
+    w_geo = geo.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / dt[:, None]
     acc_w = np.diff(vel, axis=0) / dt[:, None] + np.array([0.0, 0.0, G0])
     f_geo = np.einsum("nji,nj->ni", 0.5 * (rot[:-1] + rot[1:]), acc_w)
     half = 0.5 * dt
@@ -258,12 +242,12 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     r = vt.T @ dfix @ u.T
     res = xb - xs @ r.T
     s2 = float(np.sum(res * res)) / max(len(xs) * 3 - 3, 1)
-    info = sum(fx.hat(x).T @ fx.hat(x) for x in (xb[::max(1, len(xb) // 2000)]))
+    info = sum(geo.hat(x).T @ geo.hat(x) for x in (xb[::max(1, len(xb) // 2000)]))
     info = info * max(1, len(xb) // 2000)
     cov = s2 * np.linalg.inv(info + 1e-9 * np.eye(3))
-    before = np.degrees(fx.matrix_to_rpy(im.r_bs)).round(1).tolist()
+    before = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
     im.r_bs = r
-    after = np.degrees(fx.matrix_to_rpy(r)).round(2).tolist()
+    after = np.degrees(geo.matrix_to_rpy(r)).round(2).tolist()
     inp.notes.append(
         f"IMU {im.name}: rotation_rpy estimated before the solve by aligning the IMU's rates "
         f"and specific force with the vehicle's motion from the fixes (Wahba), then held fixed "

@@ -170,7 +170,7 @@ class Placement:
 def _chain(frames: LogFrames, base: str, frame: str) -> tuple[np.ndarray, np.ndarray, list[str]
                                                             ] | None:
     """Compose the transforms from ``base`` down to ``frame``: (R, p, frames on the way)."""
-    from roamcal.models.magnetometer import quat_to_matrix
+    from roamcal.geometry import quat_to_matrix
 
     parent = {}
     for t in frames.transforms:  # /tf_static wins over /tf for the same child
@@ -191,7 +191,7 @@ def _chain(frames: LogFrames, base: str, frame: str) -> tuple[np.ndarray, np.nda
 
 def placement(frames: LogFrames, topic: str) -> Placement:
     """Place a topic's sensor from the log's transforms (base frame to its header.frame_id)."""
-    from roamcal.models.factors import matrix_to_rpy
+    from roamcal.geometry import matrix_to_rpy
 
     frame = frames.frame_ids.get(topic)
     unset = Placement((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "", False)

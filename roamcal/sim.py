@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import pymap3d
 
 from roamcal import __version__, units
+from roamcal import geometry as geo
 from roamcal.config import parse_config
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
@@ -188,50 +188,6 @@ def _period_ms(rate_hz: float, name: str) -> int:
 # ---------------------------------------------------------------- geometry helpers
 
 
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """Return R = Rz(yaw)·Ry(pitch)·Rx(roll) (the config's ``rotation_rpy`` convention)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
-                              math.cos(y), math.sin(y))
-    return np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Convert rotation matrices (n, 3, 3) to Hamilton quaternions (n, 4) [w, x, y, z], w >= 0."""
-    m = rot
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    which = np.argmax(cand, axis=1)
-    q = np.empty((len(m), 4))
-    for k in range(4):
-        sel = which == k
-        if not np.any(sel):
-            continue
-        a = m[sel]
-        if k == 0:
-            s = 2.0 * np.sqrt(1.0 + tr[sel])
-            q[sel] = np.stack([0.25 * s, (a[:, 2, 1] - a[:, 1, 2]) / s,
-                               (a[:, 0, 2] - a[:, 2, 0]) / s, (a[:, 1, 0] - a[:, 0, 1]) / s], 1)
-        elif k == 1:
-            s = 2.0 * np.sqrt(1.0 + a[:, 0, 0] - a[:, 1, 1] - a[:, 2, 2])
-            q[sel] = np.stack([(a[:, 2, 1] - a[:, 1, 2]) / s, 0.25 * s,
-                               (a[:, 0, 1] + a[:, 1, 0]) / s, (a[:, 0, 2] + a[:, 2, 0]) / s], 1)
-        elif k == 2:
-            s = 2.0 * np.sqrt(1.0 + a[:, 1, 1] - a[:, 0, 0] - a[:, 2, 2])
-            q[sel] = np.stack([(a[:, 0, 2] - a[:, 2, 0]) / s, (a[:, 0, 1] + a[:, 1, 0]) / s,
-                               0.25 * s, (a[:, 1, 2] + a[:, 2, 1]) / s], 1)
-        else:
-            s = 2.0 * np.sqrt(1.0 + a[:, 2, 2] - a[:, 0, 0] - a[:, 1, 1])
-            q[sel] = np.stack([(a[:, 1, 0] - a[:, 0, 1]) / s, (a[:, 0, 2] + a[:, 2, 0]) / s,
-                               (a[:, 1, 2] + a[:, 2, 1]) / s, 0.25 * s], 1)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
 def _smoothstep(u: np.ndarray) -> np.ndarray:
     """Quintic 0→1 ramp on [0, 1] with zero first and second derivatives at both ends."""
     u = np.clip(u, 0.0, 1.0)
@@ -350,12 +306,6 @@ class _Kin:
     kappa: np.ndarray  # (n,) planar path curvature (steering at standstill)
 
 
-def _vee_skew(m: np.ndarray) -> np.ndarray:
-    """Return vee of the skew-symmetric part of (n, 3, 3) matrices."""
-    return 0.5 * np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
-                           m[:, 1, 0] - m[:, 0, 1]], axis=1)
-
-
 def _kinematics(path: _Path, idx: np.ndarray, chunk: int = 100_000) -> _Kin:
     """Evaluate the base-frame kinematics at grid indices with 5-point finite differences."""
     parts: list[_Kin] = []
@@ -367,8 +317,8 @@ def _kinematics(path: _Path, idx: np.ndarray, chunk: int = 100_000) -> _Kin:
         rdot = np.einsum("k,nkij->nij", _D1, rot) / DT_S
         rddot = np.einsum("k,nkij->nij", _D2, rot) / DT_S**2
         r0t = np.transpose(r0, (0, 2, 1))
-        omega = _vee_skew(r0t @ rdot)
-        alpha = _vee_skew(r0t @ rddot)
+        omega = geo.vee(r0t @ rdot)
+        alpha = geo.vee(r0t @ rddot)
         acc = np.einsum("k,nki->ni", _D1, vel) / DT_S
         _, kappa = heading(path.s[sub])
         parts.append(_Kin(pos=pos[:, 2], rot=r0, vel=vel[:, 2], acc=acc, omega=omega,
@@ -450,7 +400,7 @@ def _imu(path: _Path, rng: np.random.Generator, opts: SimOptions
     walk = 0.0 if opts.noiseless else 1.0
     bg = _random_walk(rng, n, walk * opts.gyro_bias_walk, dt, np.asarray(opts.gyro_bias))
     ba = _random_walk(rng, n, walk * opts.accel_bias_walk, dt, np.asarray(opts.accel_bias))
-    r_bs = rpy_matrix(opts.imu_rotation_rpy)
+    r_bs = geo.rpy_to_matrix(opts.imu_rotation_rpy)
     lever = np.asarray(opts.imu_position, dtype=float)
     w, al = kin.omega, kin.alpha
     lever_acc_b = np.cross(al, lever) + np.cross(w, np.cross(w, lever))
@@ -497,8 +447,7 @@ def _gnss(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData
         tau = (t_ns - opts.start_time_ns) * 1e-9
         keep = ~((tau >= t0) & (tau <= t1))
         ant, t_ns = ant[keep], t_ns[keep]
-    lat0, lon0, alt0 = opts.datum
-    lat, lon, alt = pymap3d.enu2geodetic(ant[:, 0], ant[:, 1], ant[:, 2], lat0, lon0, alt0)
+    lat, lon, alt = geo.enu_to_geodetic(ant, opts.datum)
     n = len(t_ns)
     var = np.maximum(sigmas, 1e-3) ** 2
     table = pd.DataFrame({
@@ -513,7 +462,7 @@ def _mag(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData:
     """Simulate the magnetometer: M·R_WSᵀ·h + s + noise, in tesla."""
     idx = _sample_idx(path, opts.mag_rate_hz, _OFFSETS_MS["mag"], "mag")
     _, rot, _ = _frame(path, idx)
-    r_ws = rot @ rpy_matrix(opts.mag_rotation_rpy)
+    r_ws = rot @ geo.rpy_to_matrix(opts.mag_rotation_rpy)
     h_s = np.einsum("nji,j->ni", r_ws, np.asarray(opts.mag_field_t))
     z = h_s @ np.asarray(opts.soft_iron).T + np.asarray(opts.hard_iron_t)
     sig = 0.0 if opts.noiseless else opts.mag_noise_t
@@ -568,7 +517,7 @@ def _truth_table(kin: _Kin, t_ns: np.ndarray, bg: np.ndarray, ba: np.ndarray,
                  step: int) -> pd.DataFrame:
     """Trajectory rows (every ``step``-th IMU sample) with attitude, velocity, rates and biases."""
     sel = slice(None, None, step)
-    q = matrix_to_quat(kin.rot[sel])
+    q = geo.matrix_to_quat(kin.rot[sel])
     cols: dict[str, Any] = {"t_ns": t_ns[sel]}
     for k, ax in enumerate("xyz"):
         cols[ax] = kin.pos[sel, k]

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 import pandas as pd
-import pymap3d
 from gtsam.symbol_shorthand import B, X
 
+from roamcal import geometry as geo
 from roamcal import graph as gr
 from roamcal import init as initmod
 from roamcal.config import Config
@@ -310,20 +310,6 @@ def decrease_of(old: float, new: float) -> float:
 # ----------------------------------------------------------------------------- extraction
 
 
-def rot_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Return unit quaternions (N,4) w x y z (w ≥ 0) of rotation matrices (N,3,3)."""
-    q = np.empty((len(rot), 4))
-    tr = np.trace(rot, axis1=1, axis2=2)
-    q[:, 0] = np.sqrt(np.maximum(0.0, 1 + tr)) / 2
-    q[:, 1] = np.sqrt(np.maximum(0.0, 1 + rot[:, 0, 0] - rot[:, 1, 1] - rot[:, 2, 2])) / 2
-    q[:, 2] = np.sqrt(np.maximum(0.0, 1 - rot[:, 0, 0] + rot[:, 1, 1] - rot[:, 2, 2])) / 2
-    q[:, 3] = np.sqrt(np.maximum(0.0, 1 - rot[:, 0, 0] - rot[:, 1, 1] + rot[:, 2, 2])) / 2
-    q[:, 1] = np.copysign(q[:, 1], rot[:, 2, 1] - rot[:, 1, 2])
-    q[:, 2] = np.copysign(q[:, 2], rot[:, 0, 2] - rot[:, 2, 0])
-    q[:, 3] = np.copysign(q[:, 3], rot[:, 1, 0] - rot[:, 0, 1])
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
 MAX_SIGMA_KEYFRAMES = 12000  # beyond ~20 min the extra Bayes tree costs ~0.4 GB and 2 s
 
 
@@ -350,9 +336,8 @@ def trajectory_table(vg: gr.VehicleGraph, values: gtsam.Values,
     inp = vg.inputs
     rot, pos = poses_of(values)
     vel = gtsam.utilities.extractVectors(values, "v")
-    q = rot_to_quat(rot)
-    lat, lon, alt = pymap3d.enu2geodetic(pos[:, 0], pos[:, 1], pos[:, 2], inp.datum.lat,
-                                         inp.datum.lon, inp.datum.alt)
+    q = geo.matrix_to_quat(rot)
+    lat, lon, alt = geo.enu_to_geodetic(pos, (inp.datum.lat, inp.datum.lon, inp.datum.alt))
     t_ns = inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64)  # exact log stamps
     df = pd.DataFrame({"t": inp.t0_ns * 1e-9 + inp.t_key, "t_ns": t_ns,
                        "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
@@ -407,7 +392,7 @@ def param_estimates(vg: gr.VehicleGraph, values: gtsam.Values, bias: pd.DataFram
                                  np.asarray(p.prior_sigma, float)))
     p = ispec.param("rotation_rpy")
     rest = "rotation_rpy" in im.estimate
-    out.append(ParamEstimate(im.name, "rotation_rpy", fx.matrix_to_rpy(im.r_bs),
+    out.append(ParamEstimate(im.name, "rotation_rpy", geo.matrix_to_rpy(im.r_bs),
                              mounting_sigma if rest else None, p.unit, rest,
                              np.asarray(p.prior_sigma, float),
                              note="pre-solve alignment, then profiled (not a graph node)"
@@ -496,7 +481,7 @@ def twist_residuals(vg: gr.VehicleGraph, values: gtsam.Values) -> dict[str, Sens
         k = np.clip(np.searchsorted(t_key, t, side="right") - 1, 0, len(t_key) - 2)
         frac = (t - t_key[k]) / (t_key[k + 1] - t_key[k])
         rt, _, _ = fx.interpolate_rotation(rot, k, frac)
-        w_int = fx.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
+        w_int = geo.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
         w_b = w_int[k]
         v_w = vel[k] * (1 - frac[:, None]) + vel[k + 1] * frac[:, None]
         v_b = np.einsum("nji,nj->ni", rt, v_w) + np.cross(w_b, s.t_bs)
@@ -687,7 +672,7 @@ def _profile_round(vg: gr.VehicleGraph, res: LMResult, config: Config,
         for sgn in (-1.0, 1.0):
             d = np.zeros(3)
             d[i] = sgn * h
-            costs.append(_resolve(vg, config, res.values, fx.so3_exp(d) @ r0,
+            costs.append(_resolve(vg, config, res.values, geo.so3_exp(d) @ r0,
                                   iterations=PROFILE_ITERATIONS)[1].final_error)
             if progress:
                 progress("mounting", (2 * i + (sgn > 0) + 1) / 6)
@@ -716,7 +701,7 @@ def refine_mounting(vg: gr.VehicleGraph, res: LMResult, config: Config,
         r_prev = vg.inputs.imu.r_bs.copy()
         step, sig = _profile_round(vg, res, config, progress)
         vg.inputs.imu.r_bs = r_prev  # the profile's re-solves leave their last rotation there
-        vg1, res1 = _resolve(vg, config, res.values, fx.so3_exp(step) @ r_prev, iterations=20)
+        vg1, res1 = _resolve(vg, config, res.values, geo.so3_exp(step) @ r_prev, iterations=20)
         if res1.final_error > res.final_error:
             vg.inputs.imu.r_bs = r_prev
             sigma = sig

@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 from gtsam.symbol_shorthand import B, V, X
 
+from roamcal import geometry as geo
 from roamcal import graph as gr
 from roamcal import init as initmod
 from roamcal import report as rp
@@ -420,9 +421,9 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
         r, p = dead_reckon(vg, values, a, b, odo)
         frac = (t_key[a:b + 1] - t_key[a]) / (t_key[b] - t_key[a])
         dp = pos[b] - p[-1]
-        dphi = fx.so3_log(rot[b] @ r[-1].T)
+        dphi = geo.so3_log(rot[b] @ r[-1].T)
         for i, k in enumerate(range(a + 1, b), start=1):
-            rk = fx.so3_exp(frac[i] * dphi) @ r[i]
+            rk = geo.so3_exp(frac[i] * dphi) @ r[i]
             pk = p[i] + frac[i] * dp
             values.update(X(k), gtsam.Pose3(gtsam.Rot3(rk), pk))
             vk = (p[i + 1] + frac[i + 1] * dp - pk) / (t_key[k + 1] - t_key[k])

@@ -11,6 +11,7 @@ import pytest
 from gtsam.symbol_shorthand import B, R, S
 
 from roamcal import attitude as att
+from roamcal import geometry as geo
 from roamcal.config import parse_config
 from roamcal.errors import SolveError
 from roamcal.models import magnetometer as mag
@@ -64,7 +65,7 @@ def handheld_stream(duration: float = 60.0, seed: int = 1, mag_every: int = 4,
             f, ph, a = rng.uniform(0.05, 0.5), rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.0)
             w[:, ax] += a * np.sin(2 * np.pi * f * t + ph)
     w[t < 3] = 0.0
-    rot = mag.quat_to_matrix(mag.integrate_gyro(t, w, np.zeros(3), t))
+    rot = geo.quat_to_matrix(mag.integrate_gyro(t, w, np.zeros(3), t))
     gyro = w / truth["scale"] + truth["bias"] + rng.normal(scale=2e-4 * np.sqrt(rate),
                                                             size=w.shape)
     lin = np.zeros_like(w)

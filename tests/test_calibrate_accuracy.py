@@ -171,7 +171,7 @@ def test_real_husky_log_calibrates_with_sane_values(husky) -> None:
     assert 0.7 < float(sol.param("odom", "yaw_rate_scale").value) < 1.3
     assert np.all(np.abs(sol.param("imu", "gyro_bias").value) < 0.05)
     up = sol.param("imu", "rotation_rpy").value
-    from roamcal.models.factors import rpy_to_matrix
+    from roamcal.geometry import rpy_to_matrix
 
     # at rest the accelerometer reads +g on its own y axis: sensor y must map to base up
     assert (rpy_to_matrix(np.asarray(up)) @ np.array([0.0, 1.0, 0.0]))[2] > 0.99
@@ -208,7 +208,7 @@ def test_imu_mounting_contradicting_gravity_is_noticed_and_estimated() -> None:
     sol = calibrate(sim.stream, parse_config(cfg))
     assert any("gravity" in n and "rotation_rpy" in n for n in sol.notes)
     est = sol.param("imu", "rotation_rpy")
-    from roamcal.models.factors import rpy_to_matrix, so3_log
+    from roamcal.geometry import rpy_to_matrix, so3_log
 
     err = np.degrees(so3_log(rpy_to_matrix(est.value) @ rpy_to_matrix(rpy).T))
     assert np.all(np.abs(err[1:]) < 0.2), err  # pitch and yaw: seen by the drive

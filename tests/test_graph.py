@@ -6,11 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from roamcal import geometry as geo
 from roamcal import graph as gr
 from roamcal import init as initmod
 from roamcal.config import parse_config
 from roamcal.errors import SolveError
-from roamcal.models import factors as fx
 from roamcal.sim import SimOptions, simulate
 from roamcal.solve import calibrate
 from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
@@ -55,7 +55,7 @@ def test_initial_guess_is_close_to_truth(short) -> None:
     q = np.column_stack([np.interp(inp.t_key, t, tr[a]) for a in ("qw", "qx", "qy", "qz")])
     yaw_true = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]),
                           1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-    yaw = fx.matrix_to_rpy(guess.rot)[:, 2]
+    yaw = geo.matrix_to_rpy(guess.rot)[:, 2]
     err = np.angle(np.exp(1j * (yaw - yaw_true)))
     assert np.median(np.abs(err)) < np.radians(5)
 
@@ -68,7 +68,7 @@ def test_magnetometer_rows_jacobians_match_numerical(short) -> None:
     mag = next(s for s in vg.py_sensors if isinstance(s, gr.MagSensor))
     sel = slice(0, 40)
     sub = gr.MagSensor(mag.name, mag.kind, mag.t_s[sel], mag.z[sel], mag.interval[sel],
-                       mag.frac[sel], fx.rpy_to_matrix(np.array([0.1, 0.2, -0.3])), mag.sigma,
+                       mag.frac[sel], geo.rpy_to_matrix(np.array([0.1, 0.2, -0.3])), mag.sigma,
                        mag.unit, mag.fixed, mag.slots, mag.n_calib)
     c = np.asarray(vg.layout.initial)
     rot, pos = guess.rot, guess.pos
@@ -84,8 +84,8 @@ def test_magnetometer_rows_jacobians_match_numerical(short) -> None:
         d = np.zeros(3)
         d[i] = 1e-6
         rp, rm = rot.copy(), rot.copy()
-        rp[k] = rot[k] @ fx.so3_exp(d)
-        rm[k] = rot[k] @ fx.so3_exp(-d)
+        rp[k] = rot[k] @ geo.so3_exp(d)
+        rm[k] = rot[k] @ geo.so3_exp(-d)
         num = (sub.rows(rp, pos, c).e - sub.rows(rm, pos, c).e) / 2e-6
         at = sub.interval == k
         assert np.allclose(rows.jx0[at, :, i], num[at], rtol=1e-4, atol=1e-3)

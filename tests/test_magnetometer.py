@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import F, H, M, R, X
 
+from roamcal import geometry as geo
 from roamcal.models import magnetometer as mag
 
 RNG = np.random.default_rng(7)
@@ -98,7 +99,7 @@ def test_integrate_gyro_matches_sequential_rot3() -> None:
     rot = gtsam.Rot3()
     for j in range(499):
         rot = rot.compose(gtsam.Rot3.Expmap((w[j] - bias) * (t[j + 1] - t[j])))
-    np.testing.assert_allclose(mag.quat_to_matrix(q[-1]), rot.matrix(), atol=1e-9)
+    np.testing.assert_allclose(geo.quat_to_matrix(q[-1]), rot.matrix(), atol=1e-9)
 
 
 def test_gyro_delta_rotations_are_relative_to_the_keyframe() -> None:

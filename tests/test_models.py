@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from roamcal import geometry as geo
 from roamcal.models import ackermann, diff_drive, odometry
 from roamcal.models import factors as fx
 
@@ -12,9 +13,9 @@ RNG = np.random.default_rng(3)
 
 
 def _poses(n: int) -> tuple[np.ndarray, np.ndarray]:
-    rot = fx.so3_exp(RNG.normal(0, 0.3, (n, 3)))
+    rot = geo.so3_exp(RNG.normal(0, 0.3, (n, 3)))
     for k in range(1, n):  # small relative motion, like consecutive keyframes
-        rot[k] = rot[k - 1] @ fx.so3_exp(RNG.normal(0, 0.05, 3))
+        rot[k] = rot[k - 1] @ geo.so3_exp(RNG.normal(0, 0.05, 3))
     pos = np.cumsum(RNG.normal(0, 0.5, (n, 3)), axis=0)
     return rot, pos
 
@@ -24,7 +25,7 @@ def _perturb(rot: np.ndarray, pos: np.ndarray, k: int, i: int, h: float):
     d = np.zeros(6)
     d[i] = h
     p[k] = p[k] + r[k] @ d[3:]
-    r[k] = r[k] @ fx.so3_exp(d[:3])
+    r[k] = r[k] @ geo.so3_exp(d[:3])
     return r, p
 
 
@@ -37,17 +38,9 @@ def _numeric_pose_jac(f, rot, pos, k, h=1e-6):
     return np.stack(cols, axis=-1)
 
 
-def test_so3_exp_log_roundtrip_and_jacobians() -> None:
-    phi = RNG.normal(0, 0.8, (20, 3))
-    assert np.allclose(fx.so3_log(fx.so3_exp(phi)), phi, atol=1e-10)
-    assert np.allclose(fx.so3_jr(phi) @ fx.so3_jr_inv(phi), np.eye(3), atol=1e-10)
-    rpy = RNG.normal(0, 0.5, (10, 3))
-    assert np.allclose(fx.matrix_to_rpy(fx.rpy_to_matrix(rpy)), rpy, atol=1e-12)
-
-
 def test_relative_sensor_motion_jacobians_match_numerical() -> None:
     rot, pos = _poses(4)
-    r_bs = fx.rpy_to_matrix(np.array([0.1, -0.2, 0.3]))
+    r_bs = geo.rpy_to_matrix(np.array([0.1, -0.2, 0.3]))
     t_bs = np.array([0.4, -0.2, 0.7])
 
     def f(r, p):
@@ -74,7 +67,7 @@ def test_interpolated_rotation_jacobians_match_numerical() -> None:
         return np.einsum("nji,j->ni", fx.interpolate_rotation(r, k, s)[0], v)
 
     # analytic: d(R(t)ᵀv)/dε = [R(t)ᵀv]×
-    base = fx.hat(np.einsum("nji,j->ni", rt, v))
+    base = geo.hat(np.einsum("nji,j->ni", rt, v))
     for key in range(3):
         num = _numeric_pose_jac(f, rot, pos, key)[:, :, :3]
         ana = np.where((k == key)[:, None, None], base @ d0, 0.0) + \

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from roamcal import pipeline, sim
 from roamcal.config import load_config
-from roamcal.models.factors import rpy_to_matrix
+from roamcal.geometry import rpy_to_matrix
 from roamcal.report import ESTIMATE_MCAP_FILE
 from roamcal.report.foxglove import DOWNWEIGHTED_RGBA
 from roamcal.report.plotdata import forward_speed

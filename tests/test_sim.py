@@ -12,6 +12,7 @@ import pymap3d
 import pytest
 import yaml
 
+from roamcal import geometry as geo
 from roamcal import sim
 from roamcal.config import parse_config
 from roamcal.errors import RoamcalError
@@ -157,7 +158,7 @@ def test_integrating_the_imu_reproduces_the_truth(clean: sim.SimResult) -> None:
     """Strapdown integration of 10 s of driving (IMU at a lever arm, rotated) tracks the truth."""
     o = clean.options
     tr, imu = clean.truth, clean.stream["imu"]
-    r_bs, lever = sim.rpy_matrix(o.imu_rotation_rpy), np.array(o.imu_position)
+    r_bs, lever = geo.rpy_to_matrix(o.imu_rotation_rpy), np.array(o.imu_position)
     rot = quat_to_matrix(tr[["qw", "qx", "qy", "qz"]].to_numpy())
     p, v, w = (tr[c].to_numpy() for c in (["x", "y", "z"], ["vx", "vy", "vz"], ["wx", "wy", "wz"]))
     gyro = imu.values("gyro_x", "gyro_y", "gyro_z") - np.array(o.gyro_bias)

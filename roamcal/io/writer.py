@@ -30,6 +30,7 @@ import pandas as pd
 import yaml
 
 from roamcal import __version__
+from roamcal import geometry as geo
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
 from roamcal.stream import KIND_COLUMNS, MeasurementStream, SensorData, SensorKind
@@ -92,14 +93,6 @@ def typestore(ros_version: int) -> Any:
     return store
 
 
-def _rpy_quat(rpy: tuple[float, float, float]) -> tuple[float, float, float, float]:
-    """Return the Hamilton quaternion (w, x, y, z) of R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    r, p, y = (0.5 * a for a in rpy)
-    cr, sr, cp, sp, cy, sy = (np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y))
-    return (float(cr * cp * cy + sr * sp * sy), float(sr * cp * cy - cr * sp * sy),
-            float(cr * sp * cy + sr * cp * sy), float(cr * cp * sy - sr * sp * cy))
-
-
 def tf_message(ros_version: int, transforms: list[StaticTransform], stamp_ns: int) -> Message:
     """Build one tf2_msgs/TFMessage holding ``transforms``, all stamped ``stamp_ns``."""
     types = typestore(ros_version).types
@@ -108,7 +101,7 @@ def tf_message(ros_version: int, transforms: list[StaticTransform], stamp_ns: in
     out = []
     for t in transforms:
         head = _headers(types, np.array([stamp_ns]), t.parent, ros_version == 1)[0]
-        w, x, y, z = _rpy_quat(t.rotation_rpy)
+        w, x, y, z = (float(v) for v in geo.rpy_to_quat(t.rotation_rpy))
         out.append(ts(header=head, child_frame_id=t.child,
                       transform=tf(translation=vec(*map(float, t.translation)),
                                    rotation=quat(x=x, y=y, z=z, w=w))))
@@ -226,10 +219,9 @@ def _navsat(types: Any, data: SensorData, topic: Topic, ros1: bool,
         raise LogWriteError(f"sensor {data.name!r}: GNSS in local x/y/z needs a datum to be "
                             f"written as NavSatFix; pass datum=(lat, lon, alt)")
     else:
-        import pymap3d
 
         x, y, z = data.values("x", "y", "z").T
-        lla = np.stack(pymap3d.enu2geodetic(x, y, z, *datum), axis=1)
+        lla = np.stack(geo.enu_to_geodetic(np.column_stack([x, y, z]), datum), axis=1)
     rows = lla.tolist()
     st = data.table["status"].to_numpy().astype(int).tolist() if data.has("status") \
         else [0] * len(t)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from roamcal.models.factors import so3_exp
+from roamcal.geometry import so3_exp
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import G0
 

@@ -45,6 +45,7 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from roamcal import geometry as geo
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import FIELD_UNITS
 
@@ -119,16 +120,6 @@ def _fixed(value: np.ndarray | None, name: str, shape: tuple[int, ...]) -> np.nd
     return np.asarray(value, float).reshape(shape)
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """Return the skew matrices [v]× of vectors (..., 3) as (..., 3, 3)."""
-    v = np.asarray(v, float)
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
 @dataclass
 class MagChunk:
     """One factor's readings: keyframe keys touched, per-reading constants and noise."""
@@ -188,7 +179,7 @@ def _evaluate(chunk: MagChunk, params: MagParams, pose_keys: bool,
         n = len(chunk.z)
         inv = (j_scale[:, None] / chunk.sigma)[:, :, None]  # (n, 3, 1) row scaling
         a = np.einsum("ab,nbc->nac", m, chunk.c)  # M·R_BSᵀ·ΔRᵀ
-        d_rot = np.einsum("nab,nbc->nac", a, skew(u[chunk.local]))  # A·[u_k]×
+        d_rot = np.einsum("nab,nbc->nac", a, geo.hat(u[chunk.local]))  # A·[u_k]×
         i = 0
         width = 6 if pose_keys else 3
         for j in range(len(chunk.keys)):
@@ -313,36 +304,6 @@ def field_gauge_factor(key: int, norm: float | None, sigma: float,
 
 # --- rotations at reading times ---------------------------------------------------------------
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternion arrays (..., 4), scalar first."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def _quat_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Quaternions of rotation vectors (..., 3)."""
-    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 0, angle, 1.0), 0.5)
-    return np.concatenate([np.cos(half), rotvec * k], axis=-1)
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4), scalar first."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
                    t_query: np.ndarray) -> np.ndarray:
     """Return quaternions Q(t_query) of the body integrated from the first gyro sample.
@@ -353,18 +314,18 @@ def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
     t_s = np.asarray(t_s, float)
     omega = np.asarray(gyro, float) - np.asarray(bias, float)
     dt = np.diff(t_s, append=t_s[-1])
-    steps = _quat_exp(omega * dt[:, None])
+    steps = geo.quat_from_rotvec(omega * dt[:, None])
     # Q_j = step_0 · step_1 ··· step_{j-1}; prefix product (associative, order kept)
     prefix = np.concatenate([np.array([[1.0, 0, 0, 0]]), steps[:-1]], axis=0)
     shift = 1
     n = len(prefix)
     while shift < n:
-        prefix[shift:] = _quat_mul(prefix[:-shift].copy(), prefix[shift:])
+        prefix[shift:] = geo.quat_mul(prefix[:-shift].copy(), prefix[shift:])
         shift *= 2
     prefix /= np.linalg.norm(prefix, axis=1, keepdims=True)
     j = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 1)
-    partial_step = _quat_exp(omega[j] * (np.asarray(t_query, float) - t_s[j])[:, None])
-    return _quat_mul(prefix[j], partial_step)
+    partial_step = geo.quat_from_rotvec(omega[j] * (np.asarray(t_query, float) - t_s[j])[:, None])
+    return geo.quat_mul(prefix[j], partial_step)
 
 
 def keyframe_index(t_kf: np.ndarray, t_read: np.ndarray) -> np.ndarray:
@@ -382,7 +343,7 @@ def gyro_delta_rotations(t_kf: np.ndarray, t_gyro: np.ndarray, gyro: np.ndarray,
     q_kf = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_kf, float))
     q_rd = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_read, float))
     conj = q_kf[idx] * np.array([1.0, -1.0, -1.0, -1.0])
-    return idx, quat_to_matrix(_quat_mul(conj, q_rd))
+    return idx, geo.quat_to_matrix(geo.quat_mul(conj, q_rd))
 
 
 def slerp_delta_rotations(t_kf: np.ndarray, rots_kf: np.ndarray,

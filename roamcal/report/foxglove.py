@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 from roamcal import __version__
 from roamcal.config import Config
 from roamcal.fsutil import atomic_open
-from roamcal.models.factors import rpy_to_matrix
+from roamcal.geometry import rpy_to_matrix
 from roamcal.solution import SensorResiduals, Solution
 from roamcal.stream import MeasurementStream
 

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from roamcal import geometry as geo
 from roamcal.config import Datum
 from roamcal.fsutil import atomic_write_bytes
 from roamcal.solution import Solution
@@ -52,7 +53,6 @@ def _seconds(t_ns: np.ndarray) -> np.ndarray:
 def gnss_fixes(stream: MeasurementStream, solution: Solution, datum: Datum | None
                ) -> dict[str, pd.DataFrame]:
     """Return per GNSS sensor its fixes: t (s), e n u (m), lat lon alt (deg, m), downweighted."""
-    import pymap3d
 
     out: dict[str, pd.DataFrame] = {}
     for name, data in stream.items():
@@ -64,14 +64,14 @@ def gnss_fixes(stream: MeasurementStream, solution: Solution, datum: Datum | Non
             lla = table[["lat", "lon", "alt"]].to_numpy(dtype=float)
             frame["lat"], frame["lon"], frame["alt"] = lla.T
             if datum is not None:
-                frame["e"], frame["n"], frame["u"] = pymap3d.geodetic2enu(
-                    lla[:, 0], lla[:, 1], lla[:, 2], datum.lat, datum.lon, datum.alt)
+                frame["e"], frame["n"], frame["u"] = geo.geodetic_to_enu(
+                    lla[:, 0], lla[:, 1], lla[:, 2], (datum.lat, datum.lon, datum.alt)).T
         else:
             enu = table[["x", "y", "z"]].to_numpy(dtype=float)
             frame["e"], frame["n"], frame["u"] = enu.T
             if datum is not None:
-                frame["lat"], frame["lon"], frame["alt"] = pymap3d.enu2geodetic(
-                    enu[:, 0], enu[:, 1], enu[:, 2], datum.lat, datum.lon, datum.alt)
+                frame["lat"], frame["lon"], frame["alt"] = geo.enu_to_geodetic(
+                    enu, (datum.lat, datum.lon, datum.alt))
         frame["downweighted"] = False
         res = solution.residuals.get(name)
         if res is not None and "downweighted" in res.table.columns:
