@@ -140,3 +140,11 @@ def test_twist_rows_jacobians_match_numerical() -> None:
         assert np.allclose(rows.jx0[sel], num[sel], atol=1e-5)
         sel1 = rows.interval == key - 1
         assert np.allclose(rows.jx1[sel1], num[sel1], atol=1e-5)
+
+
+def test_specs_import_without_gtsam() -> None:
+    import subprocess
+    import sys
+
+    code = "import roamcal.models, sys; assert 'gtsam' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)

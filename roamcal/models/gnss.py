@@ -6,10 +6,14 @@ sensor's ``position``). A robust kernel keeps a jumping fix from dragging the so
 
 from __future__ import annotations
 
-import gtsam
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+
+if TYPE_CHECKING:
+    import gtsam
 
 SPEC = ModelSpec(
     kind="gnss",
@@ -25,6 +29,8 @@ SPEC = ModelSpec(
 
 def noise_model(sigma: np.ndarray, robust: str, k: float) -> gtsam.noiseModel.Base:
     """Return the fix's Gaussian model, wrapped in a Huber or Cauchy kernel when asked."""
+    import gtsam
+
     base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
     if robust == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
@@ -37,6 +43,8 @@ def add_factors(graph: gtsam.NonlinearFactorGraph, pose_keys: list[int], enu: np
                 sigma: np.ndarray, robust: str, k: float, lever_key: int | None,
                 lever_arm: np.ndarray) -> None:
     """Add one GPS factor per fix at its own keyframe: antenna = p + R·lever_arm."""
+    import gtsam
+
     for key, z, s in zip(pose_keys, enu, sigma, strict=True):
         model = noise_model(s, robust, k)
         if lever_key is None:

@@ -6,12 +6,16 @@ Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random 
 
 from __future__ import annotations
 
-import gtsam
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from roamcal.geometry import so3_exp
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import G0
+
+if TYPE_CHECKING:
+    import gtsam
 
 SPEC = ModelSpec(
     kind="imu",
@@ -35,6 +39,8 @@ SPEC = ModelSpec(
 def preintegration_params(noise: dict[str, float], r_bs: np.ndarray,
                           t_bs: np.ndarray) -> gtsam.PreintegrationCombinedParams:
     """Return GTSAM's combined-IMU parameters: Z-up gravity G0, noise densities, IMU placement."""
+    import gtsam
+
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(G0)
     eye = np.eye(3)
     p.setGyroscopeCovariance(eye * noise["gyro"] ** 2)
@@ -55,6 +61,8 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
     (a sample is the instantaneous rate at its stamp, so a forward hold would lag by half a
     period); pieces are cut exactly at keyframe times, so no sample is dropped or snapped.
     """
+    import gtsam
+
     mids = 0.5 * (t_imu[1:] + t_imu[:-1])
     edges = np.unique(np.concatenate([mids, t_key]))
     edges = edges[(edges >= t_key[0]) & (edges <= t_key[-1])]

@@ -41,13 +41,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
+from typing import TYPE_CHECKING
 
-import gtsam
 import numpy as np
 
 from roamcal import geometry as geo
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import FIELD_UNITS
+
+if TYPE_CHECKING:
+    import gtsam
 
 _EYE = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
@@ -250,6 +253,8 @@ def add_magnetometer_factors(
 
 def make_factor(ch: MagChunk, params: MagParams, pose_keys: bool = False) -> gtsam.CustomFactor:
     """Return the CustomFactor of one chunk (unit noise: the error comes whitened)."""
+    import gtsam
+
     keys = gtsam.KeyVector([*ch.keys, *params.param_keys()])
     noise = gtsam.noiseModel.Unit.Create(3 * len(ch.z))
     return gtsam.CustomFactor(noise, keys, partial(_evaluate, ch, params, pose_keys))
@@ -295,6 +300,8 @@ def field_gauge_factor(key: int, norm: float | None, sigma: float,
     Without a position source the world yaw is unobservable, and with both M and h estimated
     only the product M·|h| is: these two constraints fix both gauges.
     """
+    import gtsam
+
     dim = int(east) + int(norm is not None)
     if dim == 0:
         raise ValueError("a field gauge factor needs east=True or a norm")

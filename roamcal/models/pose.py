@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-import gtsam
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec
+
+if TYPE_CHECKING:
+    import gtsam
 
 SPEC = ModelSpec(
     kind="pose",
@@ -23,6 +27,8 @@ def add_factors(graph: gtsam.NonlinearFactorGraph, pose_keys: list[int], poses: 
 
     ``sigma`` (n, 6) is [roll, pitch, yaw, x, y, z] (GTSAM's Pose3 tangent order).
     """
+    import gtsam
+
     inv = t_bs.inverse()
     for key, row, s in zip(pose_keys, poses, sigma, strict=True):
         meas = gtsam.Pose3(gtsam.Rot3.Quaternion(*row[3:7]), row[:3]).compose(inv)
