@@ -22,7 +22,8 @@ from rich.table import Table
 from roamcal.console import print_table
 from roamcal.errors import LogReadError, RoamcalError
 from roamcal.io import detect_format
-from roamcal.io.rosmsg import TopicInfo, TopicScan, default_kind, sensor_name
+from roamcal.io.ros.mapping import default_kind, sensor_name
+from roamcal.io.ros.types import TopicInfo, TopicScan
 from roamcal.io.tf import LogFrames
 from roamcal.pipeline import DEFAULT_ESTIMATE, Readiness
 from roamcal.stream import MeasurementStream, SensorKind

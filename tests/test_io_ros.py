@@ -600,7 +600,7 @@ def test_column_decoder_walks_nested_sequences_and_arrays(ros1: bool) -> None:
     plan = cdr.compile_plan(ts.fielddefs, "foo/msg/Bag")
     paths = ["header.stamp.nanosec", "after", "pair[1].v", "pair[0].v", "flag", "tail[1]"]
     assert all(plan.has(p) for p in paths) and not plan.has("items[0].v")
-    from roamcal.io.rosmsg import blocks_from_bytes
+    from roamcal.io.ros.types import blocks_from_bytes
 
     for block in blocks_from_bytes(raw, range(len(raw))):  # rows of one length per block
         got = cdr.decode_block(plan, block.data, paths, ros1=ros1)
@@ -609,3 +609,63 @@ def test_column_decoder_walks_nested_sequences_and_arrays(ros1: bool) -> None:
             want = [msg.header.stamp.nanosec, msg.after, msg.pair[1].v, msg.pair[0].v,
                     msg.flag, msg.tail[1] if len(msg.tail) > 1 else np.nan]
             np.testing.assert_array_equal([float(got[p][row]) for p in paths], want)
+
+
+# --- the format registry and its errors -------------------------------------------------------
+
+
+@pytest.mark.parametrize("fmt", lf.FORMATS)
+def test_every_format_is_read_through_its_registry_entry(logs: dict[str, Path], fmt: str) -> None:
+    from roamcal.io import FORMATS, detect_format
+
+    name = detect_format(logs[fmt])
+    assert name == fmt.split("-")[0]
+    sensors = FORMATS[name].reader().read(logs[fmt], None)
+    assert {s.name for s in sensors} == set(load_stream([logs[fmt]]).keys())
+
+
+@pytest.mark.parametrize(("name", "data", "error"), [
+    ("empty.mcap", b"", "McapReadError"),
+    ("empty.bag", b"", "Ros1ReadError"),
+    ("empty.csv", b"", "CsvReadError"),
+])
+def test_each_reader_raises_its_own_error_class(tmp_path: Path, name: str, data: bytes,
+                                                error: str) -> None:
+    from roamcal.io import errors
+
+    with pytest.raises(getattr(errors, error), match="the file is empty"):
+        load_stream([_bytes(tmp_path / name, data)])
+
+
+def test_a_ros2_folder_that_rosbags_cannot_read_is_a_ros2_error(logs: dict[str, Path],
+                                                                tmp_path: Path) -> None:
+    import shutil
+
+    from roamcal.io.errors import Ros2ReadError
+
+    bag = shutil.copytree(logs["ros2-sqlite3"], tmp_path / "bag")
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
+    with pytest.raises(Ros2ReadError, match="cannot read this ROS 2 bag folder"):
+        load_stream([bag])
+
+
+def test_message_errors_are_ros_errors_in_every_container(logs: dict[str, Path]) -> None:
+    from roamcal.io.errors import McapReadError, RosReadError
+
+    for fmt in ("mcap", "ros1", "ros2-sqlite3"):
+        with pytest.raises(RosReadError, match="no built-in reading") as err:
+            load_stream([logs[fmt]], config(wheels={"fields": {}}))
+        assert not isinstance(err.value, McapReadError)
+
+
+def test_a_damaged_bag_index_is_a_typed_error_that_the_ros1_reader_recovers(
+        logs: dict[str, Path], tmp_path: Path) -> None:
+    from roamcal.io import ros1
+    from roamcal.io.errors import BagIndexDamaged
+    from roamcal.io.ros.reader import read_bag
+
+    data = logs["ros1"].read_bytes()
+    cut = _bytes(tmp_path / "cut.bag", data[: int(len(data) * 0.6)])
+    with pytest.raises(BagIndexDamaged, match="rosbag reindex"):
+        read_bag(str(cut), None, ros1=True)
+    assert ros1.read(cut, None)

@@ -1,61 +1,84 @@
 """Importers: turn MCAP, ROS 1 bags, ROS 2 bag folders and CSV files into one MeasurementStream.
 
-This package is the only place that imports rosbags and mcap. Each format has its own module
-with a ``read(path, config) -> list[SensorData]`` function; :func:`load_stream` picks the reader
-by the file's form and merges several logs into one stream.
+This package is the only place that imports rosbags and mcap. :data:`FORMATS` is the format
+registry: how each format is recognised and which module reads it, each module offering
+``read(path, config) -> list[SensorData]`` (:class:`LogReader`) and raising its own
+:mod:`roamcal.io.errors` class. :func:`load_stream` picks the reader by the file's form and
+merges several logs into one stream. Adding a format means one module and one line here.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import importlib
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol, cast
 
 from roamcal.config import Config
 from roamcal.errors import LogReadError
 from roamcal.stream import MeasurementStream, SensorData
 
-Reader = Callable[[Path, Config | None], list[SensorData]]
+
+class LogReader(Protocol):
+    """What a format module offers: one log read into sensor tables."""
+
+    def read(self, path: Path, config: Config | None) -> list[SensorData]:
+        """Read the configured (or, without a config, all recognised) sensors of one log."""
+        ...
+
+
+@dataclass(frozen=True)
+class Format:
+    """One log format: how a path is recognised as it, and the module that reads it."""
+
+    module: str  # imported on first use: rosbags and mcap are slow to import
+    suffixes: tuple[str, ...] = ()
+    magic: bytes = b""  # the file's first bytes, for files whose suffix says nothing
+    folder: bool = False  # a bag folder (metadata.yaml); its suffixes name files inside one
+
+    def named(self, path: Path) -> bool:
+        """Tell whether the path's form (folder, suffix) says it is this format."""
+        if not self.folder:
+            return path.suffix.lower() in self.suffixes
+        if path.is_dir():
+            return (path / "metadata.yaml").exists()
+        return path.suffix.lower() in self.suffixes and (path.parent / "metadata.yaml").exists()
+
+    def reader(self) -> LogReader:
+        """Import and return the format's module."""
+        return cast(LogReader, importlib.import_module(self.module))
+
+
+#: The formats roamcal reads, by the name :func:`detect_format` returns.
+FORMATS: dict[str, Format] = {
+    "mcap": Format("roamcal.io.mcap", (".mcap",), magic=b"\x89MCAP"),
+    "ros1": Format("roamcal.io.ros1", (".bag",), magic=b"#ROSBAG V2.0"),
+    "ros2": Format("roamcal.io.ros2", (".db3", ".yaml"), folder=True),
+    "csv": Format("roamcal.io.csv", (".csv", ".txt", ".tsv", ".dat")),
+}
 
 
 def detect_format(path: Path) -> str:
-    """Return 'mcap', 'ros1', 'ros2' or 'csv' for a log path (LogReadError if none fits)."""
+    """Return the :data:`FORMATS` name of a log path (LogReadError if none fits)."""
     if not path.exists():
         raise LogReadError(str(path), "no such file or folder")
     if path.is_dir():
-        if (path / "metadata.yaml").exists():
-            return "ros2"
+        for name, fmt in FORMATS.items():
+            if fmt.folder and fmt.named(path):
+                return name
         raise LogReadError(str(path), "a folder, but not a ROS 2 bag (it has no metadata.yaml)")
-    suffix = path.suffix.lower()
-    if suffix == ".mcap":
-        return "mcap"
-    if suffix == ".bag":
-        return "ros1"
-    if suffix in (".db3", ".yaml") and (path.parent / "metadata.yaml").exists():
-        return "ros2"
-    if suffix in (".csv", ".txt", ".tsv", ".dat"):
-        return "csv"
+    for name, fmt in FORMATS.items():
+        if fmt.named(path):
+            return name
     with path.open("rb") as fh:
         head = fh.read(16)
-    if head.startswith(b"\x89MCAP"):
-        return "mcap"
-    if head.startswith(b"#ROSBAG V2.0"):
-        return "ros1"
+    for name, fmt in FORMATS.items():
+        if fmt.magic and head.startswith(fmt.magic):
+            return name
     raise LogReadError(
         str(path), "not a log roamcal reads: expected .mcap, a ROS 1 .bag, a ROS 2 bag folder, "
                    "or a .csv/.txt file")
-
-
-def _reader(fmt: str) -> Reader:
-    """Return the reader function of a format (imported lazily: rosbags is slow to import)."""
-    if fmt == "csv":
-        from roamcal.io import csv as mod
-    elif fmt == "mcap":
-        from roamcal.io import mcap as mod  # type: ignore[no-redef]
-    elif fmt == "ros1":
-        from roamcal.io import ros1 as mod  # type: ignore[no-redef]
-    else:
-        from roamcal.io import ros2 as mod  # type: ignore[no-redef]
-    return mod.read
 
 
 def check_distinct(logs: Sequence[str | Path]) -> None:
@@ -88,7 +111,7 @@ def load_stream(logs: Sequence[str | Path], config: Config | None = None) -> Mea
     stream = MeasurementStream()
     for log in logs:
         path = Path(log)
-        for data in _reader(detect_format(path))(path, config):
+        for data in FORMATS[detect_format(path)].reader().read(path, config):
             try:
                 stream.add(data)
             except ValueError as err:

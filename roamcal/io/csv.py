@@ -28,7 +28,8 @@ import pandas as pd
 
 from roamcal import units as U
 from roamcal.config import Config, SensorConfig
-from roamcal.errors import ConfigError, LogReadError
+from roamcal.errors import ConfigError
+from roamcal.io.errors import CsvReadError
 from roamcal.models import SPECS
 from roamcal.stream import (
     KIND_COLUMNS,
@@ -87,13 +88,13 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
 
 
 def _check_file(path: Path) -> None:
-    """Raise LogReadError for a missing, unreadable or empty file."""
+    """Raise CsvReadError for a missing, unreadable or empty file."""
     if not path.exists():
-        raise LogReadError(str(path), "no such file")
+        raise CsvReadError(str(path), "no such file")
     if not path.is_file():
-        raise LogReadError(str(path), "not a file (a CSV log must be a text file)")
+        raise CsvReadError(str(path), "not a file (a CSV log must be a text file)")
     if path.stat().st_size == 0:
-        raise LogReadError(str(path), "the file is empty; expected a header line and data rows")
+        raise CsvReadError(str(path), "the file is empty; expected a header line and data rows")
 
 
 def _same_file(name: str, path: Path, config: Config) -> bool:
@@ -107,7 +108,7 @@ def _same_file(name: str, path: Path, config: Config) -> bool:
 
 
 def _configured(path: Path, config: Config) -> list[SensorConfig]:
-    """Return the config's sensors whose ``file:`` names this log (LogReadError if none)."""
+    """Return the config's sensors whose ``file:`` names this log (CsvReadError if none)."""
     found = [s for s in config.sensors.values() if s.file and _same_file(s.file, path, config)]
     if found:
         return found
@@ -116,7 +117,7 @@ def _configured(path: Path, config: Config) -> list[SensorConfig]:
         have = f"the config's file: names are {', '.join(files)}"
     else:
         have = "the config names no CSV source (no sensor has a file: key)"
-    raise LogReadError(str(path), f"no sensor in {config.path} has file: {path.name!r}; {have}; "
+    raise CsvReadError(str(path), f"no sensor in {config.path} has file: {path.name!r}; {have}; "
                                   f"add file: {path.name} to the sensor(s) this file holds")
 
 
@@ -144,7 +145,7 @@ def sniff(path: Path, delimiter: str | None = None) -> Layout:
     idx = next((i for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")),
                None)
     if idx is None:
-        raise LogReadError(str(path), "holds no header line (only blank or # comment lines)")
+        raise CsvReadError(str(path), "holds no header line (only blank or # comment lines)")
     header_line = lines[idx]
     data = next((ln for ln in lines[idx + 1:] if ln.strip()), None)
     sep = _SEPS[delimiter] if delimiter else _guess_sep(header_line, data)
@@ -152,14 +153,14 @@ def sniff(path: Path, delimiter: str | None = None) -> Layout:
     if names and all(_NUM.match(n) for n in names if n):
         comment = lines[idx - 1].lstrip() if idx > 0 else ""
         if not comment.startswith("#"):
-            raise LogReadError(str(path), "the first line holds numbers, not column names; add a "
+            raise CsvReadError(str(path), "the first line holds numbers, not column names; add a "
                                           "header line naming the columns (e.g. t,gyro_x,...)")
         data, header_line = header_line, comment.lstrip("#")
         names = _split(header_line, sep)
     if data is None:
-        raise LogReadError(str(path), "has a header line but no data rows")
+        raise CsvReadError(str(path), "has a header line but no data rows")
     if sep == r"\s+" and len(data.split()) != len(names):
-        raise LogReadError(str(path), f"the header names {len(names)} columns but the first data "
+        raise CsvReadError(str(path), f"the header names {len(names)} columns but the first data "
                                       f"row has {len(data.split())} whitespace-separated values; "
                                       f"header names must not contain spaces")
     decimal = "," if sep in (";", r"\s+", "\t") and "," in data and "." not in data else "."
@@ -289,7 +290,7 @@ def _plan(path: Path, layout: Layout, s: SensorConfig, config: Config) -> Plan:
         for col, h in columns.items():
             if h not in header:
                 free = [n for n in header if n not in columns.values()]
-                raise LogReadError(
+                raise CsvReadError(
                     str(path), f"column {h!r} ({key}.columns.{col} in {config.path}) is not in "
                                f"the header{_closest(h, free)}; the header has: "
                                f"{', '.join(map(repr, header))} (separator {layout.sep_label})")
@@ -304,7 +305,7 @@ def _plan(path: Path, layout: Layout, s: SensorConfig, config: Config) -> Plan:
         if not columns:
             columns = _guess_columns(s.kind, header) or {}
             if not columns:
-                raise LogReadError(
+                raise CsvReadError(
                     str(path), f"sensor {s.name!r} ({s.kind.value}) has no columns: mapping in "
                                f"{config.path} and the header is neither stream column names "
                                f"(t, {', '.join(KIND_COLUMNS[s.kind].required[0])}) nor "
@@ -354,7 +355,7 @@ def _resolve_units(name: str, kind: SensorKind, columns: dict[str, str], given: 
 
 
 def _infer_plans(path: Path, layout: Layout) -> list[Plan]:
-    """Find the kinds a stream-named file holds (no config); LogReadError if it holds none."""
+    """Find the kinds a stream-named file holds (no config); CsvReadError if it holds none."""
     claims: list[tuple[int, SensorKind, dict[str, str]]] = []
     for kind in SensorKind:
         cols = _stream_named(kind, layout.header)
@@ -370,7 +371,7 @@ def _infer_plans(path: Path, layout: Layout) -> list[Plan]:
             taken |= {v for k, v in cols.items() if k != "t"}
     if not chosen:
         shown = ", ".join(layout.header[:8]) + (", ..." if len(layout.header) > 8 else "")
-        raise LogReadError(
+        raise CsvReadError(
             str(path), f"cannot read this CSV without a config: its header ({shown})"
                        " is not roamcal stream column names (t or t_ns, then e.g. gyro_x..accel_z, "
                        "lat/lon/alt, mag_x..mag_z); pass --config with a sensor whose file: names "
@@ -400,13 +401,13 @@ def _read_frame(path: Path, layout: Layout, plans: Sequence[Plan]) -> pd.DataFra
                 raise
             frame = pd.read_csv(path, **kwargs)  # fractional or non-numeric stamps
     except pd.errors.EmptyDataError:
-        raise LogReadError(str(path), "has a header line but no data rows") from None
+        raise CsvReadError(str(path), "has a header line but no data rows") from None
     except (pd.errors.ParserError, ValueError, UnicodeError) as err:
         msg = " ".join(str(err).split())
-        raise LogReadError(str(path), f"cannot parse as {layout.sep_label}-separated text: {msg}"
+        raise CsvReadError(str(path), f"cannot parse as {layout.sep_label}-separated text: {msg}"
                                       f"; check the delimiter (sensors.<name>.delimiter)") from None
     if frame.empty:
-        raise LogReadError(str(path), "has a header line but no data rows")
+        raise CsvReadError(str(path), "has a header line but no data rows")
     for h in frame.columns:
         _check_numeric(path, layout, frame[h], h in int_time or h in
                        {p.columns["t"] for p in plans})
@@ -414,7 +415,7 @@ def _read_frame(path: Path, layout: Layout, plans: Sequence[Plan]) -> pd.DataFra
 
 
 def _check_numeric(path: Path, layout: Layout, col: pd.Series, is_time: bool) -> None:
-    """Raise LogReadError naming the column and row of the first value that is not a number."""
+    """Raise CsvReadError naming the column and row of the first value that is not a number."""
     if pd.api.types.is_numeric_dtype(col):
         return
     coerced = pd.to_numeric(col, errors="coerce")
@@ -424,7 +425,7 @@ def _check_numeric(path: Path, layout: Layout, col: pd.Series, is_time: bool) ->
     i = int(bad[0])
     hint = ("; time must be numbers (seconds, or ns/us/ms with units.t)" if is_time else
             "; a decimal comma needs ';' or tab separators" if "," in str(col.iloc[i]) else "")
-    raise LogReadError(str(path), f"column {col.name!r}, data row {i + 1} (line "
+    raise CsvReadError(str(path), f"column {col.name!r}, data row {i + 1} (line "
                                   f"{layout.data_line + i + 1}): {col.iloc[i]!r} is not a number"
                                   f" ({len(bad)} such value(s) in that column){hint}")
 
@@ -442,12 +443,12 @@ _MAX_T_NS = 4.0e18  # 2096-10-02 since the Unix epoch: later stamps mean a wrong
 
 
 def _check_time_range(path: Path, plan: Plan, t: np.ndarray, unit: str) -> None:
-    """Raise LogReadError when the time column, read in ``unit``, lies beyond year 2096."""
+    """Raise CsvReadError when the time column, read in ``unit``, lies beyond year 2096."""
     if len(t) == 0:
         return
     biggest = float(np.max(np.abs(t)))
     if biggest * U.factor("t", unit) > _MAX_T_NS:
-        raise LogReadError(
+        raise CsvReadError(
             str(path), f"time column {plan.columns['t']!r} of sensor {plan.name!r} reaches "
                        f"{biggest:.6g} {unit}, beyond the year 2096: the unit is probably "
                        f"smaller; set sensors.{plan.name}.units.t to ms, us or ns")

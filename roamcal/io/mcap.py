@@ -20,20 +20,18 @@ from typing import Any
 import numpy as np
 
 from roamcal.config import Config
-from roamcal.errors import LogReadError
-from roamcal.io.rosmsg import (
+from roamcal.io.errors import McapReadError
+from roamcal.io.ros.build import BlockDecoder, build_all
+from roamcal.io.ros.mapping import prepare, select_topics, topic_paths
+from roamcal.io.ros.types import (
     Block,
-    BlockDecoder,
     Part,
     RawTopic,
     TopicInfo,
     TopicScan,
-    build_all,
+    blocks_from_bytes,
     fielddefs_from_text,
     normalize_msgtype,
-    prepare,
-    select_topics,
-    topic_paths,
 )
 from roamcal.stream import SensorData
 
@@ -96,18 +94,18 @@ def _decompress(path: str, chunk: Any, offset: int) -> bytes:
         elif chunk.compression == "lz4" and stream_reader.lz4 is not None:
             data = stream_reader.lz4.decompress(chunk.data)
         else:
-            raise LogReadError(path, f"chunk at byte {offset} uses compression "
-                                     f"{chunk.compression!r}, which roamcal cannot decompress")
+            raise McapReadError(path, f"chunk at byte {offset} uses compression "
+                                      f"{chunk.compression!r}, which roamcal cannot decompress")
     except EOFError:
         raise
-    except LogReadError:
+    except McapReadError:
         raise
     except Exception as err:
-        raise LogReadError(path, f"chunk at byte {offset} is corrupt (cannot decompress: "
-                                 f"{err})") from err
+        raise McapReadError(path, f"chunk at byte {offset} is corrupt (cannot decompress: "
+                                  f"{err})") from err
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise LogReadError(path, f"chunk at byte {offset} is corrupt (CRC mismatch); the file "
-                                 f"is damaged")
+        raise McapReadError(path, f"chunk at byte {offset} is corrupt (CRC mismatch); the file "
+                                  f"is damaged")
     return data
 
 
@@ -213,12 +211,12 @@ def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
                     got.channels[rec.id] = _channel(schemas.get(rec.schema_id), rec)
             pos = nxt
     except (struct.error, ValueError, UnicodeDecodeError) as err:
-        raise LogReadError(path, f"chunk at byte {offset} is corrupt ({err})") from err
+        raise McapReadError(path, f"chunk at byte {offset} is corrupt ({err})") from err
     for cid, offs in per.items():
         ch = got.channels.get(cid)
         if ch is None:
-            raise LogReadError(path, f"chunk at byte {offset} has messages of unknown "
-                                     f"channel {cid}; the file is corrupt")
+            raise McapReadError(path, f"chunk at byte {offset} has messages of unknown "
+                                      f"channel {cid}; the file is corrupt")
         positions, lens = offs.arrays()
         _add_blocks(ch, data, positions, lens - 22, _gather_u8(data, positions + 15), keep_data)
 
@@ -266,15 +264,15 @@ def _open(path: str) -> Any:
         size = p.stat().st_size
         fh = p.open("rb")
     except OSError as err:
-        raise LogReadError(path, f"cannot open ({err.strerror})") from err
+        raise McapReadError(path, f"cannot open ({err.strerror})") from err
     if size == 0:
         fh.close()
-        raise LogReadError(path, "the file is empty; expected an MCAP log")
+        raise McapReadError(path, "the file is empty; expected an MCAP log")
     head = fh.read(8)
     fh.seek(0)
     if head != b"\x89MCAP0\r\n":
         fh.close()
-        raise LogReadError(path, "not an MCAP file (its first bytes are not the MCAP magic)")
+        raise McapReadError(path, "not an MCAP file (its first bytes are not the MCAP magic)")
     return fh
 
 
@@ -301,8 +299,8 @@ def _gather(path: str, select: Any, keep_data: bool = True) -> _Gathered:
         fh.seek(0)
         got = _gather_linear(path, fh, select, keep_data)
     if got.warnings and not any(ch.count for ch in got.channels.values()):
-        raise LogReadError(path, f"no messages can be read: the file is {got.stopped}, "
-                                 f"before its first complete chunk")
+        raise McapReadError(path, f"no messages can be read: the file is {got.stopped}, "
+                                  f"before its first complete chunk")
     return got
 
 
@@ -330,8 +328,8 @@ def _gather_indexed(path: str, fh: Any, summary: Any, select: Any, keep_data: bo
             data = _decompress(path, chunk, offset)
         except (McapError, struct.error, ValueError, UnicodeDecodeError, EOFError,
                 MemoryError) as err:
-            raise LogReadError(path, f"chunk at byte {offset} is corrupt or cut off "
-                                     f"({type(err).__name__}: {err})") from err
+            raise McapReadError(path, f"chunk at byte {offset} is corrupt or cut off "
+                                      f"({type(err).__name__}: {err})") from err
         _walk_chunk(path, data, offset, got, wanted, keep_data)
     return got
 
@@ -372,8 +370,6 @@ def _gather_linear(path: str, fh: Any, select: Any, keep_data: bool) -> _Gathere
                        f"{' '.join(str(err).split()) or type(err).__name__}")
         got.warnings.append(f"{path}: the file ends early ({got.stopped}); imported the "
                             f"messages before that point{when}")
-    from roamcal.io.rosmsg import blocks_from_bytes
-
     for cid, (datas, stamps) in loose.items():
         ch = got.channels.get(cid)
         if ch is None:
@@ -421,8 +417,8 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
             configured = {s.topic for s in config.sensors.values() if s.topic}
             for ch in channels.values():
                 if ch.topic in configured and ch.encoding not in ("cdr", "ros1"):
-                    raise LogReadError(spath, f"messages are encoded as {ch.encoding!r}; roamcal "
-                                              f"reads ROS 2 (cdr) and ROS 1 messages", ch.topic)
+                    raise McapReadError(spath, f"messages are encoded as {ch.encoding!r}; roamcal "
+                                               f"reads ROS 2 (cdr) and ROS 1 messages", ch.topic)
         topics = _topics(spath, channels, defs_needed=False)
         wanted = select_topics(spath, {t: info for t, (info, _) in topics.items()}, config)
         ids = {cid for w in wanted for cid in topics[w.topic][1]}

@@ -4,7 +4,8 @@ ROS 1 serialization is packed little-endian, so :mod:`roamcal.io.cdr` decodes th
 types column-wise here too; the bag's own message definitions describe every type.
 
 A bag cut short (the recorder killed, the disk full) has no index at its end, and rosbags'
-reader needs that index. Such a bag is read front to back instead, chunk by chunk, with
+reader needs that index (its failure arrives as :class:`~roamcal.io.errors.BagIndexDamaged`).
+Such a bag is read front to back instead, chunk by chunk, with
 rosbags' own record-header parser and decompressors, keeping every message before the damage.
 """
 
@@ -16,19 +17,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from roamcal.config import Config
-from roamcal.errors import LogReadError
-from roamcal.io.rosmsg import (
+from roamcal.io.errors import BagIndexDamaged, Ros1ReadError
+from roamcal.io.ros.build import build_all
+from roamcal.io.ros.mapping import select_topics
+from roamcal.io.ros.reader import read_bag, scan_bag
+from roamcal.io.ros.types import (
     RawTopic,
     TopicInfo,
     TopicScan,
     blocks_from_bytes,
-    build_all,
     fielddefs_from_text,
     normalize_msgtype,
-    read_with_rosbags,
-    scan_with_rosbags,
-    select_topics,
 )
 from roamcal.stream import SensorData
 
@@ -70,7 +72,7 @@ def _chunk_records(rec: Any, data: bytes, got: _Recovered, keep: bool) -> None:
             src.seek(rec.read_uint32(src), io.SEEK_CUR)
 
 
-def recover(path: Path, keep: bool = True) -> _Recovered:
+def _recover(path: Path, keep: bool = True) -> _Recovered:
     """Read a bag without its index, chunk by chunk, until the file ends or breaks."""
     from rosbags.rosbag1 import reader as rec
 
@@ -131,10 +133,10 @@ def _warning(path: Path, got: _Recovered) -> str:
 
 def _read_recovered(path: Path, config: Config | None) -> list[SensorData]:
     """Import what a bag without a usable index holds, with a warning saying where it stopped."""
-    got = recover(path)
+    got = _recover(path)
     if not got.data:
-        raise LogReadError(str(path), f"the bag's index is missing or damaged and no messages "
-                                      f"could be recovered ({got.reason or 'no chunks'})")
+        raise Ros1ReadError(str(path), f"the bag's index is missing or damaged and no messages "
+                                       f"could be recovered ({got.reason or 'no chunks'})")
     spath = str(path)
     topics = _recovered_topics(spath, got, defs=True)
     wanted = select_topics(spath, {t: i for t, (i, _) in topics.items()}, config)
@@ -155,29 +157,42 @@ def _read_recovered(path: Path, config: Config | None) -> list[SensorData]:
     return sensors
 
 
+def _check_file(path: Path) -> None:
+    """Reject empty files and files that are not ROS 1 bags before rosbags sees them."""
+    if path.is_dir():
+        return
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(13)
+    except OSError as err:
+        raise Ros1ReadError(str(path), f"cannot open ({err.strerror})") from err
+    if not head:
+        raise Ros1ReadError(str(path), "the file is empty; expected a ROS 1 bag")
+    if head != b"#ROSBAG V2.0\n":
+        raise Ros1ReadError(str(path), "not a ROS 1 bag (it does not start with '#ROSBAG V2.0')")
+
+
 def read(path: Path, config: Config | None) -> list[SensorData]:
     """Read the configured (or all recognised) topics of a ROS 1 bag."""
+    _check_file(path)
     try:
-        return read_with_rosbags(str(path), config, ros1=True)
-    except LogReadError as err:
-        if not getattr(err, "index_damaged", False):
-            raise
+        return read_bag(str(path), config, ros1=True)
+    except BagIndexDamaged:
+        pass
     return _read_recovered(path, config)
 
 
 def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 1 bag's topics with their log times."""
-    import numpy as np
-
+    _check_file(path)
     try:
-        return scan_with_rosbags(str(path), ros1=True)
-    except LogReadError as err:
-        if not getattr(err, "index_damaged", False):
-            raise
-    got = recover(path, keep=False)
+        return scan_bag(str(path), ros1=True)
+    except BagIndexDamaged:
+        pass
+    got = _recover(path, keep=False)
     if not got.data:
-        raise LogReadError(str(path), f"the bag's index is missing or damaged and no messages "
-                                      f"could be recovered ({got.reason or 'no chunks'})")
+        raise Ros1ReadError(str(path), f"the bag's index is missing or damaged and no messages "
+                                       f"could be recovered ({got.reason or 'no chunks'})")
     if warnings is not None:
         warnings.append(_warning(path, got))
     out = []

@@ -15,11 +15,12 @@ import yaml
 
 from roamcal.config import Config
 from roamcal.io import mcap
-from roamcal.io.rosmsg import TopicScan, read_with_rosbags, scan_with_rosbags
+from roamcal.io.ros.reader import read_bag, scan_bag
+from roamcal.io.ros.types import TopicScan
 from roamcal.stream import SensorData
 
 
-def _folder(path: Path) -> Path:
+def bag_folder(path: Path) -> Path:
     """Return the bag folder for a folder, its metadata.yaml or one of its storage files."""
     return path if path.is_dir() else path.parent
 
@@ -40,10 +41,10 @@ def mcap_files(folder: Path) -> list[Path] | None:
 
 def read(path: Path, config: Config | None) -> list[SensorData]:
     """Read the configured (or all recognised) topics of a ROS 2 bag folder."""
-    folder = _folder(path)
+    folder = bag_folder(path)
     files = mcap_files(folder)
     if files is None:
-        return read_with_rosbags(str(folder), config, ros1=False)
+        return read_bag(str(folder), config, ros1=False)
     out: list[SensorData] = []
     for file in files:
         for data in mcap.read(file, config):
@@ -54,10 +55,10 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
 
 def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 2 bag's topics with their log times."""
-    folder = _folder(path)
+    folder = bag_folder(path)
     files = mcap_files(folder)
     if files is None:
-        return scan_with_rosbags(str(folder), ros1=False)
+        return scan_bag(str(folder), ros1=False)
     merged: dict[str, TopicScan] = {}
     for file in files:
         for s in mcap.scan(file, warnings):

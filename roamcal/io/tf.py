@@ -16,7 +16,7 @@ from typing import Any
 
 from roamcal.errors import LogReadError
 from roamcal.io import detect_format
-from roamcal.io.rosmsg import normalize_msgtype
+from roamcal.io.ros.types import normalize_msgtype
 
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 MAX_TF_MESSAGES = 50  # /tf messages read at most (dynamic transforms repeat)
@@ -126,10 +126,10 @@ def _mcap_frames(path: Path, topics: set[str]) -> LogFrames:
 
 
 def _rosbags_frames(path: Path, topics: set[str], ros1: bool) -> LogFrames:
-    from roamcal.io.rosmsg import _open_anyreader
+    from roamcal.io.ros.reader import open_bag
 
     got = LogFrames()
-    with _open_anyreader(str(path), ros1) as reader:
+    with open_bag(str(path), ros1=ros1) as reader:
         tf = [c for c in reader.connections if normalize_msgtype(c.msgtype) == TF_MESSAGE]
         static = [c for c in tf if c.topic.endswith("tf_static")]
         for conn, _, data in reader.messages(static) if static else ():  # [] would read all
@@ -164,11 +164,11 @@ def read_frames(path: str | Path, topics: Iterable[str]) -> LogFrames:
         if fmt == "ros1":
             return _rosbags_frames(p, wanted, ros1=True)
         if fmt == "ros2":
-            from roamcal.io.ros2 import _folder, mcap_files
+            from roamcal.io.ros2 import bag_folder, mcap_files
 
-            files = mcap_files(_folder(p))
+            files = mcap_files(bag_folder(p))
             if files is None:
-                return _rosbags_frames(_folder(p), wanted, ros1=False)
+                return _rosbags_frames(bag_folder(p), wanted, ros1=False)
             out = LogFrames()
             for f in files:
                 part = _mcap_frames(f, wanted)
@@ -212,7 +212,7 @@ def message_fields(path: str | Path, topics: Iterable[str]) -> dict[str, list[st
     Paths are what a config's ``fields:`` takes; ``x[0..8]`` is a fixed array, ``x[]`` a
     sequence (index it, e.g. ``velocity[0]``). Topics whose definition is missing are left out.
     """
-    from roamcal.io.rosmsg import fielddefs_from_text
+    from roamcal.io.ros.types import fielddefs_from_text
 
     p = Path(path)
     wanted = set(topics)
@@ -235,14 +235,14 @@ def message_fields(path: str | Path, topics: Iterable[str]) -> dict[str, list[st
                                                ros1=ch.message_encoding == "ros1")
                     out[ch.topic] = _leaves(defs, msgtype)
         elif fmt in ("ros1", "ros2"):
-            from roamcal.io.rosmsg import _open_anyreader
+            from roamcal.io.ros.reader import open_bag
 
             folder = p
             if fmt == "ros2":
-                from roamcal.io.ros2 import _folder
+                from roamcal.io.ros2 import bag_folder
 
-                folder = _folder(p)
-            with _open_anyreader(str(folder), fmt == "ros1") as reader:
+                folder = bag_folder(p)
+            with open_bag(str(folder), ros1=fmt == "ros1") as reader:
                 defs = dict(reader.typestore.fielddefs)
                 for conn in reader.connections:
                     if conn.topic in wanted:
