@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from roamcal.fsutil import atomic_write_text
+from roamcal.kinds import KIND_COLUMNS, SensorKind
 from roamcal.models import SPECS
-from roamcal.stream import KIND_COLUMNS, SensorKind
 from roamcal.units import DEFAULT_UNITS, UNIT_TABLES
 
 DOC = Path(__file__).with_name("config.md")

@@ -260,7 +260,7 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     if track_mode and calibration_path is None:
         raise click.UsageError("--track needs --calibration CALIBRATION.yaml")
     if calibration_path is not None:  # merged here, so Dask workers need not see the file
-        from roamcal.report.calibration import merge_calibration
+        from roamcal.config import merge_calibration
         from roamcal.track import tracking_config
 
         config, skipped = (tracking_config(config, calibration_path) if track_mode

@@ -25,15 +25,11 @@ from roamcal.io import detect_format
 from roamcal.io.ros.mapping import default_kind, sensor_name
 from roamcal.io.ros.types import TopicInfo, TopicScan
 from roamcal.io.tf import LogFrames
-from roamcal.pipeline import DEFAULT_ESTIMATE, Readiness
+from roamcal.pipeline import Readiness
 from roamcal.stream import MeasurementStream, SensorKind
 
 if TYPE_CHECKING:
     from roamcal.config import Config
-
-#: Parameters a starter config proposes to estimate, per kind: the pipeline's one table (an
-#: IMU-only log adds gyro_scale, see :func:`roamcal.pipeline.default_estimate`).
-STARTER_ESTIMATE: dict[SensorKind, tuple[str, ...]] = DEFAULT_ESTIMATE
 
 
 @dataclass(frozen=True)
@@ -253,8 +249,8 @@ def readiness_warnings(kinds: set[SensorKind], custom: Sequence[str]) -> list[st
 def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames],
                     fields: dict[str, dict[str, list[str]]]) -> tuple[list[_Entry], list[str]]:
     """Build the starter entries of every readable topic, and stub lines for the others."""
+    from roamcal.config import default_estimate
     from roamcal.models import SPECS
-    from roamcal.pipeline import default_estimate
 
     kinds = _pipeline_kinds(reports)
     attitude_only = not kinds & {SensorKind.GNSS, SensorKind.POSE}
@@ -297,7 +293,7 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
             entry.doc["position"] = list(place.position)
         entry.doc["rotation_rpy"] = list(place.rotation_rpy)
         entry.comments["position" if "position" in entry.doc else "rotation_rpy"] = place.comment
-        estimate = [p for p in default_estimate(kind, attitude_only) if p in names]
+        estimate = [p for p in default_estimate(kind, attitude_only=attitude_only) if p in names]
         entry.doc["estimate"] = estimate
         if kind == SensorKind.MAGNETOMETER:
             entry.comments["estimate"] = ("field (world ENU, the reading's unit) is estimated; "

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from roamcal.config import Config, parse_config
+from roamcal.config import Config, default_estimate, parse_config
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.fsutil import writable_folder_problem
 from roamcal.models import SPECS
@@ -29,32 +29,8 @@ from roamcal.stream import MeasurementStream, SensorKind
 
 Progress = Callable[[str, float | None], None]
 
-#: What a run without a config (and a starter config) estimates, per kind: the one table
-#: (wheelbase stays fixed: it trades with k_steer). See :func:`default_estimate`.
-DEFAULT_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
-    SensorKind.IMU: ("gyro_bias", "accel_bias"),
-    SensorKind.GNSS: ("lever_arm",),
-    SensorKind.MAGNETOMETER: ("hard_iron", "soft_iron", "field"),
-    SensorKind.ACKERMANN: ("k_speed", "k_steer", "steer_offset"),
-    SensorKind.DIFF_DRIVE: ("wheel_radius_left", "wheel_radius_right", "track_width"),
-    SensorKind.ODOMETRY: ("speed_scale", "yaw_rate_scale"),
-    SensorKind.POSE: (),
-}
-
-
 class OutputError(RoamcalError):
     """The output folder cannot be made or written into."""
-
-
-def default_estimate(kind: SensorKind, attitude_only: bool = False) -> tuple[str, ...]:
-    """Return what a config made for the user estimates for a kind.
-
-    An attitude-only log (IMU, no position source) also estimates the IMU's gyro_scale: turning
-    the sensor shows it.
-    """
-    if attitude_only and kind == SensorKind.IMU:
-        return (*DEFAULT_ESTIMATE[kind], "gyro_scale")
-    return DEFAULT_ESTIMATE[kind]
 
 
 class OutputExists(RoamcalError):
@@ -147,8 +123,8 @@ def config_from_stream(stream: MeasurementStream) -> Config:
     doc: dict[str, object] = {"sensors": {}}
     attitude_only = choose_pipeline(stream) == "attitude-only"
     for name, data in stream.items():
-        entry: dict[str, object] = {"kind": data.kind.value,
-                                    "estimate": list(default_estimate(data.kind, attitude_only))}
+        estimate = default_estimate(data.kind, attitude_only=attitude_only)
+        entry: dict[str, object] = {"kind": data.kind.value, "estimate": list(estimate)}
         if data.source.topic:
             entry["topic"] = data.source.topic
         else:
@@ -291,7 +267,7 @@ def calibrate(logs: Sequence[str | Path], config: Config | None = None,
         config = config_from_stream(stream)
     skipped: list[str] = []
     if calibration is not None:
-        from roamcal.report.calibration import merge_calibration
+        from roamcal.config import merge_calibration
 
         config, skipped = merge_calibration(config, calibration)
     config = _sensor_units(config, stream)

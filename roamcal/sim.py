@@ -46,7 +46,7 @@ import pandas as pd
 
 from roamcal import __version__, units
 from roamcal import geometry as geo
-from roamcal.config import parse_config
+from roamcal.config import default_estimate, parse_config
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
 from roamcal.io.writer import StaticTransform
@@ -588,15 +588,10 @@ def _round(arr: np.ndarray) -> Any:
     return np.vectorize(lambda x: float(f"{x:.10g}"), otypes=[float])(arr).tolist()
 
 
-_ESTIMATE = {
-    "imu": ["gyro_bias", "accel_bias"],
-    "gnss": ["lever_arm"],
-    "mag": ["hard_iron", "soft_iron"],
-    "wheels": ["k_speed", "k_steer", "steer_offset"],
-    "diff": ["wheel_radius_left", "wheel_radius_right", "track_width"],
-}
-_KINDS = {"imu": "imu", "gnss": "gnss", "mag": "magnetometer", "wheels": "ackermann",
-          "diff": "diff_drive"}
+_KINDS = {"imu": SensorKind.IMU, "gnss": SensorKind.GNSS, "mag": SensorKind.MAGNETOMETER,
+          "wheels": SensorKind.ACKERMANN, "diff": SensorKind.DIFF_DRIVE}
+#: Parameters the config gives their true value and holds fixed (the usual ones are estimated).
+_KNOWN = {"mag": ("field",)}
 _FIELDS = {"wheels": {"speed": "speed", "steer": "steer"},
            "diff": {"wheel_left": "velocity[0]", "wheel_right": "velocity[1]"}}
 
@@ -627,13 +622,14 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
     lat, lon, alt = opts.datum
     sensors: dict[str, Any] = {}
     for name, ps in params.items():
-        entry: dict[str, Any] = {"kind": _KINDS[name], "topic": _TOPICS[name]}
+        entry: dict[str, Any] = {"kind": _KINDS[name].value, "topic": _TOPICS[name]}
         if name in _FIELDS:
             entry["fields"] = dict(_FIELDS[name])
-        estimated = [p for p in ps if p in _ESTIMATE[name]]
+        estimate = default_estimate(_KINDS[name], known=_KNOWN.get(name, ()))
+        estimated = [p for p in ps if p in estimate]
         init = {p: _offset(ps[p][0], rel, first=k) for k, p in enumerate(estimated)}
         fixed = {p: np.asarray(v, float).tolist() for p, (v, _) in ps.items()
-                 if p not in _ESTIMATE[name] and p != "rotation_rpy"}
+                 if p not in estimate and p != "rotation_rpy"}
         if name == "imu":
             entry["position"] = list(opts.imu_position)
             entry["rotation_rpy"] = list(opts.imu_rotation_rpy)
@@ -643,7 +639,7 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
             entry["rotation_rpy"] = list(opts.mag_rotation_rpy)
         entry["noise"] = noise[name]
         entry["params"] = {**init, **fixed}
-        entry["estimate"] = list(_ESTIMATE[name])
+        entry["estimate"] = list(estimate)
         sensors[name] = entry
     return {"datum": {"lat": lat, "lon": lon, "alt": alt}, "keyframe_rate": 10.0,
             "sensors": sensors}

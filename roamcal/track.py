@@ -31,7 +31,14 @@ from roamcal import graph as gr
 from roamcal import init as initmod
 from roamcal import report as rp
 from roamcal import solve as sv
-from roamcal.config import Config, Datum, load_config
+from roamcal.config import (
+    Config,
+    calibration_datum,
+    load_calibration,
+    load_config,
+    merge_calibration,
+    sensor_entries,
+)
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
 from roamcal.models import factors as fx
@@ -168,7 +175,7 @@ def check_match(config: Config, doc: dict[str, Any], where: str, refine: bool = 
     parameters) that the calibration lacks, or one whose kind differs, is an error naming it.
     With ``refine`` a new sensor is allowed: it starts from the config's values.
     """
-    cal = {n: e for n, e in doc.get("sensors", {}).items() if isinstance(e, dict)}
+    cal = sensor_entries(doc)
     shared = [n for n in config.sensors if n in cal]
     if not shared:
         raise TrackError(
@@ -203,18 +210,14 @@ def tracking_config(config: Config, calibration: dict[str, Any] | str | Path, *,
 
     Returns the config and the calibration entries it skipped (``sensor.param``).
     """
-    from roamcal.report.calibration import load_calibration, merge_calibration
-
     doc = calibration if isinstance(calibration, dict) else load_calibration(calibration)
     if where is None:
         where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
     check_match(config, doc, where, refine)
     merged, skipped = merge_calibration(config, doc)
-    datum = doc.get("datum")
-    if merged.datum is None and isinstance(datum, dict) and \
-            all(isinstance(datum.get(k), int | float) for k in ("lat", "lon", "alt")):
-        merged = replace(merged, datum=Datum(float(datum["lat"]), float(datum["lon"]),
-                                             float(datum["alt"])))
+    datum = calibration_datum(doc)
+    if merged.datum is None and datum is not None:
+        merged = replace(merged, datum=datum)
     if refine:
         return merged, skipped
     sensors = {}
@@ -844,7 +847,6 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
     """Read the logs, apply the calibration, track, and write the outputs if ``out_dir``."""
     from roamcal.errors import LogReadError
     from roamcal.io import load_stream
-    from roamcal.report.calibration import load_calibration
 
     if not logs:
         raise RoamcalError("no log given")

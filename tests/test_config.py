@@ -9,8 +9,21 @@ from pathlib import Path
 import pytest
 import yaml
 
-from roamcal.config import dump_config, load_config, parse_config
+from roamcal.config import (
+    Datum,
+    calibration_datum,
+    closest,
+    default_estimate,
+    did_you_mean,
+    dump_config,
+    load_calibration,
+    load_config,
+    merge_calibration,
+    parse_config,
+    sensor_entries,
+)
 from roamcal.errors import ConfigError
+from roamcal.models import SPECS
 from roamcal.stream import SensorKind
 
 GOOD = """\
@@ -248,3 +261,77 @@ def test_config_reference_matches_the_code() -> None:
     assert gen.updated(text) == text, "run: python docs/gen_config_doc.py"
     for kind in SensorKind:
         assert f"### `{kind.value}`" in text
+
+
+def test_importing_the_config_loads_neither_gtsam_nor_pandas() -> None:
+    """The config and the model specs it validates against load fast: no GTSAM, no pandas.
+
+    roamcal.models must reach SensorKind through roamcal.kinds, not roamcal.stream (pandas),
+    and import gtsam only inside the functions that build factors.
+    """
+    code = ("import sys, roamcal.config\n"
+            "print(' '.join(m for m in ('gtsam', 'pandas') if m in sys.modules))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, check=True)
+    assert proc.stdout.split() == [], f"importing roamcal.config loads {proc.stdout.strip()}"
+
+
+def test_did_you_mean_suggests_only_a_close_name() -> None:
+    assert did_you_mean("lever_arn", ("lever_arm", "position")) == " (did you mean 'lever_arm'?)"
+    assert did_you_mean("xyz", ("lever_arm", "position")) == ""
+    assert closest("Gyro Y (deg/s)", ["Gyroscope Y (deg/s)", "Time (s)"]) == "Gyroscope Y (deg/s)"
+
+
+def test_default_estimate_is_one_table() -> None:
+    assert default_estimate(SensorKind.IMU) == ("gyro_bias", "accel_bias")
+    assert default_estimate(SensorKind.IMU, attitude_only=True)[-1] == "gyro_scale"
+    assert "field" in default_estimate(SensorKind.MAGNETOMETER)
+    assert default_estimate(SensorKind.MAGNETOMETER, known=("field",)) == ("hard_iron",
+                                                                           "soft_iron")
+    for kind in SensorKind:  # every default names a parameter of its kind
+        assert set(default_estimate(kind, attitude_only=True)) <= set(SPECS[kind].param_names)
+
+
+CALIBRATION = {"datum": {"lat": 45.0, "lon": 9.0, "alt": 100.0},
+               "sensors": {"wheels": {"kind": "ackermann",
+                                      "k_speed": {"value": 0.06, "sigma": 1e-4,
+                                                  "estimated": True},
+                                      "wheelbase": {"value": 1.3, "sigma": None,
+                                                    "estimated": False}},
+                           "gone": {"kind": "imu", "gyro_bias": {"value": [0, 0, 0]}}}}
+
+
+@pytest.mark.parametrize(("text", "what", "message"), [
+    (None, "calibration", "no such calibration file"),
+    ("sensors: [a\n", "calibration", "not valid YAML at line 2"),
+    ("- 1\n- 2\n", "calibration", "sensors: not a calibration file: expected a top-level "
+                                  "'sensors:' mapping"),
+    (b"\xff\xfe\xfa", "reference calibration", "not valid YAML"),
+    (None, "reference calibration", "no such reference calibration file"),
+])
+def test_calibration_reader_names_the_file(tmp_path: Path, text: str | bytes | None, what: str,
+                                           message: str) -> None:
+    path = tmp_path / "cal.yaml"
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    elif text is not None:
+        path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_calibration(path, what=what)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: ") and message in msg and "\n" not in msg
+
+
+def test_merge_takes_values_and_the_datum_is_read(tmp_path: Path) -> None:
+    path = tmp_path / "calibration.yaml"
+    path.write_text(yaml.safe_dump(CALIBRATION))
+    cfg = parse_config({"sensors": {"wheels": {"kind": "ackermann", "topic": "/w"}}})
+    merged, skipped = merge_calibration(cfg, path)
+    assert merged.sensors["wheels"].param("k_speed") == pytest.approx(0.06)
+    assert merged.sensors["wheels"].param("wheelbase") == pytest.approx(1.3)
+    assert skipped == ["gone.gyro_bias"]
+    only, _ = merge_calibration(cfg, load_calibration(path), estimated_only=True)
+    assert only.sensors["wheels"].param("wheelbase") == cfg.sensors["wheels"].param("wheelbase")
+    assert calibration_datum(CALIBRATION) == Datum(45.0, 9.0, 100.0)
+    assert calibration_datum({"datum": None, "sensors": {}}) is None
+    assert set(sensor_entries(CALIBRATION)) == {"wheels", "gone"}

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from roamcal.config import Datum, load_config, parse_config
+from roamcal.config import Datum, load_calibration, load_config, merge_calibration, parse_config
 from roamcal.errors import ConfigError
 from roamcal.report import OUTPUT_FILES, write_outputs
 from roamcal.report import calibration as cal
@@ -123,7 +123,7 @@ def test_calibration_yaml_schema(tmp_path: Path) -> None:
 def test_calibration_round_trips_into_a_config(tmp_path: Path) -> None:
     config = parse_config(CONFIG_DOC)
     path = cal.write_calibration(tmp_path / "calibration.yaml", _solution(), config=config)
-    merged, skipped = cal.merge_calibration(config, path)
+    merged, skipped = merge_calibration(config, path)
     assert merged.sensors["imu"].param("gyro_bias") == [1e-3, -2e-3, 5e-4]
     assert np.allclose(merged.sensors["mag"].param("soft_iron"),
                        _solution().param("mag", "soft_iron").value)
@@ -145,10 +145,10 @@ def test_merge_rejects_a_malformed_calibration(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("sensors:\n  imu:\n    gyro_bias: {value: [1, 2]}\n")
     with pytest.raises(ConfigError, match=r"sensors\.imu\.gyro_bias"):
-        cal.merge_calibration(config, bad)
+        merge_calibration(config, bad)
     (tmp_path / "not.yaml").write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="not a calibration file"):
-        cal.load_calibration(tmp_path / "not.yaml")
+        load_calibration(tmp_path / "not.yaml")
 
 
 def test_write_outputs_writes_all_four_atomically(tmp_path: Path) -> None:

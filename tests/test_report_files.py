@@ -19,9 +19,8 @@ import pytest
 import yaml
 
 from roamcal import pipeline, sim
-from roamcal.config import Config, load_config
+from roamcal.config import Config, load_config, merge_calibration
 from roamcal.report import OUTPUT_FILES, write_outputs
-from roamcal.report.calibration import merge_calibration
 from roamcal.report.residuals import noise_hint, stat_rows
 from roamcal.report.residuals_csv import RESIDUALS_CSV_COLUMNS, read_residuals_csv
 from roamcal.report.trajectory import read_trajectory

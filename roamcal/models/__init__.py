@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from roamcal.kinds import SensorKind
 from roamcal.models import ackermann, diff_drive, gnss, imu, magnetometer, odometry, pose
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
-from roamcal.stream import SensorKind
 
 SPECS: dict[SensorKind, ModelSpec] = {
     SensorKind.IMU: imu.SPEC,

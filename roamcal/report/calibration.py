@@ -1,4 +1,4 @@
-"""calibration.yaml: the calibration a run produced, and reading one back into a config.
+"""calibration.yaml: the calibration a run produced, as a document and as a file.
 
 Schema (a public contract)::
 
@@ -17,15 +17,14 @@ Schema (a public contract)::
     extras: {...}          # pipeline-specific numbers, e.g. the field-norm spread
 
 ``value`` and ``sigma`` have the parameter's shape (numbers, lists, nested rows for matrices);
-``sigma`` is null for a fixed parameter. :func:`merge_calibration` puts a file's values into a
-config as initial values (``--calibration``, chaining runs).
+``sigma`` is null for a fixed parameter. Reading the file back into a config
+(``--calibration``, chaining runs) is :mod:`roamcal.config.calibration_file`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -35,9 +34,7 @@ import yaml
 
 from roamcal import __version__
 from roamcal.config import Config
-from roamcal.errors import ConfigError
 from roamcal.fsutil import atomic_write_text, content_digest
-from roamcal.models import SPECS
 from roamcal.solution import ParamEstimate, Solution
 from roamcal.stream import MeasurementStream
 
@@ -148,60 +145,6 @@ def write_calibration(path: str | Path, solution: Solution, **kwargs: Any) -> Pa
     """Write calibration.yaml atomically; return its path."""
     atomic_write_text(path, calibration_yaml(solution, **kwargs))
     return Path(path)
-
-
-def load_calibration(path: str | Path) -> dict[str, Any]:
-    """Read a calibration.yaml (ConfigError naming the file if it is not one)."""
-    p = Path(path)
-    try:
-        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(str(p), "", f"cannot read the calibration ({err.strerror})") from None
-    except yaml.YAMLError as err:
-        raise ConfigError(str(p), "", f"not valid YAML ({str(err).splitlines()[0]})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict):
-        raise ConfigError(str(p), "sensors", "not a calibration file: expected a top-level "
-                                             "'sensors:' mapping (calibration.yaml schema)")
-    return doc
-
-
-def merge_calibration(config: Config, calibration: dict[str, Any] | str | Path,
-                      *, estimated_only: bool = False) -> tuple[Config, list[str]]:
-    """Return the config with a calibration's values as initial ``params``, and what was skipped.
-
-    Sensors the config does not name and parameters its kind does not know are skipped (listed
-    as ``sensor.param``); with ``estimated_only`` fixed parameters keep the config's values.
-    """
-    doc = calibration if isinstance(calibration, dict) else load_calibration(calibration)
-    where = "<calibration>" if isinstance(calibration, dict) else str(calibration)
-    sensors = dict(config.sensors)
-    skipped: list[str] = []
-    for name, entries in doc["sensors"].items():
-        if not isinstance(entries, dict):
-            continue
-        params = {k: v for k, v in entries.items() if isinstance(v, dict)}
-        if name not in sensors:
-            skipped.extend(f"{name}.{k}" for k in params)
-            continue
-        sc = sensors[name]
-        spec = SPECS[sc.kind]
-        new = dict(sc.params)
-        for pname, entry in params.items():
-            if pname not in spec.param_names or "value" not in entry or entry["value"] is None:
-                skipped.append(f"{name}.{pname}")
-                continue
-            if estimated_only and not entry.get("estimated", True):
-                continue
-            try:
-                arr = spec.param(pname).as_array(entry["value"])
-            except (ValueError, TypeError) as err:
-                raise ConfigError(where, f"sensors.{name}.{pname}.value", str(err)) from None
-            if not np.all(np.isfinite(arr)):
-                raise ConfigError(where, f"sensors.{name}.{pname}.value",
-                                  "expected finite numbers")
-            new[pname] = arr.tolist()
-        sensors[name] = replace(sc, params=new)
-    return replace(config, sensors=sensors), skipped
 
 
 def _fmt(value: Any, sigma: Any) -> str:

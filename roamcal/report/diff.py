@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from roamcal.report.calibration import load_calibration
+from roamcal.config.calibration_file import load_calibration, sensor_entries
 
 #: |Δ/σ| above this is flagged as a real difference.
 FLAG_SIGMAS = 3.0
@@ -78,9 +78,7 @@ def _array(x: Any) -> np.ndarray | None:
 
 def _params(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
     out = {}
-    for sensor, entries in doc["sensors"].items():
-        if not isinstance(entries, dict):
-            continue
+    for sensor, entries in sensor_entries(doc).items():
         for name, entry in entries.items():
             if isinstance(entry, dict) and "value" in entry:
                 out[f"{sensor}.{name}"] = entry

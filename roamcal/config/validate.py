@@ -1,4 +1,4 @@
-"""The YAML config: sensors, their sources, noise, initial parameters and what to estimate.
+"""YAML to a validated :class:`~roamcal.config.schema.Config`, and back.
 
 The schema is a public contract (see README "Config"). :func:`load_config` validates it up front
 and raises :class:`~roamcal.errors.ConfigError` naming the file, the key path and what was
@@ -7,17 +7,19 @@ expected, so a wrong key never surfaces later as a traceback.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from roamcal.config.schema import Config, Datum, SensorConfig, SolverConfig
 from roamcal.errors import ConfigError
+from roamcal.kinds import KIND_COLUMNS, SensorKind
 from roamcal.models import SPECS
-from roamcal.stream import KIND_COLUMNS, SensorKind
 from roamcal.units import UNIT_TABLES
 
 TOP_KEYS = ("datum", "keyframe_rate", "sensors", "solver")
@@ -27,124 +29,20 @@ SENSOR_KEYS = (
 )
 SOLVER_KEYS = ("max_iterations", "relative_tolerance", "verbose")
 ROBUST_KERNELS = ("none", "huber", "cauchy")
+#: How alike a misspelt name and an option must be (difflib ratio) to be suggested.
+CLOSE_MATCH = 0.6
 
 
-@dataclass(frozen=True)
-class Datum:
-    """Origin of the local ENU world frame (degrees, degrees, metres above the ellipsoid)."""
-
-    lat: float
-    lon: float
-    alt: float
+def closest(word: str, options: Iterable[str]) -> str | None:
+    """Return the option nearest to a misspelt name, or None when none is close enough."""
+    match = difflib.get_close_matches(word, list(options), n=1, cutoff=CLOSE_MATCH)
+    return match[0] if match else None
 
 
-@dataclass(frozen=True)
-class SensorConfig:
-    """One sensor's entry of the config, validated; defaults filled in by :func:`load_config`."""
-
-    name: str
-    kind: SensorKind
-    topic: str | None = None
-    file: str | None = None
-    columns: dict[str, str] = field(default_factory=dict)
-    units: dict[str, str] = field(default_factory=dict)
-    fields: dict[str, str] = field(default_factory=dict)
-    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    noise: dict[str, float] = field(default_factory=dict)
-    params: dict[str, Any] = field(default_factory=dict)
-    estimate: tuple[str, ...] = ()
-    stamp: str = "header"  # header | log: which time to use for ROS messages
-    robust: str = "none"  # none | huber | cauchy
-    delimiter: str | None = None  # CSV: "," or "whitespace"; None = sniff
-    msgtype: str | None = None  # expected message type of the topic, if the user names one
-
-    def param(self, name: str) -> Any:
-        """Return a parameter's initial value (config ``params:`` or the kind's default)."""
-        if name in self.params:
-            return self.params[name]
-        return SPECS[self.kind].param(name).default
-
-    @property
-    def source_label(self) -> str:
-        """Topic or file, for messages."""
-        return self.topic or self.file or self.name
-
-    @property
-    def field_unset(self) -> bool:
-        """True for a magnetometer whose field is neither estimated nor given (params.field).
-
-        An all-zero params.field counts as not given: no real field is zero.
-        """
-        return (self.kind == SensorKind.MAGNETOMETER and "field" not in self.estimate
-                and not np.any(np.asarray(self.params.get("field", 0.0), float)))
-
-    @property
-    def effective_estimate(self) -> tuple[str, ...]:
-        """What the graphs estimate: ``estimate:``, plus a magnetometer field that is unset.
-
-        No graph holds a value guessed from the data fixed; see :func:`field_note`.
-        """
-        return (*self.estimate, "field") if self.field_unset else self.estimate
-
-    def field_note(self) -> str:
-        """The note a graph adds when it estimates an unset magnetometer field."""
-        return (f"{self.name}.field: estimated although estimate: does not list it, because "
-                f"params.field does not give it (a guessed field held fixed biases hard iron "
-                f"and the lever arm); set params.field [E, N, U] to hold it fixed")
-
-
-@dataclass(frozen=True)
-class SolverConfig:
-    """Settings of the batch solve."""
-
-    max_iterations: int = 100
-    relative_tolerance: float = 1e-6
-    verbose: bool = False
-
-
-@dataclass(frozen=True)
-class Config:
-    """A whole validated config; ``datum`` None means ``auto`` (first GNSS fix)."""
-
-    sensors: dict[str, SensorConfig]
-    datum: Datum | None = None
-    keyframe_rate: float = 10.0
-    solver: SolverConfig = field(default_factory=SolverConfig)
-    path: str = "<config>"
-    sha256: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return the effective config (defaults filled in) in the file schema."""
-        out: dict[str, Any] = {
-            "datum": "auto" if self.datum is None else self.datum.__dict__.copy(),
-            "keyframe_rate": self.keyframe_rate,
-            "solver": self.solver.__dict__.copy(),
-            "sensors": {},
-        }
-        for name, s in self.sensors.items():
-            spec = SPECS[s.kind]
-            entry: dict[str, Any] = {"kind": s.kind.value}
-            for key in ("topic", "file", "msgtype"):
-                if getattr(s, key) is not None:
-                    entry[key] = getattr(s, key)
-            for key in ("columns", "units", "fields"):
-                if getattr(s, key):
-                    entry[key] = dict(getattr(s, key))
-            entry["position"] = list(s.position)
-            entry["rotation_rpy"] = list(s.rotation_rpy)
-            entry["noise"] = {**spec.noise_defaults, **s.noise}
-            entry["params"] = {p.name: _plain(s.param(p.name)) for p in spec.params}
-            entry["estimate"] = list(s.estimate)
-            entry["stamp"] = s.stamp
-            entry["robust"] = s.robust
-            out["sensors"][name] = entry
-        return out
-
-
-def _plain(value: Any) -> Any:
-    """Turn numpy values into plain lists/floats for YAML."""
-    return np.asarray(value, dtype=float).tolist()
+def did_you_mean(word: str, options: Iterable[str]) -> str:
+    """Return ``" (did you mean 'X'?)"`` for the nearest option, or ``""``."""
+    match = closest(word, options)
+    return f" (did you mean {match!r}?)" if match is not None else ""
 
 
 class _Checker:
@@ -188,17 +86,9 @@ class _Checker:
     def unknown_keys(self, given: dict[str, Any], allowed: tuple[str, ...], key: str) -> None:
         for k in given:
             if k not in allowed:
-                hint = _closest(k, allowed)
+                hint = did_you_mean(k, allowed)
                 where = f"{key}.{k}" if key else k
                 raise self.fail(where, f"unknown key{hint}; expected one of {', '.join(allowed)}")
-
-
-def _closest(word: str, options: tuple[str, ...] | list[str]) -> str:
-    """Return ' (did you mean X?)' for the nearest option, or ''."""
-    import difflib
-
-    match = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {match[0]!r}?)" if match else ""
 
 
 def parse_config(doc: Any, path: str = "<config>", sha256: str = "") -> Config:
@@ -256,8 +146,9 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
         kind = SensorKind(s["kind"])
     except ValueError:
         kinds = tuple(k.value for k in SensorKind)
-        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{_closest(str(s['kind']), kinds)};"
-                                    f" expected one of {', '.join(kinds)}") from None
+        hint = did_you_mean(str(s["kind"]), kinds)
+        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{hint}; "
+                                    f"expected one of {', '.join(kinds)}") from None
     spec = SPECS[kind]
     cols = KIND_COLUMNS[kind]
 
@@ -289,7 +180,7 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     for k, v in units.items():
         table = UNIT_TABLES[k]
         if v not in table:
-            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{_closest(v, list(table))}; "
+            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{did_you_mean(v, list(table))}; "
                                              f"expected one of {', '.join(table)}")
 
     noise = c.mapping(s.get("noise"), f"{key}.noise")
@@ -325,8 +216,8 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
             raise c.fail(f"{key}.estimate[{i}]", f"{p!r} is listed twice; list each parameter once")
         if p not in spec.param_names:
             names = ", ".join(spec.param_names) or "(none: this kind has no parameters)"
-            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}"
-                                                 f"{_closest(str(p), spec.param_names)} for kind "
+            hint = did_you_mean(str(p), spec.param_names)
+            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}{hint} for kind "
                                                  f"{kind.value}; expected one of {names}")
 
     position = c.vector3(s["position"], f"{key}.position") if "position" in s else (0.0, 0.0, 0.0)
@@ -364,14 +255,18 @@ def load_config(path: str | Path) -> Config:
         text = p.read_bytes()
     except OSError as err:
         raise ConfigError(str(p), "", f"cannot read the config ({err.strerror})") from None
+    return parse_config(parse_yaml(text, str(p)), str(p), hashlib.sha256(text).hexdigest())
+
+
+def parse_yaml(text: bytes, path: str) -> Any:
+    """Parse a YAML file's bytes (ConfigError naming the file, line and column if malformed)."""
     try:
-        doc = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-        raise ConfigError(str(p), "", f"not valid YAML{where}: {problem}") from None
-    return parse_config(doc, str(p), hashlib.sha256(text).hexdigest())
+        raise ConfigError(path, "", f"not valid YAML{where}: {problem}") from None
 
 
 def dump_config(config: Config) -> str:
