@@ -17,7 +17,6 @@ what ``roamcal simulate`` writes) or, failing that, obvious aliases (``Time``, `
 from __future__ import annotations
 
 import csv as _csv
-import difflib
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from roamcal import units as U
-from roamcal.config import Config, SensorConfig
+from roamcal.config import Config, SensorConfig, closest
 from roamcal.errors import ConfigError
 from roamcal.io.errors import CsvReadError
 from roamcal.models import SPECS
@@ -275,11 +274,6 @@ def _guess_columns(kind: SensorKind, header: Sequence[str]) -> dict[str, str] | 
     return out
 
 
-def _closest(word: str, options: Sequence[str]) -> str:
-    match = difflib.get_close_matches(word, list(options), n=1, cutoff=0.4)
-    return f" (closest: {match[0]!r})" if match else ""
-
-
 def _plan(path: Path, layout: Layout, s: SensorConfig, config: Config) -> Plan:
     """Resolve one configured sensor's columns and units against the file's header."""
     key = f"sensors.{s.name}"
@@ -289,10 +283,11 @@ def _plan(path: Path, layout: Layout, s: SensorConfig, config: Config) -> Plan:
         columns = dict(s.columns)
         for col, h in columns.items():
             if h not in header:
-                free = [n for n in header if n not in columns.values()]
+                near = closest(h, [n for n in header if n not in columns.values()])
+                hint = "" if near is None else f" (closest: {near!r})"
                 raise CsvReadError(
                     str(path), f"column {h!r} ({key}.columns.{col} in {config.path}) is not in "
-                               f"the header{_closest(h, free)}; the header has: "
+                               f"the header{hint}; the header has: "
                                f"{', '.join(map(repr, header))} (separator {layout.sep_label})")
         groups = KIND_COLUMNS[s.kind].required
         if not any(set(g) <= set(columns) for g in groups):
