@@ -52,9 +52,11 @@ class _Checker:
         self.path = path
 
     def fail(self, key: str, message: str) -> ConfigError:
+        """Return the error naming this file and ``key``."""
         return ConfigError(self.path, key, message)
 
     def mapping(self, value: Any, key: str) -> dict[str, Any]:
+        """Return a mapping with string keys (None counts as empty)."""
         if value is None:
             return {}
         if not isinstance(value, dict):
@@ -65,6 +67,7 @@ class _Checker:
         return value
 
     def number(self, value: Any, key: str, positive: bool = False) -> float:
+        """Return a finite number (a bool is not one), positive if asked."""
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(key, f"expected a number, got {value!r}")
         if not np.isfinite(value) or (positive and value <= 0):
@@ -73,17 +76,24 @@ class _Checker:
         return float(value)
 
     def vector3(self, value: Any, key: str) -> tuple[float, float, float]:
+        """Return a list of three numbers as a tuple."""
         if not isinstance(value, list | tuple) or len(value) != 3:
             raise self.fail(key, f"expected a list of 3 numbers [x, y, z], got {value!r}")
         x, y, z = (self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
         return (x, y, z)
 
     def string(self, value: Any, key: str) -> str:
+        """Return a non-empty string."""
         if not isinstance(value, str) or not value:
             raise self.fail(key, f"expected a non-empty string, got {value!r}")
         return value
 
+    def strings(self, value: Any, key: str) -> dict[str, str]:
+        """Return a mapping of names to non-empty strings."""
+        return {k: self.string(v, f"{key}.{k}") for k, v in self.mapping(value, key).items()}
+
     def unknown_keys(self, given: dict[str, Any], allowed: tuple[str, ...], key: str) -> None:
+        """Refuse the first key not in ``allowed``, suggesting the nearest one."""
         for k in given:
             if k not in allowed:
                 hint = did_you_mean(k, allowed)
@@ -96,137 +106,76 @@ def parse_config(doc: Any, path: str = "<config>", sha256: str = "") -> Config:
     c = _Checker(path)
     top = c.mapping(doc, "")
     c.unknown_keys(top, TOP_KEYS, "")
-
-    datum_raw = top.get("datum", "auto")
-    datum: Datum | None = None
-    if datum_raw != "auto":
-        d = c.mapping(datum_raw, "datum")
-        if set(d) != {"lat", "lon", "alt"}:
-            raise c.fail("datum", f"expected 'auto' or {{lat, lon, alt}}, got {datum_raw!r}")
-        datum = Datum(*(c.number(d[k], f"datum.{k}") for k in ("lat", "lon", "alt")))
-        if not -90 <= datum.lat <= 90 or not -180 <= datum.lon <= 360:
-            raise c.fail("datum", f"lat must be in [-90, 90] and lon in [-180, 360] degrees, "
-                                  f"got {datum.lat}, {datum.lon}")
-
+    datum = _datum(c, top.get("datum", "auto"))
     rate = c.number(top.get("keyframe_rate", 10.0), "keyframe_rate", positive=True)
-
-    solver_raw = c.mapping(top.get("solver"), "solver")
-    c.unknown_keys(solver_raw, SOLVER_KEYS, "solver")
-    max_it = solver_raw.get("max_iterations", 100)
-    if isinstance(max_it, float) and not max_it.is_integer():
-        raise c.fail("solver.max_iterations",
-                     f"expected a whole number, got {solver_raw['max_iterations']!r}")
-    if not isinstance(solver_raw.get("verbose", False), bool):
-        raise c.fail("solver.verbose", f"expected true or false, got {solver_raw['verbose']!r}")
-    solver = SolverConfig(
-        max_iterations=int(c.number(solver_raw.get("max_iterations", 100),
-                                    "solver.max_iterations", positive=True)),
-        relative_tolerance=c.number(solver_raw.get("relative_tolerance", 1e-6),
-                                    "solver.relative_tolerance", positive=True),
-        verbose=bool(solver_raw.get("verbose", False)),
-    )
-
+    solver = _solver(c, c.mapping(top.get("solver"), "solver"))
     sensors_raw = c.mapping(top.get("sensors"), "sensors")
     if not sensors_raw:
         raise c.fail("sensors", "expected at least one sensor (a mapping of name: {kind: ...})")
-    sensors = {name: _parse_sensor(c, name, raw) for name, raw in sensors_raw.items()}
+    sensors = {name: _sensor(c, name, raw) for name, raw in sensors_raw.items()}
     return Config(sensors=sensors, datum=datum, keyframe_rate=rate, solver=solver,
                   path=path, sha256=sha256)
 
 
-def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
+def _datum(c: _Checker, raw: Any) -> Datum | None:
+    """Validate ``datum:`` (``auto`` is None: the first GNSS fix)."""
+    if raw == "auto":
+        return None
+    d = c.mapping(raw, "datum")
+    if set(d) != {"lat", "lon", "alt"}:
+        raise c.fail("datum", f"expected 'auto' or {{lat, lon, alt}}, got {raw!r}")
+    datum = Datum(*(c.number(d[k], f"datum.{k}") for k in ("lat", "lon", "alt")))
+    if not -90 <= datum.lat <= 90 or not -180 <= datum.lon <= 360:
+        raise c.fail("datum", f"lat must be in [-90, 90] and lon in [-180, 360] degrees, "
+                              f"got {datum.lat}, {datum.lon}")
+    return datum
+
+
+def _solver(c: _Checker, raw: dict[str, Any]) -> SolverConfig:
+    """Validate ``solver:``."""
+    c.unknown_keys(raw, SOLVER_KEYS, "solver")
+    max_it = raw.get("max_iterations", 100)
+    if isinstance(max_it, float) and not max_it.is_integer():
+        raise c.fail("solver.max_iterations", f"expected a whole number, got {max_it!r}")
+    if not isinstance(raw.get("verbose", False), bool):
+        raise c.fail("solver.verbose", f"expected true or false, got {raw['verbose']!r}")
+    return SolverConfig(
+        max_iterations=int(c.number(max_it, "solver.max_iterations", positive=True)),
+        relative_tolerance=c.number(raw.get("relative_tolerance", 1e-6),
+                                    "solver.relative_tolerance", positive=True),
+        verbose=bool(raw.get("verbose", False)),
+    )
+
+
+def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     """Validate one entry of ``sensors:``."""
     key = f"sensors.{name}"
     s = c.mapping(raw, key)
     c.unknown_keys(s, SENSOR_KEYS, key)
-    if "kind" not in s:
-        raise c.fail(f"{key}.kind",
-                     f"missing; expected one of {', '.join(k.value for k in SensorKind)}")
-    try:
-        kind = SensorKind(s["kind"])
-    except ValueError:
-        kinds = tuple(k.value for k in SensorKind)
-        hint = did_you_mean(str(s["kind"]), kinds)
-        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{hint}; "
-                                    f"expected one of {', '.join(kinds)}") from None
-    spec = SPECS[kind]
-    cols = KIND_COLUMNS[kind]
+    kind = _kind(c, s, key)
+    spec, cols = SPECS[kind], KIND_COLUMNS[kind]
 
     topic = c.string(s["topic"], f"{key}.topic") if "topic" in s else None
     file = c.string(s["file"], f"{key}.file") if "file" in s else None
     if topic and file:
         raise c.fail(key, "give either topic: (a bag/MCAP source) or file: (a CSV), not both")
-
-    column_keys = ("t", *cols.all_values, *cols.variances)
-    columns = {k: c.string(v, f"{key}.columns.{k}")
-               for k, v in c.mapping(s.get("columns"), f"{key}.columns").items()}
-    c.unknown_keys(columns, column_keys, f"{key}.columns")
-    if columns and not any(all(k in columns for k in g) for g in cols.required):
-        want = " or ".join(", ".join(g) for g in cols.required)
-        missing = [k for k in cols.required[0] if k not in columns]
-        raise c.fail(f"{key}.columns", f"maps no complete column set for kind {kind.value} "
-                                       f"(missing {', '.join(missing)}); expected t and {want}")
-    if file and columns and "t" not in columns:
-        raise c.fail(f"{key}.columns.t", "missing; name the CSV column that holds the time")
-
-    fields = {k: c.string(v, f"{key}.fields.{k}")
-              for k, v in c.mapping(s.get("fields"), f"{key}.fields").items()}
+    columns = _columns(c, s.get("columns"), key, kind, csv=bool(file))
+    fields = c.strings(s.get("fields"), f"{key}.fields")
     c.unknown_keys(fields, cols.all_values + cols.variances, f"{key}.fields")
-
-    unit_keys = (*spec.unit_keys, "t") if file else spec.unit_keys
-    units = {k: c.string(v, f"{key}.units.{k}")
-             for k, v in c.mapping(s.get("units"), f"{key}.units").items()}
-    c.unknown_keys(units, unit_keys, f"{key}.units")
-    for k, v in units.items():
-        table = UNIT_TABLES[k]
-        if v not in table:
-            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{did_you_mean(v, list(table))}; "
-                                             f"expected one of {', '.join(table)}")
-
+    units = _units(c, s.get("units"), key, (*spec.unit_keys, "t") if file else spec.unit_keys)
     noise = c.mapping(s.get("noise"), f"{key}.noise")
     c.unknown_keys(noise, tuple(n.name for n in spec.noise), f"{key}.noise")
     noise_f = {k: c.number(v, f"{key}.noise.{k}", positive=True) for k, v in noise.items()}
-
-    params = c.mapping(s.get("params"), f"{key}.params")
-    c.unknown_keys(params, spec.param_names, f"{key}.params")
-    params_v: dict[str, Any] = {}
-    for pname, value in params.items():
-        pkey = f"{key}.params.{pname}"
-        if isinstance(value, dict):  # a calibration.yaml entry {value: ..., sigma: ...}
-            if "value" not in value:
-                raise c.fail(pkey, "expected a value, or a mapping with a 'value' key")
-            value = value["value"]
-        try:
-            arr = spec.param(pname).as_array(value)
-        except (ValueError, TypeError) as err:
-            shape = spec.param(pname).shape
-            want = ("a number" if shape == () else "a 3x3 matrix as nested rows"
-                    if shape == (3, 3) else f"a list of {shape[0]} numbers")
-            msg = str(err) if str(err).startswith("expected") else f"expected {want}, got {value!r}"
-            raise c.fail(pkey, msg) from None
-        if not np.all(np.isfinite(arr)):
-            raise c.fail(pkey, f"expected finite numbers, got {value!r}")
-        params_v[pname] = arr.tolist()
-
-    est_raw = s.get("estimate", [])
-    if not isinstance(est_raw, list):
-        raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {est_raw!r}")
-    for i, p in enumerate(est_raw):
-        if p in est_raw[:i]:
-            raise c.fail(f"{key}.estimate[{i}]", f"{p!r} is listed twice; list each parameter once")
-        if p not in spec.param_names:
-            names = ", ".join(spec.param_names) or "(none: this kind has no parameters)"
-            hint = did_you_mean(str(p), spec.param_names)
-            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}{hint} for kind "
-                                                 f"{kind.value}; expected one of {names}")
+    params = _params(c, s.get("params"), key, kind)
+    estimate = _estimate(c, s.get("estimate", []), key, kind)
 
     position = c.vector3(s["position"], f"{key}.position") if "position" in s else (0.0, 0.0, 0.0)
     rotation = (c.vector3(s["rotation_rpy"], f"{key}.rotation_rpy")
                 if "rotation_rpy" in s else (0.0, 0.0, 0.0))
-    if kind == SensorKind.IMU and "rotation_rpy" not in params_v:
-        params_v["rotation_rpy"] = list(rotation)
-    if kind == SensorKind.GNSS and "lever_arm" not in params_v:
-        params_v["lever_arm"] = list(position)
+    if kind == SensorKind.IMU and "rotation_rpy" not in params:
+        params["rotation_rpy"] = list(rotation)
+    if kind == SensorKind.GNSS and "lever_arm" not in params:
+        params["lever_arm"] = list(position)
 
     stamp = s.get("stamp", "header")
     if stamp not in ("header", "log"):
@@ -243,9 +192,91 @@ def _parse_sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
 
     return SensorConfig(
         name=name, kind=kind, topic=topic, file=file, columns=columns, units=units, fields=fields,
-        position=position, rotation_rpy=rotation, noise=noise_f, params=params_v,
-        estimate=tuple(est_raw), stamp=stamp, robust=robust, delimiter=delimiter, msgtype=msgtype,
+        position=position, rotation_rpy=rotation, noise=noise_f, params=params,
+        estimate=estimate, stamp=stamp, robust=robust, delimiter=delimiter, msgtype=msgtype,
     )
+
+
+def _kind(c: _Checker, s: dict[str, Any], key: str) -> SensorKind:
+    """Validate a sensor's ``kind:``."""
+    kinds = tuple(k.value for k in SensorKind)
+    if "kind" not in s:
+        raise c.fail(f"{key}.kind", f"missing; expected one of {', '.join(kinds)}")
+    try:
+        return SensorKind(s["kind"])
+    except ValueError:
+        hint = did_you_mean(str(s["kind"]), kinds)
+        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{hint}; "
+                                    f"expected one of {', '.join(kinds)}") from None
+
+
+def _columns(c: _Checker, raw: Any, key: str, kind: SensorKind, *, csv: bool) -> dict[str, str]:
+    """Validate ``columns:``: stream column names to source columns, one complete set."""
+    cols = KIND_COLUMNS[kind]
+    columns = c.strings(raw, f"{key}.columns")
+    c.unknown_keys(columns, ("t", *cols.all_values, *cols.variances), f"{key}.columns")
+    if columns and not any(all(k in columns for k in g) for g in cols.required):
+        want = " or ".join(", ".join(g) for g in cols.required)
+        missing = [k for k in cols.required[0] if k not in columns]
+        raise c.fail(f"{key}.columns", f"maps no complete column set for kind {kind.value} "
+                                       f"(missing {', '.join(missing)}); expected t and {want}")
+    if csv and columns and "t" not in columns:
+        raise c.fail(f"{key}.columns.t", "missing; name the CSV column that holds the time")
+    return columns
+
+
+def _units(c: _Checker, raw: Any, key: str, allowed: tuple[str, ...]) -> dict[str, str]:
+    """Validate ``units:``: each key's unit must be one its table knows."""
+    units = c.strings(raw, f"{key}.units")
+    c.unknown_keys(units, allowed, f"{key}.units")
+    for k, v in units.items():
+        table = UNIT_TABLES[k]
+        if v not in table:
+            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{did_you_mean(v, table)}; "
+                                             f"expected one of {', '.join(table)}")
+    return units
+
+
+def _params(c: _Checker, raw: Any, key: str, kind: SensorKind) -> dict[str, Any]:
+    """Validate ``params:`` (a value, or a calibration.yaml entry ``{value: ..., sigma: ...}``)."""
+    spec = SPECS[kind]
+    params = c.mapping(raw, f"{key}.params")
+    c.unknown_keys(params, spec.param_names, f"{key}.params")
+    out: dict[str, Any] = {}
+    for pname, value in params.items():
+        pkey = f"{key}.params.{pname}"
+        if isinstance(value, dict):
+            if "value" not in value:
+                raise c.fail(pkey, "expected a value, or a mapping with a 'value' key")
+            value = value["value"]
+        try:
+            arr = spec.param(pname).as_array(value)
+        except (ValueError, TypeError) as err:
+            shape = spec.param(pname).shape
+            want = ("a number" if shape == () else "a 3x3 matrix as nested rows"
+                    if shape == (3, 3) else f"a list of {shape[0]} numbers")
+            msg = str(err) if str(err).startswith("expected") else f"expected {want}, got {value!r}"
+            raise c.fail(pkey, msg) from None
+        if not np.all(np.isfinite(arr)):
+            raise c.fail(pkey, f"expected finite numbers, got {value!r}")
+        out[pname] = arr.tolist()
+    return out
+
+
+def _estimate(c: _Checker, raw: Any, key: str, kind: SensorKind) -> tuple[str, ...]:
+    """Validate ``estimate:``: the kind's parameter names, each once."""
+    names = SPECS[kind].param_names
+    if not isinstance(raw, list):
+        raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {raw!r}")
+    for i, p in enumerate(raw):
+        if p in raw[:i]:
+            raise c.fail(f"{key}.estimate[{i}]", f"{p!r} is listed twice; list each parameter once")
+        if p not in names:
+            expected = ", ".join(names) or "(none: this kind has no parameters)"
+            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}"
+                                                 f"{did_you_mean(str(p), names)} for kind "
+                                                 f"{kind.value}; expected one of {expected}")
+    return tuple(raw)
 
 
 def load_config(path: str | Path) -> Config:
