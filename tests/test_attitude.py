@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import gtsam
@@ -12,6 +13,7 @@ from gtsam.symbol_shorthand import B, R, S
 
 from roamcal import attitude as att
 from roamcal import geometry as geo
+from roamcal.attitude import extract, initial, prepare, solve
 from roamcal.config import parse_config
 from roamcal.errors import SolveError
 from roamcal.models import magnetometer as mag
@@ -256,3 +258,111 @@ def test_gyro_scale_is_estimated_only_when_listed() -> None:
     assert p.estimated is False and p.sigma is None and np.allclose(p.value, held)
     free = att.calibrate_attitude(stream, parse_config({"sensors": {"imu": IMU}}))
     assert free.param("imu", "gyro_scale").estimated is True
+
+
+# --- the stages one by one -----------------------------------------------------------------
+
+DISTURBED = (25.0, 30.0)  # s: a magnet near the sensor in the stages' log
+
+
+def _quiet(stage: str, fraction: float | None) -> None:
+    """Progress hook that ignores every report."""
+
+
+@pytest.fixture(scope="module")
+def stages() -> tuple[prepare.Inputs, solve.StageOne, initial.MagStart, solve.PassState]:
+    """Prepare a 40 s disturbed log and run it up to the state before the first full pass."""
+    stream, _ = handheld_stream(duration=40.0, disturbance=DISTURBED)
+    inputs = prepare.prepare(stream, _config(), att.AttitudeOptions())
+    one = solve.stage_one(inputs, _quiet)
+    start = initial.start_mags(inputs.imu, inputs.mags, rotations=one.values,
+                               nominal=one.nominal, options=inputs.options)
+    return inputs, one, start, solve.first_state(inputs, one, start)
+
+
+def _snapshot(state: solve.PassState) -> tuple[np.ndarray, ...]:
+    """Return copies of what a later stage could change in a state."""
+    rots = np.array([state.values.atRot3(R(k)).matrix() for k in range(0, 400, 37)])
+    return (rots, np.array(state.nominal.biases), np.array(state.nominal.scale),
+            *(np.array(g.keep) for g in state.gates), np.array([g.sigma for g in state.gates]))
+
+
+def test_prepared_inputs_are_read_only_and_note_the_held_readings(stages) -> None:
+    inputs, _, _, _ = stages
+    m = inputs.mags[0]
+    assert len(m.z) == pytest.approx(4000 / 4, rel=0.01)  # sample and hold: fresh readings only
+    assert any("repeat the previous one" in n for n in inputs.notes)
+    for array in (inputs.imu.t, inputs.imu.gyro, inputs.imu.t_kf, m.z, m.t):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        inputs.imu.scale = np.ones(3)  # type: ignore[misc]
+    assert att.check_inputs(handheld_stream(duration=40.0, disturbance=DISTURBED)[0],
+                            _config()) == list(inputs.notes)
+
+
+def test_stage_one_gives_gyro_bias_and_tilt_before_any_magnetometer(stages) -> None:
+    _, one, start, _ = stages
+    truth = _truth()
+    assert np.all(np.abs(one.nominal.biases - truth["bias"]) < 1e-3)
+    assert one.scale_sigma is not None and np.all(one.scale_sigma < 0.05)
+    assert not one.values.exists(start.mags[0].params.hard_iron_key)
+    assert any("still periods" in n for n in one.notes)
+
+
+def test_initial_guess_is_the_better_of_config_and_ellipsoid_fit(stages) -> None:
+    _, _, start, _ = stages
+    truth = _truth()
+    guess = start.mags[0]
+    assert np.linalg.norm(guess.hard_iron - truth["s"]) < 2.0  # uT, from 0 configured
+    assert abs(guess.field[0]) < 0.01 * guess.field_norm  # the world turned: field points north
+    assert np.linalg.norm(guess.field) == pytest.approx(guess.field_norm)
+
+
+def test_first_gates_already_leave_the_magnet_out(stages) -> None:
+    inputs, _, _, state = stages
+    t = inputs.mags[0].t
+    keep = state.gates[0].keep
+    inside = (t >= DISTURBED[0]) & (t < DISTURBED[1])
+    assert (~keep[inside]).mean() > 0.9 and (~keep[~inside]).mean() < 0.02
+    assert state.built is None and state.passes == 0
+
+
+def test_full_pass_is_a_function_of_its_state_and_leaves_it_unchanged(stages) -> None:
+    inputs, _, start, state = stages
+    before = _snapshot(state)
+    first = solve.full_pass(inputs, start, state, _quiet)
+    again = solve.full_pass(inputs, start, state, _quiet)
+    for a, b in zip(before, _snapshot(state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_snapshot(first), _snapshot(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert first.passes == 1 and first.iterations > state.iterations
+    assert first.built is not None and first.built.graph.size() > 0
+
+
+def test_regating_loop_keeps_the_disturbed_stretch_out_and_settles(stages) -> None:
+    inputs, _, _, _ = stages
+    seen: list[str] = []
+    solved = solve.solve(inputs, lambda stage, fraction: seen.append(stage))
+    assert solved.settled and 1 <= solved.passes < inputs.options.max_passes
+    assert seen == ["gyro and gravity",
+                    *(f"full attitude graph, pass {n + 1}" for n in range(solved.passes))]
+    t = inputs.mags[0].t
+    keep = solved.gates[0].keep
+    inside = (t >= DISTURBED[0]) & (t < DISTURBED[1])
+    assert (~keep[inside]).mean() > 0.9 and (~keep[~inside]).mean() < 0.02
+    # the reading sigma is re-estimated from the residuals: the simulated noise is 0.3 uT
+    assert solved.gates[0].sigma == pytest.approx(0.3, rel=0.15)
+    sol = extract.extract(inputs, solved)
+    assert sol.residuals["mag"].table["outlier"].to_numpy().tolist() == (~keep).tolist()
+    assert np.array_equal(sol.param("imu", "gyro_scale").value, solved.nominal.scale)
+
+
+def test_no_passes_still_assesses_the_estimate_on_a_full_graph(stages) -> None:
+    inputs, _, _, _ = stages
+    solved = solve.solve(dataclasses.replace(
+        inputs, options=dataclasses.replace(inputs.options, max_passes=0)))
+    assert solved.passes == 0 and not solved.settled
+    assert solved.built.graph.size() > 0
+    assert solved.initial is solved.values  # nothing solved after the initial guess

@@ -21,11 +21,9 @@ and refresh ΔR; initial guesses from :mod:`~roamcal.attitude.initial`, factors 
 
 from __future__ import annotations
 
+from roamcal.attitude import extract, prepare, solve
 from roamcal.attitude.base import AttitudeError, AttitudeOptions, Progress
-from roamcal.attitude.extract import extract
 from roamcal.attitude.gyro import GyroPreint, add_gyro_factors, preintegrate
-from roamcal.attitude.prepare import prepare
-from roamcal.attitude.solve import solve
 from roamcal.config import Config
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream
@@ -38,11 +36,11 @@ def calibrate_attitude(stream: MeasurementStream, config: Config | None = None,
                        progress: Progress | None = None,
                        options: AttitudeOptions | None = None) -> Solution:
     """Calibrate gyro bias and magnetometer hard/soft iron from IMU + magnetometer alone."""
-    inputs = prepare(stream, config, options or AttitudeOptions())
-    solved = solve(inputs, progress)
+    inputs = prepare.prepare(stream, config, options or AttitudeOptions())
+    solved = solve.solve(inputs, progress)
     if progress is not None:
         progress("covariances", None)
-    return extract(inputs, solved)
+    return extract.extract(inputs, solved)
 
 
 def check_inputs(stream: MeasurementStream, config: Config | None = None) -> list[str]:
@@ -51,4 +49,4 @@ def check_inputs(stream: MeasurementStream, config: Config | None = None) -> lis
     Raises AttitudeError (a SolveError) as :func:`calibrate_attitude` would (IMU count,
     samples, magnetometers).
     """
-    return list(prepare(stream, config, AttitudeOptions()).notes)
+    return list(prepare.prepare(stream, config, AttitudeOptions()).notes)
