@@ -9,12 +9,18 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from roamcal import __version__
 from roamcal.console import make_console, print_table
 from roamcal.errors import GateFailed, RoamcalError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from roamcal.batch import LogResult
 
 err_console = make_console(stderr=True)
 console = make_console()
@@ -216,6 +222,59 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
                   soft_wrap=True)
 
 
+class _BatchProgress:
+    """Show a batch's live progress bar (done, running, failed, time left) and one line per log.
+
+    The batch's progress hook (:class:`roamcal.batch.Observer`), drawn only on a terminal.
+    """
+
+    def __init__(self, out: Console) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            SpinnerColumn,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.failed = 0
+        self.progress = Progress(
+            SpinnerColumn(), TextColumn("calibrating"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[running]} running, {task.fields[failed]} failed"),
+            TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
+            console=out, transient=True, disable=not out.is_terminal)
+        self.task = self.progress.add_task("batch", total=0, running=0, failed=0)
+
+    def __enter__(self) -> _BatchProgress:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.stop()
+
+    def start(self, total: int) -> None:
+        """Set the number of logs."""
+        self.progress.update(self.task, total=total)
+
+    def running(self, count: int) -> None:
+        """Show how many logs run now."""
+        self.progress.update(self.task, running=count)
+
+    def finished(self, result: LogResult) -> None:
+        """Print the log's line and advance the bar."""
+        from rich.markup import escape
+
+        if result.ok:
+            line = f"[green]ok[/]   {escape(result.stem)}  {result.duration_s:.1f} s"
+        else:
+            self.failed += 1
+            line = f"[red]FAIL[/] {escape(result.stem)}: {escape(result.error)}"
+        self.progress.console.print(line, soft_wrap=True)
+        self.progress.update(self.task, advance=1, failed=self.failed)
+
+
 @cli.command("batch")
 @LOGS
 @click.option("--config", "-c", "config_path", type=click.Path(path_type=Path), required=True,
@@ -254,7 +313,6 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     could not be calibrated (the others still run) or the options are wrong.
     """
     from roamcal import batch as bt
-    from roamcal.gates import parse_gates
 
     config = _load_config(config_path)
     if track_mode and calibration_path is None:
@@ -268,11 +326,11 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
         for key in skipped:
             err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter "
                               f"of this config; ignored", markup=False, soft_wrap=True)
-    rules = parse_gates(fail_on, max_drift, reference, config, track=track_mode)
+    rules = bt.parse_gates(fail_on, max_drift, reference, config, track=track_mode)
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
                            jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
                            force=force, track=track_mode)
-    with bt.RichProgress(err_console) as progress:
+    with _BatchProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:
         err_console.print(f"gate failed: {gate.log}: {gate.message}", markup=False,

@@ -189,7 +189,7 @@ def test_track_mode_runs_track_with_the_given_calibration(
 def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(bt, "SCHEDULER_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(bt.executors, "SCHEDULER_TIMEOUT_S", 1.0)
     code, _, err = run_cli(monkeypatch, capsys, "batch", fleet["logs"][0], "--config",
                            fleet["config"], "--out", tmp_path / "out", "--scheduler",
                            "tcp://127.0.0.1:9")
@@ -200,7 +200,7 @@ def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path
 
 def test_junit_validates_and_counts(fleet: dict[str, Any], tmp_path: Path) -> None:
     config = load_config(fleet["config"])
-    from roamcal.gates import parse_gates
+    from roamcal.batch.gates import parse_gates
 
     gates = parse_gates(["gnss.whitened_rms>3", "wheels.k_speed.sigma>1e-9"], [], None, config)
     opts = bt.BatchOptions(logs=(str(fleet["logs"][0]), str(fleet["corrupt"])), config=config,
@@ -236,7 +236,7 @@ def crash_on_marked_log(log: Path, config: Config, out: Path) -> int | None:
     """Run the real pipeline, but kill the worker process on a log whose name says so."""
     if "crash" in log.name:
         os._exit(3)
-    return bt._default_runner(log, config, out)
+    return bt.calibrate_runner(log, config, out)
 
 
 def test_dying_worker_fails_only_its_own_log(fleet: dict[str, Any], tmp_path: Path) -> None:

@@ -8,8 +8,8 @@ from typing import Any
 import pytest
 import yaml
 
+from roamcal.batch.gates import Drift, GateError, Rule, check, parse_drift, parse_gates, parse_rule
 from roamcal.config import Config, parse_config
-from roamcal.gates import Drift, GateError, Rule, check, parse_drift, parse_gates, parse_rule
 
 CONFIG = """
 sensors:

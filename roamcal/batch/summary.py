@@ -11,17 +11,21 @@ import csv
 import io
 import json
 import math
+import socket
 from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from roamcal import __version__
+from roamcal.batch.gates import residual_sensors
+from roamcal.batch.outcome import BatchOutcome, LogRecord
 from roamcal.fsutil import atomic_write_text
-from roamcal.gates import residual_sensors
 
-if TYPE_CHECKING:
-    from roamcal.batch import BatchOutcome, LogRecord
+SUMMARY_FILE = "summary.json"
+SUMMARY_CSV_FILE = "summary.csv"
 
 #: Residual statistics carried into the summary (per sensor).
 SUMMARY_STATS = ("count", "rms", "whitened_rms", "downweighted")
@@ -100,10 +104,13 @@ def log_entry(record: LogRecord) -> dict[str, Any]:
     }
 
 
+def metadata() -> Mapping[str, Any]:
+    """Return who made a batch: roamcal version and host."""
+    return {"roamcal": __version__, "host": socket.gethostname()}
+
+
 def summary_doc(outcome: BatchOutcome) -> dict[str, Any]:
     """Return the whole summary.json document."""
-    from roamcal.batch import metadata
-
     entries = [log_entry(r) for r in outcome.records]
     counts = Counter(e["status"] for e in entries)
     return {
@@ -170,7 +177,7 @@ def summary_csv(entries: list[dict[str, Any]]) -> str:
 def write_summary(out_dir: Path, outcome: BatchOutcome) -> tuple[Path, Path]:
     """Write DIR/summary.csv, then DIR/summary.json (it marks a finished batch), atomically."""
     doc = summary_doc(outcome)
-    js, cs = out_dir / "summary.json", out_dir / "summary.csv"
+    js, cs = out_dir / SUMMARY_FILE, out_dir / SUMMARY_CSV_FILE
     atomic_write_text(cs, summary_csv(doc["logs"]))
     atomic_write_text(js, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return js, cs

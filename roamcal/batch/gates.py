@@ -435,8 +435,3 @@ def check(rules: Sequence[Rule | Drift], log: str, outputs: Mapping[str, Any]
     """Evaluate every rule on one log's outputs (``calibration`` and ``residuals`` documents)."""
     return [_check_rule(r, log, outputs) if isinstance(r, Rule) else _check_drift(r, log, outputs)
             for r in rules]
-
-
-def rule_names(rules: Sequence[Rule | Drift]) -> list[str]:
-    """Return each rule's display name."""
-    return [r.name for r in rules]

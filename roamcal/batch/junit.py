@@ -11,12 +11,9 @@ from __future__ import annotations
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+from roamcal.batch.outcome import BatchOutcome, LogRecord
 from roamcal.fsutil import atomic_write_bytes
-
-if TYPE_CHECKING:
-    from roamcal.batch import BatchOutcome, LogRecord
 
 SUITE_PREFIX = "roamcal.batch"
 _XML_BAD = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff]")

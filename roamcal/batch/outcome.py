@@ -1,0 +1,141 @@
+"""A finished batch: each log's result with what its output files say and its gate verdicts.
+
+Everything here is read back from the files a run left in ``DIR/<stem>/``, so a local run and
+a Dask run give the same verdicts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from datetime import datetime
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import yaml
+
+from roamcal.batch.errors import one_line
+from roamcal.batch.gates import Drift, GateResult, Rule, check
+from roamcal.batch.plan import LogJob
+from roamcal.batch.workers import LogResult
+from roamcal.fsutil import atomic_write_bytes
+from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, RESIDUALS_FILE, TRACK_ONLY_FILES
+
+
+@dataclass
+class LogRecord:
+    """A finished log with what its output files say and its gate verdicts."""
+
+    result: LogResult
+    outputs: dict[str, Any] = field(default_factory=dict)
+    gates: list[GateResult] = field(default_factory=list)
+
+    @property
+    def gates_failed(self) -> int:
+        """Return how many gates failed on this log."""
+        return sum(not g.passed for g in self.gates)
+
+
+@dataclass
+class BatchOutcome:
+    """The whole run: one record per log (input order), gates, timing and the exit code."""
+
+    records: list[LogRecord]
+    gate_names: list[str]
+    started: datetime
+    duration_s: float
+    jobs: int | None  # local processes; None on a Dask cluster
+    scheduler: str | None
+    track: bool = False
+
+    @property
+    def mode(self) -> str:
+        """Return what ran on each log: ``calibrate`` or ``track``."""
+        return "track" if self.track else "calibrate"
+
+    @property
+    def failed(self) -> list[LogRecord]:
+        """Return the logs that did not run."""
+        return [r for r in self.records if not r.result.ok]
+
+    @property
+    def gate_failures(self) -> list[GateResult]:
+        """Return every failed gate verdict."""
+        return [g for r in self.records for g in r.gates if not g.passed]
+
+    @property
+    def exit_code(self) -> int:
+        """Return 2 if any log failed, else 1 if any gate failed, else 0."""
+        if self.failed:
+            return 2
+        return 1 if self.gate_failures else 0
+
+
+def load_outputs(folder: Path, track: bool = False) -> dict[str, Any]:
+    """Read a log folder's calibration.yaml and residuals.json (ValueError if unreadable).
+
+    A track run writes no calibration.yaml (its calibration was given), only residuals.json.
+    """
+    out: dict[str, Any] = {}
+    cal, res = folder / CALIBRATION_FILE, folder / RESIDUALS_FILE
+    try:
+        out["calibration"] = {} if track and not cal.exists() else \
+            yaml.safe_load(cal.read_text(encoding="utf-8")) or {}
+        out["residuals"] = json.loads(res.read_text(encoding="utf-8")) \
+            if res.exists() or track else {}
+    except (OSError, yaml.YAMLError, json.JSONDecodeError) as err:
+        raise ValueError(f"cannot read the run's outputs in {folder} ({one_line(err)})"
+                         ) from None
+    if not isinstance(out["calibration"], dict):
+        raise ValueError(f"{cal}: not a calibration mapping")
+    return out
+
+
+def _store(result: LogResult, folder: Path) -> None:
+    """Write the files a Dask worker shipped back into the log's folder."""
+    for rel, data in (result.files or {}).items():
+        target = folder / PurePosixPath(rel)
+        if ".." in PurePosixPath(rel).parts or PurePosixPath(rel).is_absolute():
+            raise ValueError(f"refusing shipped file outside the log folder: {rel}")
+        atomic_write_bytes(target, data)
+
+
+def _clear_outputs(folder: Path) -> None:
+    """Remove a failed log's output files (an earlier run's, or a half-finished write)."""
+    for name in (*OUTPUT_FILES, *TRACK_ONLY_FILES):
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError):
+            (folder / name).unlink()
+
+
+def record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> LogRecord:
+    """Store shipped files, read the outputs and check the gates of one finished log."""
+    folder = Path(job.out_dir)
+    if not result.ok:
+        _clear_outputs(folder)
+        return LogRecord(replace(result, files=None))
+    try:
+        _store(result, folder)
+        outputs = load_outputs(folder, job.track)
+    except (OSError, ValueError) as err:
+        bad = replace(result, ok=False, error=one_line(err), error_type="OutputError",
+                      files=None)
+        return LogRecord(bad)
+    return LogRecord(replace(result, files=None), outputs, check(rules, job.stem, outputs))
+
+
+def describe(outcome: BatchOutcome) -> str:
+    """Return the one-line verdict of a batch (for the terminal and the CLI's error line)."""
+    n = len(outcome.records)
+    ok = n - len(outcome.failed)
+    parts = [f"{ok} of {n} log(s) ran"]
+    if outcome.failed:
+        names = ", ".join(r.result.stem for r in outcome.failed)
+        parts.append(f"{len(outcome.failed)} failed ({names})")
+    if outcome.gate_names:
+        bad = outcome.gate_failures
+        logs = sorted({g.log for g in bad})
+        parts.append(f"{len(bad)} gate check(s) failed on {', '.join(logs)}" if bad
+                     else f"all {len(outcome.gate_names)} gate(s) passed")
+    return "; ".join(parts) + f" in {outcome.duration_s:.1f} s"
