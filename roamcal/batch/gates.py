@@ -19,20 +19,18 @@ with one line, not a gate that silently never fires.
 
 from __future__ import annotations
 
-import difflib
 import math
 import operator
 import re
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from roamcal.config import Config
-from roamcal.errors import RoamcalError
+from roamcal.config import Config, did_you_mean, load_calibration
+from roamcal.errors import ConfigError, RoamcalError
 from roamcal.models import SPECS
 
 #: Residual statistics a ``--fail-on`` rule may name (keys of residuals.json, per sensor and
@@ -130,12 +128,6 @@ def _fail(text: str, why: str) -> GateError:
     return GateError(f"gate {text!r}: {why}")
 
 
-def _hint(word: str, options: Iterable[str]) -> str:
-    """Return ' (did you mean X?)' for the nearest option, or ''."""
-    match = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {match[0]!r}?)" if match else ""
-
-
 def _number(text: str, rule: str) -> float:
     """Parse a finite number of a rule."""
     try:
@@ -170,7 +162,8 @@ def _target(path: str, rule: str, config: Config, drift: bool = False) -> Target
     if sidx:
         raise _fail(rule, f"the sensor name {sensor!r} takes no index")
     if sensor not in config.sensors:
-        raise _fail(rule, f"no sensor {sensor!r} in {config.path}{_hint(sensor, config.sensors)};"
+        hint = did_you_mean(sensor, config.sensors)
+        raise _fail(rule, f"no sensor {sensor!r} in {config.path}{hint};"
                           f" sensors: {', '.join(config.sensors)}")
     sc = config.sensors[sensor]
     spec = SPECS[sc.kind]
@@ -179,8 +172,9 @@ def _target(path: str, rule: str, config: Config, drift: bool = False) -> Target
         return _param_target(rule, sc.name, spec.param(field).shape, field, idx, segs[2:],
                              field in sc.estimate, drift)
     if drift:
-        raise _fail(rule, f"{sensor} ({sc.kind.value}) has no parameter {field!r}"
-                          f"{_hint(field, spec.param_names)}; it has {', '.join(spec.param_names)}")
+        hint = did_you_mean(field, spec.param_names)
+        raise _fail(rule, f"{sensor} ({sc.kind.value}) has no parameter {field!r}{hint}; "
+                          f"it has {', '.join(spec.param_names)}")
     rest = [s for s, _ in segs[1:]]
     if any(i for _, i in segs[1:]):
         raise _fail(rule, "residual statistics take no index")
@@ -189,8 +183,9 @@ def _target(path: str, rule: str, config: Config, drift: bool = False) -> Target
     if len(rest) == 2 and rest[1] in RESIDUAL_STATS:
         return Target(sensor, rest[1], component=rest[0], is_param=False)
     word = rest[-1]
+    hint = did_you_mean(word, (*spec.param_names, *RESIDUAL_STATS))
     raise _fail(rule, f"{sensor} ({sc.kind.value}) has no parameter or residual statistic "
-                      f"{'.'.join(rest)!r}{_hint(word, (*spec.param_names, *RESIDUAL_STATS))}; "
+                      f"{'.'.join(rest)!r}{hint}; "
                       f"parameters: {', '.join(spec.param_names)}; statistics: "
                       f"{', '.join(RESIDUAL_STATS)}")
 
@@ -231,19 +226,11 @@ def parse_rule(text: str, config: Config) -> Rule:
 
 
 def load_reference(path: str | Path) -> dict[str, Any]:
-    """Read a reference calibration (calibration.yaml schema: ``sensors.<name>.<param>``)."""
-    p = Path(path)
+    """Read a reference calibration (the calibration reader's message, as a GateError)."""
     try:
-        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise GateError(f"{p}: no such reference calibration") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
-        why = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise GateError(f"{p}: not a readable YAML calibration ({why})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict):
-        raise GateError(f"{p}: not a calibration file: expected a top-level 'sensors:' mapping "
-                        f"(the calibration.yaml schema)")
-    return doc
+        return load_calibration(path, what="reference calibration")
+    except ConfigError as err:
+        raise GateError(str(err)) from None
 
 
 def _ref_entry(ref: Mapping[str, Any], ref_path: str, t: Target, rule: str) -> Any:
