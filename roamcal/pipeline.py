@@ -1,10 +1,11 @@
 """The calibrate pipeline: config → measurement stream → vehicle or attitude-only solve → files.
 
 :func:`calibrate` is what ``roamcal calibrate`` and ``roamcal batch`` run. A log with a position
-source (GNSS or absolute pose) goes to the vehicle graph (:func:`roamcal.solve.calibrate`); a
-log with an IMU and no position source goes to the attitude-only graph
-(:func:`roamcal.attitude.calibrate_attitude`). Without a config, ROS logs are mapped by message
-type (the importers' auto mapping) and the usual parameters of each kind are estimated.
+source (GNSS or absolute pose) goes to the vehicle graph
+(:func:`roamcal.vehicle.calibrate.calibrate`); a log with an IMU and no position source goes to
+the attitude-only graph (:func:`roamcal.attitude.calibrate_attitude`). Without a config, ROS
+logs are mapped by message type (the importers' auto mapping) and the usual parameters of each
+kind are estimated.
 
 Output folder rule (``roamcal calibrate``): a folder that already holds a calibration.yaml from
 an earlier run is not written into unless ``force``; with ``force`` every output file is
@@ -192,12 +193,10 @@ def check(stream: MeasurementStream, config: Config) -> Readiness:
         return Readiness(None, [*problems, str(err)], notes)
     try:
         if which == "vehicle":
-            from roamcal import graph, init
+            from roamcal.vehicle.initial import start
+            from roamcal.vehicle.inputs import prepare
 
-            inp = graph.prepare(stream, config)
-            init.check_mounting(inp)
-            init.initial_guess(inp)
-            notes.extend(inp.notes)
+            notes.extend(start(prepare(stream, config)).inputs.notes)
         else:
             from roamcal.attitude import check_inputs
 
@@ -213,7 +212,7 @@ def solve(stream: MeasurementStream, config: Config, progress: Progress | None =
     """Run the pipeline the stream calls for; return its solution and name."""
     which = choose_pipeline(stream)
     if which == "vehicle":
-        from roamcal.solve import calibrate as vehicle_calibrate
+        from roamcal.vehicle.calibrate import calibrate as vehicle_calibrate
 
         return vehicle_calibrate(stream, config, progress), which
     from roamcal.attitude import calibrate_attitude

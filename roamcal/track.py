@@ -27,10 +27,7 @@ import pandas as pd
 from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import geometry as geo
-from roamcal import graph as gr
-from roamcal import init as initmod
 from roamcal import report as rp
-from roamcal import solve as sv
 from roamcal.config import (
     Config,
     calibration_datum,
@@ -41,10 +38,16 @@ from roamcal.config import (
 )
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
-from roamcal.models import factors as fx
-from roamcal.solution import Solution, SolverSummary
+from roamcal.models.sensor import key_index
+from roamcal.models.twist import TwistSensor
+from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 from roamcal.units import parse_window
+from roamcal.vehicle.assemble import Reporting, assemble
+from roamcal.vehicle.calibrate import initial_graph
+from roamcal.vehicle.graph import VehicleGraph, poses_of
+from roamcal.vehicle.inputs import Inputs, gnss_enu
+from roamcal.vehicle.lm import levenberg_marquardt
 
 Progress = Callable[[str, float | None], None]
 
@@ -52,7 +55,6 @@ Progress = Callable[[str, float | None], None]
 STATE_PARAMS = ("gyro_bias", "accel_bias")
 #: A GNSS gap is reported when fixes stop for longer than this many median periods (and > 1 s).
 GAP_PERIODS = 5.0
-SIGMA_MAX_KEYFRAMES = 12000  # position sigmas (marginals) are skipped on longer tracks
 
 
 class TrackError(RoamcalError):
@@ -133,7 +135,7 @@ class TrackResult:
     options: TrackOptions
     gaps: list[GapReport] = field(default_factory=list)
     held_out: dict[str, SensorData] = field(default_factory=dict)
-    fixed_lag: Any = None  # roamcal.fixedlag.FixedLagResult in fixed-lag mode
+    fixed_lag: Any = None  # roamcal.vehicle.fixedlag.FixedLagResult in fixed-lag mode
     batch: Solution | None = None  # the batch track (fixed-lag mode compares against it)
     full: Solution | None = None  # with drop_gnss: the batch track that used every fix
     calibration_path: Path | None = None  # the calibration.yaml the run held fixed
@@ -265,15 +267,26 @@ def drop_gnss(stream: MeasurementStream, windows: Sequence[tuple[float, float]]
     return out, held
 
 
+def fix_gaps(t: np.ndarray) -> tuple[np.ndarray, float]:
+    """Return the indices i of fix gaps (t[i] → t[i+1]) and the gap limit in seconds.
+
+    A gap is a pause of more than :data:`GAP_PERIODS` median periods and more than 1 s.
+    """
+    if len(t) < 2:
+        return np.zeros(0, dtype=np.int64), math.inf
+    d = np.diff(t)
+    limit = max(1.0, GAP_PERIODS * float(np.median(d)))
+    return np.flatnonzero(d > limit), limit
+
+
 def gnss_gaps(t_s: np.ndarray, windows: Sequence[tuple[float, float]], t_log0: float
               ) -> list[tuple[float, float, bool]]:
     """Return GNSS gaps (t0, t1, cut) in seconds since ``t_log0``: cut windows and real gaps."""
     rel = np.asarray(t_s, float) - t_log0
     out: list[tuple[float, float, bool]] = []
     if len(rel) >= 2:
-        d = np.diff(rel)
-        limit = max(1.0, GAP_PERIODS * float(np.median(d)))
-        for i in np.flatnonzero(d > limit):
+        gaps, limit = fix_gaps(rel)
+        for i in gaps:
             a, b = float(rel[i]), float(rel[i + 1])
             if not any(w0 - limit <= a and b <= w1 + limit for w0, w1 in windows):
                 out.append((a, b, False))
@@ -288,75 +301,46 @@ def gnss_gaps(t_s: np.ndarray, windows: Sequence[tuple[float, float]], t_log0: f
 class BatchTrack:
     """The solved batch graph, kept so fixed-lag runs and residuals can reuse it."""
 
-    vg: gr.VehicleGraph
+    vg: VehicleGraph
     values: gtsam.Values
     solution: Solution
 
 
-def _position_sigmas(vg: gr.VehicleGraph, linear: gtsam.GaussianFactorGraph,
-                     values: gtsam.Values) -> np.ndarray | None:
-    """Return per-keyframe ENU position sigmas (N, 3) from the final linear system."""
-    n = vg.n_keyframes
-    if n > SIGMA_MAX_KEYFRAMES:
-        return None
-    try:
-        tree = linear.eliminateMultifrontal(vg.ordering)
-    except RuntimeError:
-        return None
-    rot, _ = sv.poses_of(values)
-    sig = np.empty((n, 3))
-    for k in range(n):
-        c = tree.marginalCovariance(X(k))[3:, 3:]
-        sig[k] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
-    return sig
-
-
-def _fix_gaps(inp: gr.Inputs) -> list[tuple[int, int]]:
+def _fix_gaps(inp: Inputs) -> list[tuple[int, int]]:
     """Return keyframe index pairs (a, b) around each gap of the first position source."""
-    if inp.gnss:
-        t_fix = np.unique(np.concatenate([g.t_s for g in inp.gnss]))
-    elif inp.poses:
-        t_fix = inp.poses[0][1]
-    else:
-        return []
-    if len(t_fix) < 2:
-        return []
-    d = np.diff(t_fix)
-    limit = max(1.0, GAP_PERIODS * float(np.median(d)))
+    t_fix = inp.first_fixes
     out = []
-    for i in np.flatnonzero(d > limit):
-        a, b = gr.key_index(inp.t_key, t_fix[i:i + 2])
+    for i in fix_gaps(t_fix)[0]:
+        a, b = key_index(inp.t_key, t_fix[i:i + 2])
         if b - a > 1:
             out.append((int(a), int(b)))
     return out
 
 
-def _odometry_delta(vg: gr.VehicleGraph) -> tuple[gr.TwistSensor, np.ndarray] | None:
+def _odometry_delta(vg: VehicleGraph) -> tuple[TwistSensor, np.ndarray] | None:
     """Return the first odometry sensor and its calibrated motion per interval, if any."""
-    for s in vg.py_sensors:
-        if isinstance(s, gr.TwistSensor):
-            v, w, dv, dw = s.twist(np.zeros(vg.layout.dim))
-            delta, _ = fx.preintegrate_twist(s.pieces, v, w, dv, dw)
-            return s, delta
+    for s in vg.sensors:
+        if isinstance(s, TwistSensor):
+            return s, s.motion(np.zeros(vg.layout.dim))
     return None
 
 
-def dead_reckon(vg: gr.VehicleGraph, values: gtsam.Values, a: int, b: int,
-                odo: tuple[gr.TwistSensor, np.ndarray] | None
+def dead_reckon(vg: VehicleGraph, values: gtsam.Values, a: int, b: int,
+                odo: tuple[TwistSensor, np.ndarray] | None
                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Propagate keyframe a's state to b without fixes; return rotations and positions a..b.
 
     Rotation from the IMU preintegration (biases from ``values``), position from the calibrated
     odometry's motion per interval (the IMU's where the odometer has no readings).
     """
-    rot, pos = sv.poses_of(values)
+    rot, pos = poses_of(values)
     t_key = vg.inputs.t_key
     r = [rot[a]]
     p = [pos[a]]
     vel = values.atVector(V(a))
     for k in range(a, b):
         state = gtsam.NavState(gtsam.Rot3(r[-1]), p[-1], vel)
-        nxt = vg.pim[k].predict(state, values.atConstantBias(B(k)))
+        nxt = vg.imu.pim[k].predict(state, values.atConstantBias(B(k)))
         r_next = nxt.pose().rotation().matrix()
         if odo is not None and odo[0].pieces.covered[k]:
             s, delta = odo
@@ -371,29 +355,24 @@ def dead_reckon(vg: gr.VehicleGraph, values: gtsam.Values, a: int, b: int,
     return r, p
 
 
-def _fix_span(inp: gr.Inputs) -> tuple[int, int] | None:
+def _fix_span(inp: Inputs) -> tuple[int, int] | None:
     """Return the keyframes of the first and last position fix (None without fixes)."""
-    if inp.gnss:
-        t_fix = np.concatenate([g.t_s for g in inp.gnss])
-    elif inp.poses:
-        t_fix = inp.poses[0][1]
-    else:
-        return None
+    t_fix = inp.first_fixes
     if not len(t_fix):
         return None
-    a, b = gr.key_index(inp.t_key, np.array([t_fix.min(), t_fix.max()]))
+    a, b = key_index(inp.t_key, np.array([t_fix.min(), t_fix.max()]))
     return int(a), int(b)
 
 
-def _reckon_back(vg: gr.VehicleGraph, values: gtsam.Values, b: int,
-                 odo: tuple[gr.TwistSensor, np.ndarray]) -> None:
+def _reckon_back(vg: VehicleGraph, values: gtsam.Values, b: int,
+                 odo: tuple[TwistSensor, np.ndarray]) -> None:
     """Replace the guess before keyframe b by dead reckoning backwards from b (odometry)."""
-    rot, pos = sv.poses_of(values)
+    rot, pos = poses_of(values)
     t_key = vg.inputs.t_key
     s, delta = odo
     r_next, p_next = rot[b], pos[b]
     for k in range(b - 1, -1, -1):
-        r_k = r_next @ vg.pim[k].deltaRij().matrix().T
+        r_k = r_next @ vg.imu.pim[k].deltaRij().matrix().T
         if s.pieces.covered[k]:
             d_s = np.array([delta[k, 0], delta[k, 1], 0.0])
             p_k = p_next - (r_k @ (s.r_bs @ d_s + s.t_bs) - r_next @ s.t_bs)
@@ -404,7 +383,7 @@ def _reckon_back(vg: gr.VehicleGraph, values: gtsam.Values, b: int,
         r_next, p_next = r_k, p_k
 
 
-def bridge_gaps(vg: gr.VehicleGraph) -> int:
+def bridge_gaps(vg: VehicleGraph) -> int:
     """Dead-reckon the initial guess through position-fix gaps; return the keyframes changed.
 
     The initial guess interpolates fixes straight across a gap, heading included, which a long
@@ -415,7 +394,7 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
     """
     inp = vg.inputs
     values = vg.values
-    rot, pos = sv.poses_of(values)
+    rot, pos = poses_of(values)
     odo = _odometry_delta(vg)
     changed = 0
     t_key = inp.t_key
@@ -448,7 +427,7 @@ def bridge_gaps(vg: gr.VehicleGraph) -> int:
     return changed
 
 
-def dead_reckoning_drift(vg: gr.VehicleGraph, values: gtsam.Values
+def dead_reckoning_drift(vg: VehicleGraph, values: gtsam.Values
                          ) -> list[tuple[float, float, float]]:
     """Return (t0, t1, drift_m) per fix gap: dead-reckoned from the solved state at its start.
 
@@ -464,8 +443,7 @@ def dead_reckoning_drift(vg: gr.VehicleGraph, values: gtsam.Values
     out = []
     for a, b in _fix_gaps(inp):
         r, p = dead_reckon(vg, values, a, b, odo)
-        lk = vg.lever_keys.get(g.name)
-        lever = values.atPoint3(lk) if lk is not None else g.lever_arm
+        lever = vg.gnss[0].lever(values)
         i = int(np.argmin(np.abs(g.t_s - inp.t_key[b])))
         ant = p[-1] + r[-1] @ lever
         t0 = inp.t0_ns * 1e-9
@@ -478,44 +456,23 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
                 progress: Progress | None = None) -> BatchTrack:
     """Solve the vehicle graph over the whole log; return the graph, values and solution.
 
-    The same steps as :func:`roamcal.solve.calibrate` (its building blocks are reused), plus
+    The same steps as :func:`roamcal.vehicle.calibrate.calibrate` and its one assembly, plus
     position sigmas per keyframe from the final linear system.
     """
     tic = time.perf_counter()
     step = progress or (lambda stage, frac: None)
-    vg, guess = sv.initial_graph(stream, config, step)
-    inp = vg.inputs
+    vg, guess = initial_graph(stream, config, step)
     bridge_gaps(vg)
     step("solve", 0.0)
-    res = sv.levenberg_marquardt(vg, config.solver.max_iterations,
-                                 config.solver.relative_tolerance, step)
+    res = levenberg_marquardt(vg, config.solver.max_iterations,
+                              config.solver.relative_tolerance, step)
     step("marginals", 0.0)
-    try:
-        cov, labels, joint = sv.calibration_covariances(vg, res.linear)
-    except RuntimeError as e:
-        raise sv.explain_failure(e, vg) from None
-    bias = sv.bias_table(vg, res.values)
-    params = sv.param_estimates(vg, res.values, bias, cov, guess.mounting_sigma, config)
-    residuals = sv.gnss_residuals(vg, res.values)
-    residuals.update(sv.twist_residuals(vg, res.values))
-    residuals[inp.imu.name] = sv.imu_residuals(vg, res.values)
-    traj = sv.trajectory_table(vg, res.values, None)
-    if sigmas:
-        sig = _position_sigmas(vg, res.linear, res.values)
-        if sig is not None:
-            traj["sigma_x"], traj["sigma_y"], traj["sigma_z"] = sig.T
-    notes = list(inp.notes)
-    notes.extend(sv.observability_notes([p for p in params if p.estimated]))
-    estimated = {p.key for p in params if p.estimated}
-    summary = SolverSummary(res.iterations, res.initial_error, res.final_error,
-                            time.perf_counter() - tic, res.converged, vg.n_keyframes,
-                            int(vg.nonlinear.size()) + vg.n_keyframes - 1,
-                            "LevenbergMarquardt batch track (calibration "
-                            f"{'refined' if estimated - _state_keys(config) else 'fixed'})")
-    sol = Solution(params=params, trajectory=traj, residuals=residuals, solver=summary,
-                   datum=inp.datum, bias_series=bias, notes=notes,
-                   correlations=sv.correlated_pairs(labels, joint, estimated),
-                   extras={"keyframes": vg.n_keyframes})
+    sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=sigmas,
+                                      every_sigma=True, calibration_notes=False,
+                                      field_spread=False),
+                   started=tic, mounting_sigma=guess.mounting_sigma)
+    moved = {p.key for p in sol.params if p.estimated} - _state_keys(config)
+    sol.solver.method += f" (calibration {'refined' if moved else 'fixed'})"
     step("done", 1.0)
     return BatchTrack(vg, res.values, sol)
 
@@ -613,7 +570,7 @@ def drift_report(solution: Solution, stream: MeasurementStream,
             if cut and h is not None and len(h):
                 sel = (h.t_s >= ta) & (h.t_s < tb) & (h.t_s >= t[0]) & (h.t_s <= t[-1])
                 if sel.any():
-                    enu = gr.gnss_enu(SensorData(data.name, h.kind, h.table[sel], h.source),
+                    enu = gnss_enu(SensorData(data.name, h.kind, h.table[sel], h.source),
                                       solution.datum)
                     ts = h.t_s[sel]
                     err = np.hypot(*(antenna_positions(traj, lever, ts)[:, :2]
@@ -798,18 +755,14 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
                          held_out=held, batch=bt.solution, seconds=seconds)
     causal = None
     if options.mode == TrackMode.FIXED_LAG:
-        from roamcal import fixedlag
+        from roamcal.vehicle import fixedlag
 
         vg = bt.vg
         if options.refine:  # the calibration moved in batch: replay with the refined values
             from roamcal.report.calibration import calibration_doc
 
             fixed, _ = tracking_config(config, calibration_doc(bt.solution, config=config))
-            inp = gr.prepare(cut, fixed)
-            initmod.check_mounting(inp)
-            guess = initmod.initial_guess(inp)
-            vg = gr.build(inp, fixed, guess.rot, guess.pos, guess.vel, guess.gyro_bias,
-                          guess.accel_bias)
+            vg = initial_graph(cut, fixed, lambda stage, frac: None)[0]
         tic = time.perf_counter()
         fl = fixedlag.replay(vg, lag_s=options.lag_s, smoother=options.smoother,
                              batch=bt.solution.trajectory, progress=progress,

@@ -9,7 +9,7 @@ import pytest
 
 from roamcal.config import parse_config
 from roamcal.sim import SimOptions, simulate
-from roamcal.solve import calibrate
+from roamcal.vehicle.calibrate import calibrate
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
 
@@ -181,7 +181,7 @@ def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
     """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
     import gtsam
 
-    from roamcal.graph import gnss_enu
+    from roamcal.vehicle.inputs import gnss_enu
 
     sol, held = husky
     enu = gnss_enu(held, sol.datum)

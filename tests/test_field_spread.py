@@ -108,7 +108,7 @@ def test_vehicle_graph_reports_the_same_figures(steel: bool) -> None:
     norm rule cannot see a disturbance that turns the field without changing its norm.
     """
     from roamcal.sim import SimOptions, simulate
-    from roamcal.solve import calibrate
+    from roamcal.vehicle.calibrate import calibrate
 
     sim = simulate(SimOptions(duration_s=60.0, seed=3))
     table = sim.stream["mag"].table

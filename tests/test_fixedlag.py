@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from roamcal import fixedlag
 from roamcal.config import parse_config
 from roamcal.errors import RoamcalError
 from roamcal.sim import SimOptions, simulate
 from roamcal.stream import MeasurementStream, SensorData
 from roamcal.track import TrackMode, TrackOptions, batch_track, track_stream, tracking_config
+from roamcal.vehicle import fixedlag
 
 
 def _truth_error(traj, truth) -> np.ndarray:

@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
 
 from roamcal import geometry as geo
-from roamcal import graph as gr
-from roamcal import init as initmod
 from roamcal.config import parse_config
 from roamcal.errors import SolveError
+from roamcal.models.magnetometer import MagSensor
 from roamcal.sim import SimOptions, simulate
-from roamcal.solve import calibrate
 from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
+from roamcal.vehicle.calibrate import calibrate
+from roamcal.vehicle.graph import build
+from roamcal.vehicle.initial import initial_guess, start
+from roamcal.vehicle.inputs import keyframe_times, prepare
 
 
 @pytest.fixture(scope="module")
@@ -23,31 +27,35 @@ def short():
 
 def test_keyframes_include_every_fix_and_respect_the_rate() -> None:
     fixes = np.array([0.05, 0.45, 0.85, 3.0])
-    t = gr.keyframe_times([fixes], 0.0, 3.2, 10.0)
+    t = keyframe_times([fixes], 0.0, 3.2, 10.0)
     assert np.all(np.isin(fixes, t))
     assert np.max(np.diff(t)) <= 0.1 + 1e-9
     assert t[0] <= 0.05 and t[-1] == 3.2  # span ends are keyframes unless a fix is near
 
 
 def test_graph_has_one_imu_factor_per_interval_and_one_gps_factor_per_fix(short) -> None:
-    cfg = parse_config(short.config)
-    inp = gr.prepare(short.stream, cfg)
-    guess = initmod.initial_guess(inp)
-    vg = gr.build(inp, cfg, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
+    vg = _graph(short)
+    inp = vg.inputs
     n = vg.n_keyframes
     n_fix = len(inp.gnss[0].t_s)
     # IMU factors + bias prior + GPS factors + lever prior + calibration prior
     assert vg.nonlinear.size() == (n - 1) + 1 + n_fix + 1 + 1
-    kidx = vg.gnss_keyframes[0]
+    kidx = vg.gnss[0].kidx
     assert np.allclose(inp.t_key[kidx], inp.gnss[0].t_s, atol=2e-3)
     names = {f"{e.sensor}.{e.param}" for e in vg.layout.entries}
     assert names == {"wheels.k_speed", "wheels.k_steer", "wheels.steer_offset",
                      "mag.hard_iron", "mag.soft_iron"}
 
 
+def _graph(short):
+    guess = start(prepare(short.stream, parse_config(short.config)))
+    return build(guess.inputs, guess.rot, guess.pos, guess.vel, gyro_bias=guess.gyro_bias,
+                 accel_bias=guess.accel_bias)
+
+
 def test_initial_guess_is_close_to_truth(short) -> None:
-    inp = gr.prepare(short.stream, parse_config(short.config))
-    guess = initmod.initial_guess(inp)
+    inp = prepare(short.stream, parse_config(short.config))
+    guess = initial_guess(inp)
     tr = short.truth
     t = (tr.t_ns.to_numpy() - inp.t0_ns) * 1e-9
     pos = np.column_stack([np.interp(inp.t_key, t, tr[a]) for a in "xyz"])
@@ -61,17 +69,13 @@ def test_initial_guess_is_close_to_truth(short) -> None:
 
 
 def test_magnetometer_rows_jacobians_match_numerical(short) -> None:
-    cfg = parse_config(short.config)
-    inp = gr.prepare(short.stream, cfg)
-    guess = initmod.initial_guess(inp)
-    vg = gr.build(inp, cfg, guess.rot, guess.pos, guess.vel, guess.gyro_bias, guess.accel_bias)
-    mag = next(s for s in vg.py_sensors if isinstance(s, gr.MagSensor))
+    vg = _graph(short)
+    mag = next(s for s in vg.sensors if isinstance(s, MagSensor))
     sel = slice(0, 40)
-    sub = gr.MagSensor(mag.name, mag.kind, mag.t_s[sel], mag.z[sel], mag.interval[sel],
-                       mag.frac[sel], geo.rpy_to_matrix(np.array([0.1, 0.2, -0.3])), mag.sigma,
-                       mag.unit, mag.fixed, mag.slots, mag.n_calib)
+    sub = replace(mag, t_s=mag.t_s[sel], z=mag.z[sel], interval=mag.interval[sel],
+                  frac=mag.frac[sel], r_bs=geo.rpy_to_matrix(np.array([0.1, 0.2, -0.3])))
     c = np.asarray(vg.layout.initial)
-    rot, pos = guess.rot, guess.pos
+    rot, pos = vg.frame.rot, vg.state(vg.values).pos
     rows = sub.rows(rot, pos, c)
     h = 1e-7
     for j in range(len(c)):
@@ -134,3 +138,39 @@ def test_gnss_jump_is_downweighted_not_followed(short) -> None:
     err = np.hypot(t.x - np.interp(t.t, tt, truth.x), t.y - np.interp(t.t, tt, truth.y))
     assert float(np.max(err)) < 1.0
     assert isinstance(sol.trajectory, pd.DataFrame)
+
+
+def test_factor_handles_name_each_sensors_own_factors(short) -> None:
+    import gtsam
+
+    vg = _graph(short)
+    kinds = {"preintegration": gtsam.CombinedImuFactor, "bias_prior": gtsam.PriorFactorConstantBias,
+             "fixes": gtsam.GPSFactorArmCalib, "lever_prior": gtsam.PriorFactorPoint3,
+             "prior": gtsam.PriorFactorVector}
+    seen: list[int] = []
+    for sensor, roles in vg.handles.items():
+        for role, idx in roles.items():
+            assert all(isinstance(vg.nonlinear.at(i), kinds[role]) for i in idx), (sensor, role)
+            seen.extend(idx)
+    assert sorted(seen) == list(range(vg.nonlinear.size()))  # every factor has one owner
+    gnss = vg.gnss[0]
+    keys = {vg.nonlinear.at(i).keys()[0] for i in vg.handles[gnss.name]["fixes"]}
+    assert keys == {gtsam.symbol_shorthand.X(int(k)) for k in gnss.kidx}
+    # residuals come from the sensor's own handles, not from the factors' order in the graph
+    state = vg.state(vg.values)
+    before = vg.imu.residuals(state).table["preintegration"].to_numpy()
+    moved = {name: {role: list(idx) for role, idx in roles.items()}
+             for name, roles in vg.handles.items()}
+    graph = gtsam.NonlinearFactorGraph()
+    order = [i for roles in reversed(list(moved.values())) for idx in roles.values() for i in idx]
+    where = {}
+    for new, old in enumerate(order):
+        graph.add(vg.nonlinear.at(old))
+        where[old] = new
+    handles = {name: {role: [where[i] for i in idx] for role, idx in roles.items()}
+               for name, roles in moved.items()}
+    shuffled = replace(state, graph=graph, handles=handles)
+    assert np.array_equal(vg.imu.residuals(shuffled).table["preintegration"].to_numpy(), before)
+    assert np.allclose(before, np.sqrt(2.0 * np.array(
+        [vg.nonlinear.at(i).error(vg.values) for i in vg.handles[vg.imu.name]["preintegration"]])
+        / 15.0))

@@ -15,7 +15,6 @@ from roamcal.cli import cli
 from roamcal.config import parse_config
 from roamcal.report.calibration import calibration_doc
 from roamcal.sim import SimOptions, simulate, simulate_to_dir
-from roamcal.solve import calibrate
 from roamcal.track import (
     TrackError,
     TrackOptions,
@@ -23,6 +22,7 @@ from roamcal.track import (
     track_stream,
     tracking_config,
 )
+from roamcal.vehicle.calibrate import calibrate
 
 
 def _error(traj, truth) -> np.ndarray:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="ackermann",
@@ -41,3 +42,11 @@ def twist(speed: np.ndarray, steer: np.ndarray, k_speed: float, k_steer: float,
     dw = np.stack([speed * tan / wheelbase, v * sec2 * steer / wheelbase, v * sec2 / wheelbase,
                    -w / wheelbase], axis=1)
     return v, w, dv, dw
+
+
+class AckermannSensor(TwistSensor):
+    """A Ackermann odometer in the vehicle graph (everything else from :class:`TwistSensor`)."""
+
+    SPEC = SPEC
+    COLUMNS = ("speed", "steer")
+    MODEL = staticmethod(twist)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="diff_drive",
@@ -32,3 +33,16 @@ def twist(wheel_left: np.ndarray, wheel_right: np.ndarray, wheel_radius_left: fl
     dv = np.stack([0.5 * wheel_left, 0.5 * wheel_right, zero], axis=1)
     dw = np.stack([-wheel_left / track_width, wheel_right / track_width, -w / track_width], axis=1)
     return v, w, dv, dw
+
+
+class DiffDriveSensor(TwistSensor):
+    """A differential-drive odometer in the vehicle graph (the rest: :class:`TwistSensor`)."""
+
+    SPEC = SPEC
+    COLUMNS = ("wheel_left", "wheel_right")
+    MODEL = staticmethod(twist)
+
+    @classmethod
+    def reverse_speed(cls, z: tuple[np.ndarray, ...], th: np.ndarray) -> np.ndarray:
+        """Return r_l·ω_l + r_r·ω_r (twice the speed: the reversing test was tuned on it)."""
+        return z[0] * float(th[0]) + z[1] * float(th[1])

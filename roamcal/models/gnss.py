@@ -6,14 +6,28 @@ sensor's ``position``). A robust kernel keeps a jumping fix from dragging the so
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from roamcal.kinds import SensorKind
+from roamcal.models.sensor import (
+    FactorSink,
+    Frame,
+    GraphState,
+    LagFactors,
+    Marginals,
+    SensorBase,
+    key_index,
+)
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 
 if TYPE_CHECKING:
     import gtsam
+
+    from roamcal.solution import ParamEstimate, SensorResiduals
+    from roamcal.vehicle.inputs import GnssInput
 
 SPEC = ModelSpec(
     kind="gnss",
@@ -51,3 +65,94 @@ def add_factors(graph: gtsam.NonlinearFactorGraph, pose_keys: list[int], enu: np
             graph.add(gtsam.GPSFactorArm(key, z, lever_arm, model))
         else:
             graph.add(gtsam.GPSFactorArmCalib(key, lever_key, z, model))
+
+
+@dataclass
+class GnssSensor(SensorBase):
+    """A GNSS receiver in the vehicle graph: one GPSFactorArm per fix at its own keyframe.
+
+    ``lever_key`` is the lever arm's node (``l<index>``) when it is estimated, else None.
+    """
+
+    GROUP: ClassVar[int] = 1
+    LAG_GROUP: ClassVar[int] = 2
+
+    name: str
+    kind: SensorKind
+    source: GnssInput
+    frame: Frame
+    kidx: np.ndarray
+    lever_key: int | None
+
+    @classmethod
+    def create(cls, source: GnssInput, frame: Frame, *, index: int) -> GnssSensor:
+        """Return the sensor; ``index`` numbers the GNSS sensors (its lever arm's key)."""
+        import gtsam
+
+        kidx = key_index(frame.t_key, source.t_s)
+        lk = gtsam.Symbol("l", index).key() if source.estimate else None
+        return cls(source.name, SensorKind.GNSS, source, frame, kidx, lk)
+
+    def add_factors(self, sink: FactorSink, values: gtsam.Values) -> None:
+        """Add the lever arm's node and prior (when estimated) and the fixes' factors."""
+        import gtsam
+        from gtsam.symbol_shorthand import X
+
+        src = self.source
+        if self.lever_key is not None:
+            values.insert(self.lever_key, src.lever_arm)
+            sig = np.asarray(SPEC.param("lever_arm").prior_sigma, float)
+            sink.to(self.name, "lever_prior").add(gtsam.PriorFactorPoint3(
+                self.lever_key, src.lever_arm, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        add_factors(sink.to(self.name, "fixes"), [X(int(k)) for k in self.kidx], src.enu,
+                    src.sigma, src.robust, src.robust_k, self.lever_key, src.lever_arm)
+
+    def lever(self, values: gtsam.Values) -> np.ndarray:
+        """Return the lever arm at the values (the configured one when fixed)."""
+        if self.lever_key is None:
+            return self.source.lever_arm
+        return values.atPoint3(self.lever_key)
+
+    def residuals(self, state: GraphState) -> SensorResiduals:
+        """Return per-fix residuals (antenna prediction − fix) in ENU, whitened, with outliers."""
+        import pandas as pd
+
+        from roamcal.solution import SensorResiduals
+
+        src, kidx = self.source, self.kidx
+        pred = state.pos[kidx] + state.rot[kidx] @ self.lever(state.values)
+        r = pred - src.enu
+        w = r / src.sigma
+        d = np.linalg.norm(w, axis=1)
+        down = d > src.robust_k if src.robust != "none" else np.zeros(len(d), bool)
+        tab = pd.DataFrame({"t_ns": state.frame.stamps(src.t_s),
+                            "e": r[:, 0], "n": r[:, 1], "u": r[:, 2],
+                            "w_e": w[:, 0], "w_n": w[:, 1], "w_u": w[:, 2], "downweighted": down})
+        return SensorResiduals(self.name, "gnss", ("e", "n", "u"), ("m", "m", "m"), tab,
+                               int(np.count_nonzero(down)))
+
+    def estimates(self, state: GraphState, marginals: Marginals) -> list[ParamEstimate]:
+        """Return the lever arm, with its marginal sigma when estimated."""
+        from roamcal.solution import ParamEstimate
+
+        p = SPEC.param("lever_arm")
+        cov = marginals.lever.get(self.name)
+        sig = np.sqrt(np.diag(cov)) if self.lever_key is not None and cov is not None else None
+        return [ParamEstimate(self.name, "lever_arm", np.asarray(self.lever(state.values)), sig,
+                              p.unit, self.lever_key is not None,
+                              np.asarray(p.prior_sigma, float))]
+
+    def fixed_lag_factors(self, state: GraphState) -> LagFactors:
+        """Return keyframe k → GPS factors of the fixes at k (lever arm held at the state's)."""
+        import gtsam
+        from gtsam.symbol_shorthand import X
+
+        src = self.source
+        g = gtsam.NonlinearFactorGraph()
+        add_factors(g, [X(int(k)) for k in self.kidx], src.enu, src.sigma, src.robust,
+                    src.robust_k, None, np.asarray(self.lever(state.values), float))
+        out: LagFactors = {}
+        for i, k in enumerate(self.kidx.tolist()):
+            out.setdefault(int(k), []).append(g.at(i))
+        return out
+

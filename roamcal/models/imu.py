@@ -6,16 +6,24 @@ Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from roamcal.geometry import so3_exp
+from roamcal.geometry import matrix_to_rpy, so3_exp
+from roamcal.kinds import SensorKind
+from roamcal.models.sensor import FactorSink, Frame, GraphState, LagFactors, Marginals, SensorBase
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import G0
 
 if TYPE_CHECKING:
     import gtsam
+    import pandas as pd
+
+    from roamcal.solution import ParamEstimate, SensorResiduals
+    from roamcal.vehicle.inputs import ImuInput
 
 SPEC = ModelSpec(
     kind="imu",
@@ -98,3 +106,137 @@ def mean_specific_force(t_imu: np.ndarray, accel: np.ndarray, gyro: np.ndarray,
     still = first & (np.linalg.norm(gyro, axis=1) < 0.05)
     use = still if np.count_nonzero(still) >= 10 else first
     return accel[use].mean(axis=0)
+
+
+@dataclass
+class ImuSensor(SensorBase):
+    """The IMU in the vehicle graph: CombinedImuFactors between keyframes, a prior on B(0).
+
+    It owns the bias nodes ``B(k)``; the biases stay time-varying (a random walk per keyframe).
+    Its rotation is an input of the preintegration, not a node (see ``roamcal.vehicle``).
+    """
+
+    GROUP: ClassVar[int] = 0
+    LAG_GROUP: ClassVar[int] = 0
+
+    name: str
+    kind: SensorKind
+    source: ImuInput
+    frame: Frame
+    gyro_bias: np.ndarray  # initial values of every B(k)
+    accel_bias: np.ndarray
+    pim: list = field(default_factory=list)
+
+    @classmethod
+    def create(cls, source: ImuInput, frame: Frame, *, gyro_bias: np.ndarray,
+               accel_bias: np.ndarray) -> ImuSensor:
+        """Return the sensor; every keyframe's bias starts at the given (initial guess) values."""
+        return cls(source.name, SensorKind.IMU, source, frame, gyro_bias, accel_bias)
+
+    def add_factors(self, sink: FactorSink, values: gtsam.Values) -> None:
+        """Add B(k), the preintegrated factors and the prior on B(0)."""
+        import gtsam
+        from gtsam.symbol_shorthand import B, V, X
+
+        im = self.source
+        bias0 = gtsam.imuBias.ConstantBias(self.accel_bias, self.gyro_bias)
+        for k in range(len(self.frame.t_key)):
+            values.insert(B(k), bias0)
+        params = preintegration_params(im.noise, im.r_bs, im.t_bs)
+        self.pim = preintegrate(im.t_s, im.gyro, im.accel, self.frame.t_key, params, bias0)
+        pre = sink.to(self.name, "preintegration")
+        for k, pim in enumerate(self.pim):
+            pre.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+        sink.to(self.name, "bias_prior").add(self.bias_prior())
+
+    def bias_prior(self) -> gtsam.NonlinearFactor:
+        """Return the prior on B(0): the spec's sigmas, tightened 1e4x on what is fixed."""
+        import gtsam
+        from gtsam.symbol_shorthand import B
+
+        im = self.source
+        sig_a = np.asarray(SPEC.param("accel_bias").prior_sigma, float)
+        sig_g = np.asarray(SPEC.param("gyro_bias").prior_sigma, float)
+        if "accel_bias" not in im.estimate:
+            sig_a = sig_a * 1e-4
+        if "gyro_bias" not in im.estimate:
+            sig_g = sig_g * 1e-4
+        prior0 = gtsam.imuBias.ConstantBias(im.accel_bias, im.gyro_bias)
+        return gtsam.PriorFactorConstantBias(B(0), prior0, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[sig_a, sig_g]))
+
+    def bias_table(self, values: gtsam.Values) -> pd.DataFrame:
+        """Return the bias states per keyframe (sensor frame, gyro in reading units)."""
+        import pandas as pd
+        from gtsam.symbol_shorthand import B
+
+        n = len(self.frame.t_key)
+        arr = np.empty((n, 6))
+        for k in range(n):
+            b = values.atConstantBias(B(k))
+            arr[k, :3] = b.gyroscope()
+            arr[k, 3:] = b.accelerometer()
+        arr[:, :3] /= self.source.gyro_scale  # back to reading units (graph rates are scaled)
+        cols = [f"gyro_bias_{a}" for a in "xyz"] + [f"accel_bias_{a}" for a in "xyz"]
+        df = pd.DataFrame(arr, columns=cols)
+        df.insert(0, "t", self.frame.t0_ns * 1e-9 + self.frame.t_key)
+        return df
+
+    def residuals(self, state: GraphState) -> SensorResiduals:
+        """Return each preintegrated factor's whitened error per dimension (per interval).
+
+        sqrt(chi^2 / dim): about 1 when the IMU noise settings fit, so it reads like the
+        whitened RMS of the other sensors' components.
+        """
+        import pandas as pd
+
+        from roamcal.solution import SensorResiduals
+
+        facs = state.factors(self.name, "preintegration")
+        w = np.array([math.sqrt(2.0 * f.error(state.values) / f.dim()) for f in facs])
+        n = len(w)
+        tab = pd.DataFrame({"t_ns": state.frame.stamps(state.frame.t_key[1:]),
+                            "preintegration": w, "w_preintegration": w,
+                            "downweighted": np.zeros(n, bool)})
+        return SensorResiduals(self.name, "imu", ("preintegration",), ("1",), tab, 0)
+
+    def estimates(self, state: GraphState, marginals: Marginals) -> list[ParamEstimate]:
+        """Return the mean biases (sigma at mid-log), the rotation and the gyro scale."""
+        from roamcal.solution import ParamEstimate
+
+        im = self.source
+        bias = self.bias_table(state.values)
+        out: list[ParamEstimate] = []
+        bcov = marginals.bias  # [accel, gyro] order, as GTSAM's ConstantBias
+        for name, cols, sl in (("gyro_bias", [f"gyro_bias_{a}" for a in "xyz"], slice(3, 6)),
+                               ("accel_bias", [f"accel_bias_{a}" for a in "xyz"], slice(0, 3))):
+            est = name in im.estimate
+            val = bias[cols].to_numpy().mean(axis=0)
+            sig = np.sqrt(np.diag(bcov)[sl]) if (est and bcov is not None) else None
+            if sig is not None and name == "gyro_bias":
+                sig = sig / im.gyro_scale
+            p = SPEC.param(name)
+            out.append(ParamEstimate(im.name, name, val, sig, p.unit, est,
+                                     np.asarray(p.prior_sigma, float)))
+        p = SPEC.param("rotation_rpy")
+        rest = "rotation_rpy" in im.estimate
+        out.append(ParamEstimate(im.name, "rotation_rpy", matrix_to_rpy(im.r_bs),
+                                 marginals.mounting_sigma if rest else None, p.unit, rest,
+                                 np.asarray(p.prior_sigma, float),
+                                 note="pre-solve alignment, then profiled (not a graph node)"
+                                 if rest else ""))
+        p = SPEC.param("gyro_scale")
+        out.append(ParamEstimate(im.name, "gyro_scale", im.gyro_scale.copy(), None, p.unit,
+                                 False, np.asarray(p.prior_sigma, float)))
+        return out
+
+    def fixed_lag_factors(self, state: GraphState) -> LagFactors:
+        """Return update 0 → the prior on B(0); update k → the factor of interval k−1 → k."""
+        import gtsam
+        from gtsam.symbol_shorthand import B, V, X
+
+        out: LagFactors = {0: state.factors(self.name, "bias_prior")}
+        for k, pim in enumerate(self.pim):
+            out[k + 1] = [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k),
+                                                  B(k + 1), pim)]
+        return out

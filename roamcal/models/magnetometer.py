@@ -38,19 +38,34 @@ read with ``atVector``): s and h length 3, M length 9 row-major.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from roamcal import geometry as geo
+from roamcal.kinds import SensorKind
+from roamcal.models import factors as fx
+from roamcal.models.sensor import (
+    CalibEntry,
+    CalibLayout,
+    Frame,
+    GraphState,
+    LagFactors,
+    Marginals,
+    SensorBase,
+)
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import FIELD_UNITS
 
 if TYPE_CHECKING:
     import gtsam
+
+    from roamcal.config import SensorConfig
+    from roamcal.solution import ParamEstimate, SensorResiduals
+    from roamcal.stream import SensorData
 
 _EYE = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 
@@ -590,3 +605,217 @@ def spread_summary(t_s: np.ndarray, raw: np.ndarray, corrected: np.ndarray,
         "readings": len(raw), "rejected": int(np.count_nonzero(~used)),
         "all": every, "undisturbed": clean,
     }
+
+
+# ----------------------------------------------------------------------------- vehicle graph
+
+
+@dataclass
+class MagSensor(SensorBase):
+    """A magnetometer in the vehicle graph: z = M·R_Sᵀ·h + s, R_S interpolated at each reading.
+
+    Rows are grouped by keyframe interval (three per reading); M, s and h are read from c0
+    where estimated, else the fixed values. An all-zero configured field starts from the data:
+    the mean of R(t)·R_bs·M⁻¹(z − s) over the readings at the initial attitude.
+    """
+
+    GROUP: ClassVar[int] = 4
+    LAG_GROUP: ClassVar[int] = 3
+
+    name: str
+    kind: SensorKind
+    config: SensorConfig
+    t_s: np.ndarray
+    z: np.ndarray
+    interval: np.ndarray
+    frac: np.ndarray
+    r_bs: np.ndarray
+    sigma: float
+    unit: str
+    fixed: dict[str, np.ndarray]
+    prior: dict[str, np.ndarray]
+    slots: dict[str, CalibEntry | None] = field(default_factory=dict)
+    n_calib: int = 0
+
+    @classmethod
+    def create(cls, data: SensorData, cfg: SensorConfig, frame: Frame) -> MagSensor:
+        """Return the sensor over its finite readings in the keyframe span (SolveError if few)."""
+        from roamcal.errors import SolveError
+
+        t_key = frame.t_key
+        t_s = frame.seconds(data.t_ns)
+        z = data.values("mag_x", "mag_y", "mag_z")
+        ok = np.all(np.isfinite(z), axis=1) & (t_s >= t_key[0]) & (t_s < t_key[-1])
+        t_s, z = t_s[ok], z[ok]
+        if len(z) < 10:
+            raise SolveError(f"magnetometer {cfg.name!r} ({cfg.source_label}) has {len(z)} "
+                             f"finite readings within the IMU's time span: check its topic or "
+                             f"drop it")
+        r_bs = geo.rpy_to_matrix(np.asarray(cfg.rotation_rpy, float))
+        init = {"hard_iron": np.asarray(cfg.param("hard_iron"), float).reshape(3),
+                "soft_iron": np.asarray(cfg.param("soft_iron"), float).reshape(3, 3),
+                "field": np.asarray(cfg.param("field"), float).reshape(3)}
+        k, frac = frame.interval_of(t_s)
+        if not np.any(init["field"]):
+            rt, _, _ = fx.interpolate_rotation(frame.rot, k, frac)
+            local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
+            init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
+        prior = prior_sigmas(float(np.linalg.norm(init["field"])))
+        unit = data.units.get("mag", cfg.units.get("mag", "T"))
+        return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s, z=z, interval=k,
+                   frac=frac, r_bs=r_bs, sigma=default_sigma(unit, cfg.noise.get("mag")),
+                   unit=unit, fixed=init, prior=prior)
+
+    def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Return s, M (row-major), h where estimated (an unset field always is)."""
+        return [(name, self.fixed[name], self.prior[name])
+                for name in ("hard_iron", "soft_iron", "field")
+                if name in self.config.effective_estimate]
+
+    def bind(self, layout: CalibLayout) -> None:
+        """Take its slots in c0."""
+        self.slots = {nm: layout.find(self.name, nm) for nm in self.fixed}
+        self.n_calib = layout.dim
+
+    def notes(self) -> list[str]:
+        """Return the note that an unset field is estimated."""
+        return [self.config.field_note()] if self.config.field_unset else []
+
+    def params(self, cvec: np.ndarray) -> dict[str, np.ndarray]:
+        """Return hard_iron (3), soft_iron (3, 3), field (3) at c0."""
+        out = {}
+        for name, val in self.fixed.items():
+            e = self.slots.get(name)
+            out[name] = cvec[e.start:e.start + e.size].reshape(val.shape) if e else val
+        return out
+
+    def predict_at(self, rot: np.ndarray, cvec: np.ndarray,
+                   sel: slice = slice(None)) -> tuple[np.ndarray, ...]:
+        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading of ``sel``."""
+        p = self.params(cvec)
+        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval[sel], self.frac[sel])
+        u = np.einsum("ji,nkj,k->ni", self.r_bs, rt, p["field"])
+        return u @ p["soft_iron"].T + p["hard_iron"], rt, d0, d1, u
+
+    def row_error(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray,
+                  chunk: int = 20000) -> float:
+        """Return ½·Σ of the squared whitened errors (in chunks: no large temporaries)."""
+        total = 0.0
+        for a in range(0, len(self.z), chunk):
+            sel = slice(a, a + chunk)
+            e = (self.predict_at(rot, c, sel)[0] - self.z[sel]) / self.sigma
+            total += 0.5 * float(np.sum(e * e))
+        return total
+
+    def readings_in(self, lo: int, hi: int) -> slice:
+        """Return the slice of readings whose interval is in [lo, hi)."""
+        return slice(int(np.searchsorted(self.interval, lo)),
+                     int(np.searchsorted(self.interval, hi)))
+
+    def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
+                   ) -> Callable[[int, int], fx.IntervalRows]:
+        """Return its rows per range of intervals (built per range: no large temporaries)."""
+        return lambda lo, hi: self.rows(rot, pos, c, self.readings_in(lo, hi))
+
+    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray,
+             sel: slice = slice(None)) -> fx.IntervalRows:
+        """Return whitened rows (3 per reading of ``sel``) with Jacobians on the poses and c0."""
+        p = self.params(cvec)
+        pred, rt, d0, d1, u = self.predict_at(rot, cvec, sel)
+        w = 1.0 / self.sigma
+        e = (pred - self.z[sel]) * w
+        n = len(e)
+        rth = np.einsum("nji,j->ni", rt, p["field"])
+        dde = (p["soft_iron"] @ self.r_bs.T) @ geo.hat(rth) * w
+        jx0 = np.zeros((n, 3, 6))
+        jx1 = np.zeros((n, 3, 6))
+        jx0[:, :, :3] = dde @ d0
+        jx1[:, :, :3] = dde @ d1
+        jc = np.zeros((n, 3, self.n_calib))
+        if self.slots.get("hard_iron"):
+            st = self.slots["hard_iron"].start
+            jc[:, :, st:st + 3] = np.eye(3) * w
+        if self.slots.get("soft_iron"):
+            st = self.slots["soft_iron"].start
+            for a in range(3):
+                jc[:, a, st + 3 * a:st + 3 * a + 3] = u * w
+        if self.slots.get("field"):
+            st = self.slots["field"].start
+            rs = rt @ self.r_bs
+            jc[:, :, st:st + 3] = p["soft_iron"] @ np.swapaxes(rs, 1, 2) * w
+        return fx.IntervalRows(self.interval[sel], e, jx0, jx1, jc)
+
+    def residuals(self, state: GraphState) -> SensorResiduals:
+        """Return per-reading residuals (prediction − reading) in the reading's unit."""
+        import pandas as pd
+
+        from roamcal.solution import SensorResiduals
+
+        r = self.predict_at(state.rot, state.c)[0] - self.z
+        wr = r / self.sigma
+        tab = pd.DataFrame({"t_ns": state.frame.stamps(self.t_s),
+                            "x": r[:, 0], "y": r[:, 1], "z": r[:, 2], "w_x": wr[:, 0],
+                            "w_y": wr[:, 1], "w_z": wr[:, 2],
+                            "downweighted": np.zeros(len(r), bool)})
+        return SensorResiduals(self.name, "magnetometer", ("x", "y", "z"), (self.unit,) * 3,
+                               tab, 0)
+
+    def estimates(self, state: GraphState, marginals: Marginals) -> list[ParamEstimate]:
+        """Return s, M and h, with sigmas and priors where estimated."""
+        from roamcal.solution import ParamEstimate
+
+        mp = self.params(state.c)
+        out = []
+        for p in SPEC.params:
+            slot = self.slots.get(p.name)
+            shape = np.shape(mp[p.name])
+            sig = (np.sqrt(np.diag(marginals.calib))[slot.start:slot.start + slot.size]
+                   .reshape(shape) if slot is not None and marginals.calib is not None
+                   else None)
+            prior = np.asarray(self.prior[p.name], float).reshape(shape) if slot else None
+            out.append(ParamEstimate(self.name, p.name, np.asarray(mp[p.name]), sig,
+                                     self.unit if p.unit == "field unit" else p.unit,
+                                     slot is not None, prior))
+        return out
+
+    def extras(self, state: GraphState) -> dict[str, object]:
+        """Return its field-norm spread figures (raw, calibrated, sphere fit).
+
+        Every reading in the keyframe span is used by the vehicle graph (no residual gate), so
+        ``rejected`` is 0; the undisturbed set is chosen from the raw readings alone.
+        """
+        p = self.params(state.c)
+        corrected = corrected_field(self.z, p["hard_iron"], p["soft_iron"])
+        return {"field_norm_spread": spread_summary(self.t_s, self.z, corrected)}
+
+    def fixed_lag_factors(self, state: GraphState) -> LagFactors:
+        """Return update k → MagPoseFactorPose3 of interval k−1's readings, corrected.
+
+        Readings are corrected with the calibration and averaged onto the nearer of their
+        interval's two keyframes: all known at the interval's end.
+        """
+        import gtsam
+        from gtsam.symbol_shorthand import X
+
+        p = self.params(state.c)
+        h = np.asarray(p["field"], float)
+        norm = float(np.linalg.norm(h))
+        out: LagFactors = {}
+        if norm <= 0:
+            return out
+        u = np.linalg.solve(p["soft_iron"], (self.z - p["hard_iron"]).T).T  # = R_Sᵀ h
+        late = (self.frac > 0.5).astype(np.int64)
+        group = 2 * self.interval + late  # (interval, nearer end)
+        sensor = gtsam.Pose3(gtsam.Rot3(self.r_bs), np.zeros(3))
+        n_grp = 2 * len(state.frame.t_key)
+        sums = np.zeros((n_grp, 3))
+        np.add.at(sums, group, u)
+        cnt = np.bincount(group, minlength=n_grp)
+        sig = float(np.max(np.abs(np.linalg.inv(p["soft_iron"])))) * float(self.sigma)
+        for j in np.flatnonzero(cnt).tolist():
+            interval, target = j // 2, j // 2 + j % 2
+            model = gtsam.noiseModel.Isotropic.Sigma(3, sig / np.sqrt(cnt[j]))
+            f = gtsam.MagPoseFactorPose3(X(target), sums[j] / cnt[j], norm, h / norm,
+                                         np.zeros(3), model, sensor)
+            out.setdefault(interval + 1, []).append(f)
+        return out

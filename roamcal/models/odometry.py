@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="odometry",
@@ -31,3 +32,11 @@ def twist(vx: np.ndarray, wz: np.ndarray, speed_scale: float,
     zero = np.zeros_like(vx)
     return (speed_scale * vx, yaw_rate_scale * wz, np.stack([vx, zero], axis=1),
             np.stack([zero, wz], axis=1))
+
+
+class OdometrySensor(TwistSensor):
+    """A twist odometer in the vehicle graph (everything else from :class:`TwistSensor`)."""
+
+    SPEC = SPEC
+    COLUMNS = ("vx", "wz")
+    MODEL = staticmethod(twist)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,8 @@ import pandas as pd
 from roamcal import geometry as geo
 from roamcal.config import Datum
 from roamcal.fsutil import atomic_write_bytes
+from roamcal.models import SENSORS
+from roamcal.models.twist import TwistSensor
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorKind
 
@@ -100,19 +103,9 @@ def _value(solution: Solution, sensor: str, name: str, default: object) -> np.nd
         return np.asarray(default, dtype=float)
 
 
-def _predicted_speed(kind: SensorKind, table: pd.DataFrame, solution: Solution,
-                     sensor: str) -> np.ndarray | None:
-    """Return the speed the odometry readings and the estimated gains give (m/s)."""
-    if kind == SensorKind.ACKERMANN:
-        return float(_value(solution, sensor, "k_speed", 1.0)) * table["speed"].to_numpy(float)
-    if kind == SensorKind.DIFF_DRIVE:
-        rl = float(_value(solution, sensor, "wheel_radius_left", 1.0))
-        rr = float(_value(solution, sensor, "wheel_radius_right", 1.0))
-        return 0.5 * (rl * table["wheel_left"].to_numpy(float)
-                      + rr * table["wheel_right"].to_numpy(float))
-    if kind == SensorKind.ODOMETRY:
-        return float(_value(solution, sensor, "speed_scale", 1.0)) * table["vx"].to_numpy(float)
-    return None
+def _param(solution: Solution, sensor: str, name: str) -> float:
+    """Return a scalar parameter's estimate (1.0 when the solution lacks it)."""
+    return float(_value(solution, sensor, name, 1.0))
 
 
 def _add_odometry(out: PlotData, stream: MeasurementStream, solution: Solution) -> None:
@@ -121,11 +114,10 @@ def _add_odometry(out: PlotData, stream: MeasurementStream, solution: Solution) 
         return
     t_traj = solution.trajectory["t"].to_numpy(dtype=float)
     for name, data in stream.items():
-        if data.kind not in (SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE, SensorKind.ODOMETRY):
+        kind = SENSORS.get(data.kind)
+        if kind is None or not issubclass(kind, TwistSensor):
             continue
-        pred = _predicted_speed(data.kind, data.table, solution, name)
-        if pred is None:
-            continue
+        pred = kind.predicted_speed(data.table, partial(_param, solution, name))
         idx = stride_index(len(pred))
         t = _seconds(data.table["t_ns"].to_numpy())[idx]
         out[f"odom/{name}/t"] = t

@@ -5,6 +5,7 @@ smoothed derivative, heading from the GNSS course blended with the integrated gy
 reversing do not break it), roll/pitch from the accelerometer's gravity direction. Before that
 the IMU's configured mounting rotation is checked against gravity, and, when ``rotation_rpy`` is
 estimated, aligned with the vehicle's motion (Wahba's problem on rates and specific force).
+Both choose the IMU rotation once: :func:`start` returns the inputs carrying it.
 """
 
 from __future__ import annotations
@@ -16,17 +17,23 @@ from scipy.signal import savgol_filter
 
 from roamcal import geometry as geo
 from roamcal.errors import SolveError
-from roamcal.graph import Inputs
+from roamcal.models import SENSORS
 from roamcal.models import imu as imu_model
 from roamcal.units import G0
+from roamcal.vehicle.inputs import Inputs
 
 MOVING_MPS = 0.4
 
 
-@dataclass
+@dataclass(frozen=True)
 class InitialGuess:
-    """Keyframe states: rotations (N,3,3), positions, world velocities; initial biases."""
+    """Keyframe states: rotations (N,3,3), positions, world velocities; initial biases.
 
+    ``inputs`` are the inputs the guess was made with: the IMU rotation chosen (configured,
+    gravity-corrected or aligned); ``mounting_sigma`` the alignment's sigma when estimated.
+    """
+
+    inputs: Inputs
     rot: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
@@ -35,14 +42,19 @@ class InitialGuess:
     mounting_sigma: np.ndarray | None = None
 
 
+def start(inp: Inputs) -> InitialGuess:
+    """Check the IMU mounting against gravity, then guess the keyframe states."""
+    return initial_guess(check_mounting(inp))
+
+
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Return the angle between two vectors in degrees."""
     c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def check_mounting(inp: Inputs) -> None:
-    """Check the IMU's configured rotation against gravity; replace it if it points > 20° off.
+def check_mounting(inp: Inputs) -> Inputs:
+    """Return the inputs with a gravity-consistent IMU rotation when it points > 20° off.
 
     At rest the specific force is +g along the base frame's up axis, so R_bs·f must point up.
     """
@@ -52,16 +64,15 @@ def check_mounting(inp: Inputs) -> None:
     up = np.array([0.0, 0.0, 1.0])
     ang = _angle_deg(f_b, up)
     if ang <= 20.0:
-        return
+        return inp
     fix = geo.rotation_between(f_b, up) @ im.r_bs
     old = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
     new = geo.matrix_to_rpy(fix)
     hint = "" if "rotation_rpy" in im.estimate else " (add rotation_rpy to estimate: to refine it)"
-    inp.notes.append(
+    return inp.with_imu_rotation(fix, (
         f"IMU {im.name}: the configured rotation_rpy {old} deg puts gravity {ang:.0f} deg from "
         f"up (mean specific force {np.round(f_s, 2).tolist()} m/s^2 in the sensor frame); using "
-        f"the gravity-consistent rotation {np.degrees(new).round(1).tolist()} deg instead{hint}")
-    im.r_bs = fix
+        f"the gravity-consistent rotation {np.degrees(new).round(1).tolist()} deg instead{hint}"))
 
 
 def _window(n: int, rate_pts: float, seconds: float) -> int:
@@ -106,8 +117,8 @@ def initial_guess(inp: Inputs) -> InitialGuess:
         ok = _screen_fixes(g.t_s, g.enu, g.sigma)
         t_fix, p_fix, lever = g.t_s[ok], g.enu[ok], g.lever_arm
     else:
-        _, ts, vals, _, c = inp.poses[0]
-        t_fix, p_fix, lever = ts, vals[:, :3], np.asarray(c.position, float)
+        p = inp.poses[0]
+        t_fix, p_fix, lever = p.t_s, p.values[:, :3], np.asarray(p.config.position, float)
     ant = np.column_stack([np.interp(t_key, t_fix, p_fix[:, i]) for i in range(3)])
     w = _window(n, rate, 2.0)
     ant_s = savgol_filter(ant, w, 2, axis=0, mode="interp")
@@ -161,7 +172,8 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     mounting_sigma = None
     if "rotation_rpy" in im.estimate:
         rot_geo = geo.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
-        mounting_sigma = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
+        inp, mounting_sigma = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
+        im = inp.imu
         w_b = (im.gyro - gyro_bias) @ im.r_bs.T
     # roll/pitch from gravity: accel averaged ±0.5 s, minus the motion's acceleration
     f_b = _box_mean(im.t_s, (im.accel - accel_bias) @ im.r_bs.T, t_key, 0.5)
@@ -172,7 +184,7 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
     rot = geo.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
     pos = ant_s - rot @ lever
-    return InitialGuess(rot, pos, vel, gyro_bias, accel_bias, mounting_sigma)
+    return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias, mounting_sigma)
 
 
 def _still_start(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray | None:
@@ -192,18 +204,11 @@ def _still_start(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarr
 
 def _reverse_sign(inp: Inputs, t_key: np.ndarray) -> np.ndarray:
     """Return +1/−1 per keyframe: −1 where an odometer says the vehicle reverses."""
-    for data, c in inp.twist:
-        from roamcal.graph import _twist_inputs
-
-        z = _twist_inputs(data, c)
-        t = (data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9
-        if c.kind.value == "ackermann":
-            v = z[0] * float(c.param("k_speed"))
-        elif c.kind.value == "diff_drive":
-            v = z[0] * float(c.param("wheel_radius_left")) + z[1] * float(
-                c.param("wheel_radius_right"))
-        else:
-            v = z[0] * float(c.param("speed_scale"))
+    for src in inp.twist:
+        kind = SENSORS[src.config.kind]
+        th = np.array([float(src.config.param(p)) for p in kind.SPEC.param_names])
+        v = kind.reverse_speed(kind.readings(src.data), th)
+        t = (src.data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9
         ok = np.isfinite(v)
         if np.count_nonzero(ok) > 2:
             return np.where(np.interp(t_key, t[ok], v[ok]) < -0.3, -1.0, 1.0)
@@ -211,8 +216,8 @@ def _reverse_sign(inp: Inputs, t_key: np.ndarray) -> np.ndarray:
 
 
 def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np.ndarray,
-                    accel_bias: np.ndarray, moving: np.ndarray) -> np.ndarray:
-    """Estimate the IMU rotation R_bs by Wahba's problem; set it on ``inp`` and return sigma.
+                    accel_bias: np.ndarray, moving: np.ndarray) -> tuple[Inputs, np.ndarray]:
+    """Estimate the IMU rotation R_bs by Wahba's problem; return the inputs with it, and sigma.
 
     Pairs: the gyro rate against the rate of the geometric attitude (yaw from the course,
     pitch from the climb, roll 0), and the specific force against Rᵀ(a + g) from the fixes'
@@ -246,10 +251,8 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     info = info * max(1, len(xb) // 2000)
     cov = s2 * np.linalg.inv(info + 1e-9 * np.eye(3))
     before = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
-    im.r_bs = r
     after = np.degrees(geo.matrix_to_rpy(r)).round(2).tolist()
-    inp.notes.append(
+    return inp.with_imu_rotation(r, (
         f"IMU {im.name}: rotation_rpy estimated before the solve by aligning the IMU's rates "
         f"and specific force with the vehicle's motion from the fixes (Wahba), then held fixed "
-        f"in the graph: {after} deg (was {before} deg)")
-    return np.sqrt(np.diag(cov))
+        f"in the graph: {after} deg (was {before} deg)")), np.sqrt(np.diag(cov))

@@ -1,9 +1,9 @@
 """Replay a log through a fixed-lag smoother, as the vehicle's own real-time tracker would run.
 
 The keyframes, IMU preintegration and odometry pieces are the batch graph's
-(:class:`roamcal.graph.VehicleGraph`), built with the calibration fixed. Keyframe k arrives
-with everything recorded up to its time and adds, as C++ factors only (no Python callbacks in
-the smoother):
+(:class:`roamcal.vehicle.graph.VehicleGraph`), built with the calibration fixed. Keyframe k
+arrives with everything recorded up to its time and adds, as C++ factors only (no Python
+callbacks in the smoother), what each sensor object gives for it:
 
 * the CombinedImuFactor of interval k-1 → k (biases stay time-varying);
 * the interval's odometry, integrated with the calibrated model into a planar motion of the
@@ -30,20 +30,16 @@ import numpy as np
 import pandas as pd
 from gtsam.symbol_shorthand import B, V, X
 
-from roamcal import geometry as geo
-from roamcal import graph as gr
-from roamcal import solve as sv
 from roamcal.errors import RoamcalError
-from roamcal.models import factors as fx
-from roamcal.models import gnss as gnss_model
 from roamcal.solution import Solution, SolverSummary
+from roamcal.vehicle import extract as ex
+from roamcal.vehicle.graph import VehicleGraph
 
 Progress = Callable[[str, float | None], None]
 
 SMOOTHERS = ("incremental", "batch")
 SMOOTHER_NAMES = {"incremental": "IncrementalFixedLagSmoother (iSAM2)",
                   "batch": "BatchFixedLagSmoother"}
-LOOSE_TILT_RAD = 0.1  # sigma on the odometer's relative roll/pitch (the model says nothing)
 PRIOR_SIGMAS = np.array([0.05, 0.05, 0.2, 1.0, 1.0, 1.0])  # first pose: rot (rad), pos (m)
 PRIOR_VEL_MPS = 0.5
 
@@ -71,120 +67,25 @@ class FixedLagResult:
 # ----------------------------------------------------------------------------- factors
 
 
-@dataclass
-class _Interval:
-    """Per-interval odometry measurements: relative base pose and its noise model."""
+def update_factors(vg: VehicleGraph) -> dict[int, list[gtsam.NonlinearFactor]]:
+    """Return keyframe update k → the factors every sensor contributes to it, in replay order.
 
-    between: dict[int, tuple[gtsam.Pose3, gtsam.noiseModel.Base]]
-
-
-def _odometry_factors(vg: gr.VehicleGraph) -> list[dict[int, gtsam.NoiseModelFactor]]:
-    """Return, per odometry sensor, interval k → BetweenFactorPose3(X(k), X(k+1))."""
-    out = []
-    for s in vg.py_sensors:
-        if isinstance(s, gr.MagSensor):
-            continue
-        v, w, dv, dw = s.twist(np.zeros(vg.layout.dim))
-        delta, _ = fx.preintegrate_twist(s.pieces, v, w, dv, dw)
-        sd = np.sqrt(fx.twist_variance(s.pieces, s.sigma))  # speed, lateral, vertical, yaw
-        ok = s.pieces.covered & np.all(sd > 0, axis=1)
-        t_bs = gtsam.Pose3(gtsam.Rot3(s.r_bs), s.t_bs)
-        ad = t_bs.AdjointMap()
-        inv = t_bs.inverse()
-        facs: dict[int, gtsam.NoiseModelFactor] = {}
-        for k in np.flatnonzero(ok).tolist():
-            d = delta[k]
-            rel_s = gtsam.Pose3(gtsam.Rot3.Yaw(float(d[2])), np.array([d[0], d[1], 0.0]))
-            rel_b = t_bs.compose(rel_s).compose(inv)
-            sig = np.array([LOOSE_TILT_RAD, LOOSE_TILT_RAD, sd[k, 3], sd[k, 0], sd[k, 1],
-                            sd[k, 2]])
-            cov = ad @ np.diag(sig ** 2) @ ad.T
-            model = gtsam.noiseModel.Gaussian.Covariance(cov)
-            facs[k] = gtsam.BetweenFactorPose3(X(k), X(k + 1), rel_b, model)
-        out.append(facs)
+    Each sensor gives its own (:meth:`~roamcal.models.sensor.Sensor.fixed_lag_factors`), its
+    calibration held at the graph's values; within an update the IMU's come first, then the
+    odometry's, the position fixes' and the magnetometers'.
+    """
+    state = vg.state(vg.values)
+    out: dict[int, list[gtsam.NonlinearFactor]] = {}
+    for s in sorted(vg.sensors, key=lambda s: s.LAG_GROUP):
+        for k, facs in sorted(s.fixed_lag_factors(state).items()):
+            out.setdefault(k, []).extend(facs)
     return out
-
-
-def _mag_factors(vg: gr.VehicleGraph) -> dict[int, list[gtsam.NoiseModelFactor]]:
-    """Return interval k → magnetometer factors on X(k)/X(k+1) (readings averaged per key)."""
-    out: dict[int, list[gtsam.NoiseModelFactor]] = {}
-    for s in vg.py_sensors:
-        if not isinstance(s, gr.MagSensor):
-            continue
-        p = s.params(np.zeros(vg.layout.dim))
-        h = np.asarray(p["field"], float)
-        norm = float(np.linalg.norm(h))
-        if norm <= 0:
-            continue
-        u = np.linalg.solve(p["soft_iron"], (s.z - p["hard_iron"]).T).T  # = R_Sᵀ h per reading
-        late = (s.frac > 0.5).astype(np.int64)
-        group = 2 * s.interval + late  # (interval, nearer end): all known at its end keyframe
-        sensor = gtsam.Pose3(gtsam.Rot3(s.r_bs), np.zeros(3))
-        n_grp = 2 * vg.n_keyframes
-        sums = np.zeros((n_grp, 3))
-        np.add.at(sums, group, u)
-        cnt = np.bincount(group, minlength=n_grp)
-        sig = float(np.max(np.abs(np.linalg.inv(p["soft_iron"])))) * float(s.sigma)
-        for j in np.flatnonzero(cnt).tolist():
-            interval, target = j // 2, j // 2 + j % 2
-            model = gtsam.noiseModel.Isotropic.Sigma(3, sig / np.sqrt(cnt[j]))
-            f = gtsam.MagPoseFactorPose3(X(target), sums[j] / cnt[j], norm, h / norm,
-                                         np.zeros(3), model, sensor)
-            out.setdefault(interval + 1, []).append(f)
-    return out
-
-
-def _gnss_factors(vg: gr.VehicleGraph) -> dict[int, list[gtsam.NoiseModelFactor]]:
-    """Return keyframe k → GPS factors of the fixes at k (lever arm fixed)."""
-    out: dict[int, list[gtsam.NoiseModelFactor]] = {}
-    for gi, kidx in zip(vg.inputs.gnss, vg.gnss_keyframes, strict=True):
-        lk = vg.lever_keys.get(gi.name)
-        lever = vg.values.atPoint3(lk) if lk is not None else gi.lever_arm
-        g = gtsam.NonlinearFactorGraph()
-        gnss_model.add_factors(g, [X(int(k)) for k in kidx], gi.enu, gi.sigma, gi.robust,
-                               gi.robust_k, None, np.asarray(lever, float))
-        for i, k in enumerate(kidx.tolist()):
-            out.setdefault(int(k), []).append(g.at(i))
-    return out
-
-
-def _pose_factors(vg: gr.VehicleGraph) -> dict[int, list[gtsam.NoiseModelFactor]]:
-    """Return keyframe k → absolute-pose factors at k."""
-    from roamcal.models import pose as pose_model
-
-    out: dict[int, list[gtsam.NoiseModelFactor]] = {}
-    t_key = vg.inputs.t_key
-    for _name, ts, vals, sig, c in vg.inputs.poses:
-        kidx = gr.key_index(t_key, ts)
-        near = np.abs(t_key[kidx] - ts) < 2e-3
-        t_bs = gtsam.Pose3(gtsam.Rot3(geo.rpy_to_matrix(np.asarray(c.rotation_rpy))),
-                           np.asarray(c.position, float))
-        g = gtsam.NonlinearFactorGraph()
-        keys = [int(k) for k in kidx[near]]
-        pose_model.add_factors(g, [X(k) for k in keys], vals[near], sig[near], t_bs)
-        for i, k in enumerate(keys):
-            out.setdefault(k, []).append(g.at(i))
-    return out
-
-
-def _imu_factor(vg: gr.VehicleGraph, k: int) -> gtsam.NonlinearFactor:
-    """Return the CombinedImuFactor of interval k → k+1 (the batch graph's preintegration)."""
-    return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), vg.pim[k])
-
-
-def _bias_prior(vg: gr.VehicleGraph) -> gtsam.NonlinearFactor:
-    """Return the batch graph's prior on B(0) (the one PriorFactorConstantBias)."""
-    for i in range(vg.nonlinear.size()):
-        f = vg.nonlinear.at(i)
-        if isinstance(f, gtsam.PriorFactorConstantBias):
-            return f
-    raise RoamcalError("the vehicle graph has no IMU bias prior")
 
 
 # ----------------------------------------------------------------------------- replay
 
 
-def start_state(vg: gr.VehicleGraph, settle_s: float = 2.0) -> tuple[gtsam.Pose3, np.ndarray]:
+def start_state(vg: VehicleGraph, settle_s: float = 2.0) -> tuple[gtsam.Pose3, np.ndarray]:
     """Return the first keyframe's pose and velocity for the smoother's prior.
 
     The initial guess is least reliable at the log's first keyframe (its heading comes from
@@ -197,7 +98,7 @@ def start_state(vg: gr.VehicleGraph, settle_s: float = 2.0) -> tuple[gtsam.Pose3
     k1 = int(min(np.searchsorted(t_key, t_key[0] + settle_s), vg.n_keyframes - 1))
     rot = vg.values.atPose3(X(k1)).rotation()
     for k in range(k1 - 1, -1, -1):
-        rot = rot.compose(vg.pim[k].deltaRij().inverse())
+        rot = rot.compose(vg.imu.pim[k].deltaRij().inverse())
     p0 = vg.values.atPose3(X(0))
     lever = vg.inputs.gnss[0].lever_arm if vg.inputs.gnss else np.zeros(3)
     antenna = p0.translation() + p0.rotation().matrix() @ lever
@@ -228,7 +129,7 @@ def _estimate(sm: gtsam.FixedLagSmoother, k: int) -> tuple[gtsam.Pose3, np.ndarr
             sm.calculateEstimateConstantBias(B(k)))
 
 
-def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental",
+def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental",
            batch: pd.DataFrame | None = None, progress: Progress | None = None,
            start: gtsam.Values | None = None, sigmas: bool = True) -> FixedLagResult:
     """Replay the keyframes in time order through a fixed-lag smoother (see module docstring).
@@ -241,11 +142,7 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
         raise RoamcalError(f"--lag {lag_s:g}: expected a positive number of seconds")
     t_key = vg.inputs.t_key
     n = vg.n_keyframes
-    odo = _odometry_factors(vg)
-    mag = _mag_factors(vg)
-    fixes = _gnss_factors(vg)
-    for k, fs in _pose_factors(vg).items():
-        fixes.setdefault(k, []).extend(fs)
+    factors = update_factors(vg)
     init = start if start is not None else vg.values
     sm = _smoother(smoother, lag_s)
     rot_c = np.empty((n, 3, 3))
@@ -286,8 +183,7 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
     b0 = init.atConstantBias(B(0))
     g.add(gtsam.PriorFactorPose3(X(0), p0, gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)))
     g.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_VEL_MPS)))
-    g.add(_bias_prior(vg))
-    for f in fixes.get(0, []):
+    for f in factors.get(0, []):
         g.add(f)
     for key, val in ((X(0), p0), (V(0), v0), (B(0), b0)):
         v.insert(key, val)
@@ -301,16 +197,9 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
-        g.add(_imu_factor(vg, k - 1))
-        for facs in odo:
-            f = facs.get(k - 1)
-            if f is not None:
-                g.add(f)
-        for f in fixes.get(k, []):
+        for f in factors.get(k, []):
             g.add(f)
-        for f in mag.get(k, []):
-            g.add(f)
-        pred = vg.pim[k - 1].predict(gtsam.NavState(pose, vel), bias)
+        pred = vg.imu.pim[k - 1].predict(gtsam.NavState(pose, vel), bias)
         for key, val in ((X(k), pred.pose()), (V(k), pred.velocity()), (B(k), bias)):
             v.insert(key, val)
             ts.insert((key, float(t_key[k])))
@@ -336,31 +225,15 @@ def replay(vg: gr.VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremen
         values.insert(B(k), bias_s[k])
     if with_sigma:
         sig_c[0] = sig_s[0]
-    res = FixedLagResult(causal=_table(vg, rot_c, pos_c, vel_c, sig_c if with_sigma else None),
-                         smoothed=_table(vg, rot_s, pos_s, vel_s,
-                                         sig_s if with_sigma else None),
+    res = FixedLagResult(causal=ex.trajectory_frame(vg, rot_c, pos_c, vel_c,
+                                                    sig_c if with_sigma else None),
+                         smoothed=ex.trajectory_frame(vg, rot_s, pos_s, vel_s,
+                                                      sig_s if with_sigma else None),
                          latency_ms=latency[: max(n - 1, 0)] if n > 1 else np.zeros(1),
                          lag_s=lag_s, smoother=smoother, values=values)
     if batch is not None:
         res.departure = departure(res, batch)
     return res
-
-
-def _table(vg: gr.VehicleGraph, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray,
-           sigma: np.ndarray | None = None) -> pd.DataFrame:
-    """Return a trajectory table (contract columns) of keyframe states."""
-    inp = vg.inputs
-    q = geo.matrix_to_quat(rot)
-    lat, lon, alt = geo.enu_to_geodetic(pos, (inp.datum.lat, inp.datum.lon, inp.datum.alt))
-    t_ns = inp.t0_ns + np.round(inp.t_key * 1e9).astype(np.int64)
-    df = pd.DataFrame({"t": inp.t0_ns * 1e-9 + inp.t_key, "t_ns": t_ns,
-                       "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
-                       "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
-                       "vx": vel[:, 0], "vy": vel[:, 1], "vz": vel[:, 2],
-                       "lat": lat, "lon": lon, "alt": alt})
-    if sigma is not None:
-        df["sigma_x"], df["sigma_y"], df["sigma_z"] = sigma.T
-    return df
 
 
 def departure(res: FixedLagResult, batch: pd.DataFrame) -> dict[str, float]:
@@ -381,20 +254,18 @@ def departure(res: FixedLagResult, batch: pd.DataFrame) -> dict[str, float]:
     return out
 
 
-def as_solution(res: FixedLagResult, vg: gr.VehicleGraph, batch: Solution) -> Solution:
+def as_solution(res: FixedLagResult, vg: VehicleGraph, batch: Solution) -> Solution:
     """Return a Solution of the smoothed fixed-lag track (residuals at its states)."""
 
     values = gtsam.Values(res.values)
-    residuals = sv.gnss_residuals(vg, values)
-    residuals.update(sv.twist_residuals(vg, values))
-    residuals[vg.inputs.imu.name] = sv.imu_residuals(vg, values)
+    residuals = ex.residuals(vg, vg.state(values))
     lat = res.latency_stats()
     summary = SolverSummary(
         iterations=lat["updates"], initial_error=float("nan"),
         final_error=float(vg.nonlinear.error(values)), seconds=float(res.latency_ms.sum() / 1e3),
         converged=True, n_keyframes=vg.n_keyframes, n_factors=int(vg.nonlinear.size()),
         method=f"{SMOOTHER_NAMES[res.smoother]}, lag {res.lag_s:g} s")
-    bias = sv.bias_table(vg, values)
+    bias = vg.imu.bias_table(values)
     return Solution(params=batch.params, trajectory=res.smoothed, residuals=residuals,
                     solver=summary, datum=batch.datum, bias_series=bias,
                     notes=list(batch.notes), extras={"keyframes": vg.n_keyframes,

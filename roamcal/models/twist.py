@@ -1,0 +1,231 @@
+"""The base of the odometry-type kinds (ackermann, diff_drive, odometry): a planar twist model.
+
+A kind module gives its ``SPEC``, the reading ``COLUMNS`` and ``MODEL``, a function
+``(*readings, *params) -> (v, ω, dv/dθ, dω/dθ)``; this base does the rest. Readings at 50 Hz are
+not per-sample factors: they are integrated per keyframe interval with numpy
+(:mod:`roamcal.models.factors`) into whitened rows [x, y, z, yaw] over (X_k, X_k+1, c0), which
+the solver re-linearises in bulk each iteration. In the fixed-lag replay the calibrated motion
+of an interval becomes one BetweenFactorPose3.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from roamcal import geometry as geo
+from roamcal.kinds import SensorKind
+from roamcal.models import factors as fx
+from roamcal.models.sensor import (
+    CalibEntry,
+    CalibLayout,
+    Frame,
+    GraphState,
+    LagFactors,
+    Marginals,
+    SensorBase,
+    slice_rows,
+)
+from roamcal.models.spec import ModelSpec
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from roamcal.config import SensorConfig
+    from roamcal.solution import ParamEstimate, SensorResiduals
+    from roamcal.stream import SensorData
+
+#: Sigma on the odometer's relative roll/pitch in the fixed-lag factor (the model says nothing).
+LOOSE_TILT_RAD = 0.1
+COMPONENTS = ("speed", "yaw_rate", "lateral", "vertical")
+
+
+@dataclass
+class TwistSensor(SensorBase):
+    """An odometry-type sensor integrated per keyframe interval (subclassed per kind)."""
+
+    SPEC: ClassVar[ModelSpec]
+    COLUMNS: ClassVar[tuple[str, ...]]
+    MODEL: ClassVar[Callable[..., tuple[np.ndarray, ...]]]
+    GROUP: ClassVar[int] = 3
+    LAG_GROUP: ClassVar[int] = 1
+
+    name: str
+    kind: SensorKind
+    config: SensorConfig
+    t_s: np.ndarray
+    z: tuple[np.ndarray, ...]
+    fixed: np.ndarray
+    r_bs: np.ndarray
+    t_bs: np.ndarray
+    sigma: np.ndarray  # per reading: speed, lateral, vertical, yaw_rate
+    pieces: fx.TwistPieces
+    slots: tuple[CalibEntry | None, ...] = ()
+    n_calib: int = 0
+
+    # ------------------------------------------------------------------ per-kind model
+
+    @classmethod
+    def readings(cls, data: SensorData) -> tuple[np.ndarray, ...]:
+        """Return the reading columns the kind's model takes (all rows, as recorded)."""
+        vals = data.values(*cls.COLUMNS)
+        return tuple(vals[:, i] for i in range(vals.shape[1]))
+
+    @classmethod
+    def reverse_speed(cls, z: tuple[np.ndarray, ...], th: np.ndarray) -> np.ndarray:
+        """Return the signed speed the initial guess tests for reversing (< −0.3 m/s)."""
+        return cls.MODEL(*z, *th)[0]
+
+    @classmethod
+    def predicted_speed(cls, table: pd.DataFrame, value: Callable[[str], float]
+                        ) -> np.ndarray:
+        """Return the forward speed (m/s) of logged readings at the given parameter values."""
+        z = tuple(table[c].to_numpy(float) for c in cls.COLUMNS)
+        return cls.MODEL(*z, *(value(p) for p in cls.SPEC.param_names))[0]
+
+    # ------------------------------------------------------------------ building
+
+    @classmethod
+    def create(cls, data: SensorData, cfg: SensorConfig, frame: Frame) -> TwistSensor:
+        """Return the sensor over its finite readings, cut into the keyframe intervals."""
+        spec = cls.SPEC
+        noise = {**spec.noise_defaults, **cfg.noise}
+        t_s = frame.seconds(data.t_ns)
+        z = cls.readings(data)
+        ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s[ok],
+                   z=tuple(a[ok] for a in z),
+                   fixed=np.array([float(cfg.param(p)) for p in spec.param_names]),
+                   r_bs=geo.rpy_to_matrix(np.asarray(cfg.rotation_rpy, float)),
+                   t_bs=np.asarray(cfg.position, float),
+                   sigma=np.array([noise["speed"], noise["lateral"], noise["vertical"],
+                                   noise["yaw_rate"]]),
+                   pieces=fx.twist_pieces(t_s[ok], frame.t_key))
+
+    def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Return the kind's parameters listed under ``estimate:``, in spec order."""
+        return [(p.name, np.asarray(self.config.param(p.name), float),
+                 np.asarray(p.prior_sigma, float))
+                for p in self.SPEC.params if p.name in self.config.estimate]
+
+    def bind(self, layout: CalibLayout) -> None:
+        """Take its slots in c0."""
+        self.slots = tuple(layout.find(self.name, p) for p in self.SPEC.param_names)
+        self.n_calib = layout.dim
+
+    # ------------------------------------------------------------------ model at c0
+
+    def params(self, cvec: np.ndarray) -> np.ndarray:
+        """Return the model's parameters, estimated ones read from c0."""
+        out = self.fixed.copy()
+        for i, s in enumerate(self.slots):
+            if s is not None:
+                out[i] = cvec[s.start]
+        return out
+
+    def twist(self, cvec: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Return (v, ω, dv/dθ, dω/dθ) per reading at the current parameters."""
+        return self.MODEL(*self.z, *self.params(cvec))
+
+    def motion(self, cvec: np.ndarray) -> np.ndarray:
+        """Return the integrated motion [x, y, yaw] per interval in the sensor frame."""
+        v, w, dv, dw = self.twist(cvec)
+        return fx.preintegrate_twist(self.pieces, v, w, dv, dw)[0]
+
+    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray) -> fx.IntervalRows:
+        """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``)."""
+        v, w, dv, dw = self.twist(cvec)
+        delta, jd = fx.preintegrate_twist(self.pieces, v, w, dv, dw)
+        jfull = np.zeros((len(delta), 3, self.n_calib))
+        for i, s in enumerate(self.slots):
+            if s is not None:
+                jfull[:, :, s.start] = jd[:, :, i]
+        return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, self.pieces, delta, jfull,
+                             self.sigma)
+
+    def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
+                   ) -> Callable[[int, int], fx.IntervalRows]:
+        """Return a slicer of its rows (integrated once over the whole log)."""
+        whole = self.rows(rot, pos, c)
+        return lambda lo, hi: slice_rows(whole, lo, hi)
+
+    def row_error(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray) -> float:
+        """Return ½·Σ e² of its rows."""
+        e = self.rows(rot, pos, c).e
+        return 0.5 * float(np.sum(e * e))
+
+    # ------------------------------------------------------------------ after the solve
+
+    def residuals(self, state: GraphState) -> SensorResiduals:
+        """Return per-reading residuals [speed, yaw_rate, lateral, vertical] at the state."""
+        import pandas as pd
+
+        from roamcal.solution import SensorResiduals
+
+        rot, vel, t_key = state.rot, state.vel, state.frame.t_key
+        ok = (self.t_s >= t_key[0]) & (self.t_s < t_key[-1])
+        t = self.t_s[ok]
+        k, frac = state.frame.interval_of(t)
+        rt, _, _ = fx.interpolate_rotation(rot, k, frac)
+        w_int = geo.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
+        w_b = w_int[k]
+        v_w = vel[k] * (1 - frac[:, None]) + vel[k + 1] * frac[:, None]
+        v_b = np.einsum("nji,nj->ni", rt, v_w) + np.cross(w_b, self.t_bs)
+        v_s = v_b @ self.r_bs
+        w_s = w_b @ self.r_bs
+        v, w, _, _ = self.twist(state.c)
+        v, w = v[ok], w[ok]
+        sg = self.sigma
+        r = np.column_stack([v_s[:, 0] - v, w_s[:, 2] - w, v_s[:, 1], v_s[:, 2]])
+        wr = r / np.array([sg[0], sg[3], sg[1], sg[2]])
+        tab = pd.DataFrame({"t_ns": state.frame.stamps(t),
+                            "speed": r[:, 0], "yaw_rate": r[:, 1], "lateral": r[:, 2],
+                            "vertical": r[:, 3], "w_speed": wr[:, 0], "w_yaw_rate": wr[:, 1],
+                            "w_lateral": wr[:, 2], "w_vertical": wr[:, 3],
+                            "downweighted": np.zeros(len(t), bool)})
+        return SensorResiduals(self.name, self.kind.value, COMPONENTS,
+                               ("m/s", "rad/s", "m/s", "m/s"), tab, 0)
+
+    def estimates(self, state: GraphState, marginals: Marginals) -> list[ParamEstimate]:
+        """Return every model parameter, with its sigma where estimated."""
+        from roamcal.solution import ParamEstimate
+
+        csig = np.sqrt(np.diag(marginals.calib)) if marginals.calib is not None else None
+        th = self.params(state.c)
+        out = []
+        for i, p in enumerate(self.SPEC.params):
+            slot = self.slots[i]
+            sig = np.array(csig[slot.start]) if (slot is not None and csig is not None) else None
+            out.append(ParamEstimate(self.name, p.name, np.array(th[i]), sig, p.unit,
+                                     slot is not None, np.asarray(p.prior_sigma, float)))
+        return out
+
+    def fixed_lag_factors(self, state: GraphState) -> LagFactors:
+        """Return update k+1 → BetweenFactorPose3(X(k), X(k+1)) of interval k's motion.
+
+        The interval's calibrated motion of the odometer frame, forward/lateral/vertical and
+        yaw from the readings' sigmas, roll and pitch left loose as the batch model does.
+        """
+        import gtsam
+        from gtsam.symbol_shorthand import X
+
+        delta = self.motion(state.c)
+        sd = np.sqrt(fx.twist_variance(self.pieces, self.sigma))  # speed, lateral, vertical, yaw
+        ok = self.pieces.covered & np.all(sd > 0, axis=1)
+        t_bs = gtsam.Pose3(gtsam.Rot3(self.r_bs), self.t_bs)
+        ad = t_bs.AdjointMap()
+        inv = t_bs.inverse()
+        out: LagFactors = {}
+        for k in np.flatnonzero(ok).tolist():
+            d = delta[k]
+            rel_s = gtsam.Pose3(gtsam.Rot3.Yaw(float(d[2])), np.array([d[0], d[1], 0.0]))
+            rel_b = t_bs.compose(rel_s).compose(inv)
+            sig = np.array([LOOSE_TILT_RAD, LOOSE_TILT_RAD, sd[k, 3], sd[k, 0], sd[k, 1],
+                            sd[k, 2]])
+            cov = ad @ np.diag(sig ** 2) @ ad.T
+            model = gtsam.noiseModel.Gaussian.Covariance(cov)
+            out[k + 1] = [gtsam.BetweenFactorPose3(X(k), X(k + 1), rel_b, model)]
+        return out
