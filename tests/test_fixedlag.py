@@ -101,3 +101,31 @@ def test_bad_lag_or_smoother_is_refused() -> None:
         fixedlag.replay(bt.vg, lag_s=0.0)
     with pytest.raises(RoamcalError, match="unknown smoother"):
         fixedlag.replay(bt.vg, smoother="kalman")
+
+
+def test_update_factors_come_from_each_sensor_at_its_keyframe() -> None:
+    import gtsam
+    from gtsam.symbol_shorthand import B, X
+
+    from roamcal.vehicle.calibrate import initial_graph
+
+    sim = simulate(SimOptions(duration_s=20.0, seed=5))
+    vg, _ = initial_graph(sim.stream, parse_config(sim.config), lambda stage, frac: None)
+    ups = fixedlag.update_factors(vg)
+    n = vg.n_keyframes
+    assert isinstance(ups[0][0], gtsam.PriorFactorConstantBias)
+    for k in range(1, n):
+        first = ups[k][0]  # the IMU's factor comes first in every update
+        assert isinstance(first, gtsam.CombinedImuFactor)
+        assert list(first.keys())[4:] == [B(k - 1), B(k)]
+    gnss = vg.gnss[0]
+    gps = [(k, f) for k, fs in ups.items() for f in fs
+           if isinstance(f, gtsam.GPSFactorArm | gtsam.GPSFactorArmCalib)]
+    assert len(gps) == len(gnss.kidx)
+    assert sorted(f.keys()[0] for _, f in gps) == sorted(X(int(k)) for k in gnss.kidx)
+    assert all(f.keys()[0] == X(k) for k, f in gps)  # a fix arrives with its own keyframe
+    odo = [(k, f) for k, fs in ups.items() for f in fs if isinstance(f, gtsam.BetweenFactorPose3)]
+    assert odo and all(list(f.keys()) == [X(k - 1), X(k)] for k, f in odo)
+    mags = [(k, f) for k, fs in ups.items() for f in fs
+            if isinstance(f, gtsam.MagPoseFactorPose3)]
+    assert mags and all(f.keys()[0] in (X(k - 1), X(k)) for k, f in mags)  # known by update k

@@ -174,3 +174,34 @@ def test_factor_handles_name_each_sensors_own_factors(short) -> None:
     assert np.allclose(before, np.sqrt(2.0 * np.array(
         [vg.nonlinear.at(i).error(vg.values) for i in vg.handles[vg.imu.name]["preintegration"]])
         / 15.0))
+
+
+def test_levenberg_marquardt_lowers_the_cost_and_stops(short) -> None:
+    from roamcal.vehicle.lm import levenberg_marquardt, total_error
+
+    vg = _graph(short)
+    one = levenberg_marquardt(vg, max_iterations=1)
+    assert one.iterations == 1 and one.final_error < one.initial_error
+    res = levenberg_marquardt(vg, max_iterations=50)
+    assert res.converged and res.final_error <= one.final_error
+    assert res.final_error == pytest.approx(total_error(vg, res.values), rel=1e-12)
+    accepted = [err for _, err, _, ok in res.trace if ok]
+    assert accepted == sorted(accepted, reverse=True)  # accepted steps never raise the cost
+    assert res.linear.size() > 0  # the system the marginals use
+
+
+def test_mounting_profile_steps_back_toward_the_solved_rotation(short) -> None:
+    from roamcal.vehicle.lm import levenberg_marquardt
+    from roamcal.vehicle.mounting import profile_round, resolve
+
+    vg = _graph(short)
+    res = levenberg_marquardt(vg, max_iterations=50)
+    r0 = vg.inputs.imu.r_bs
+    off = np.radians(1.0)
+    vg1, res1 = resolve(vg, res.values, geo.so3_exp(np.array([0.0, 0.0, off])) @ r0,
+                        iterations=10)
+    assert not np.allclose(vg1.inputs.imu.r_bs, r0) and np.array_equal(vg.inputs.imu.r_bs, r0)
+    assert res1.final_error > res.final_error  # the solved rotation fits better
+    step, sigma = profile_round(vg1, res1)
+    assert step[2] == pytest.approx(-off, abs=np.radians(0.3))
+    assert sigma[2] < np.radians(0.5)
