@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -330,3 +332,18 @@ def test_folders_and_url_patterns_expand_to_logs(tmp_path: Path) -> None:
         ["memory://fleet/car1/drive.mcap", "memory://fleet/car2/drive.mcap"]
     with pytest.raises(bt.BatchError, match="matches no log"):
         bt.expand_logs(["memory://fleet/*/nothing.bag"])
+
+
+def _modules_after(code: str) -> set[str]:
+    """Return the modules a fresh interpreter holds after running ``code``."""
+    out = subprocess.run([sys.executable, "-c", f"import sys; {code}; print(*sys.modules)"],
+                         check=True, capture_output=True, text=True).stdout
+    return set(out.split())
+
+
+def test_batch_sits_on_top_and_draws_nothing() -> None:
+    """No per-run module imports roamcal.batch; batch needs no terminal library (the CLI draws)."""
+    below = _modules_after("import roamcal.pipeline, roamcal.track, roamcal.report, "
+                           "roamcal.inspect")
+    assert not {m for m in below if m.startswith("roamcal.batch")}
+    assert not {m for m in _modules_after("import roamcal.batch") if m.split(".")[0] == "rich"}
