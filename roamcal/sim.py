@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -736,8 +736,3 @@ def simulate_to_dir(out_dir: str | Path, opts: SimOptions, formats: Sequence[str
     atomic_write_text(out / "config.yaml", _yaml(top, f"config for {what}, {header}"))
     written += [out / "truth.yaml", out / "truth.csv", out / "truth.tum", out / "config.yaml"]
     return written
-
-
-def with_options(opts: SimOptions, **changes: Any) -> SimOptions:
-    """Return a copy of ``opts`` with some fields changed (validated again)."""
-    return replace(opts, **changes)
