@@ -465,7 +465,8 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     bridge_gaps(vg)
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations,
-                              config.solver.relative_tolerance, step)
+                              config.solver.relative_tolerance, step,
+                              verbose=config.solver.verbose)
     step("marginals", 0.0)
     sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=sigmas,
                                       every_sigma=True, calibration_notes=False,

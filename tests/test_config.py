@@ -335,3 +335,23 @@ def test_merge_takes_values_and_the_datum_is_read(tmp_path: Path) -> None:
     assert calibration_datum(CALIBRATION) == Datum(45.0, 9.0, 100.0)
     assert calibration_datum({"datum": None, "sensors": {}}) is None
     assert set(sensor_entries(CALIBRATION)) == {"wheels", "gone"}
+
+
+def test_solver_verbose_prints_one_line_per_lm_iteration(capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    from dataclasses import replace
+
+    from roamcal.config import SolverConfig
+    from roamcal.sim import SimOptions, simulate
+    from roamcal.vehicle.calibrate import calibrate
+
+    sim = simulate(SimOptions(duration_s=15.0, seed=3))
+    quiet = parse_config(sim.config)
+    assert quiet.solver.verbose is False
+    calibrate(sim.stream, quiet)
+    assert "LM iteration" not in capsys.readouterr().err
+    loud = replace(quiet, solver=SolverConfig(verbose=True))
+    sol = calibrate(sim.stream, loud)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "LM iteration" in ln]
+    assert len(lines) >= sol.solver.iterations
+    assert lines[0].startswith("roamcal: LM iteration 1: error ")

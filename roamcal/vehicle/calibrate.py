@@ -48,7 +48,7 @@ def calibrate(stream: MeasurementStream, config: Config,
     vg, guess = initial_graph(stream, config, step)
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations, config.solver.relative_tolerance,
-                              step)
+                              step, verbose=config.solver.verbose)
     mounting_sigma = guess.mounting_sigma
     notes = []
     imu = vg.inputs.imu

@@ -11,6 +11,7 @@ take the Gauss–Newton step.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -171,11 +172,12 @@ def decrease_of(old: float, new: float) -> float:
 
 
 def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: float = 1e-6,
-                        progress: Progress | None = None) -> LMResult:
+                        progress: Progress | None = None, *, verbose: bool = False) -> LMResult:
     """Minimise the graph's cost from ``vg.values`` (see the module docstring).
 
     Stops when a step lowers the cost by less than ``rel_tol`` (relative), after three steps
-    in a row below ten times that, or when no damping finds a lower cost.
+    in a row below ten times that, or when no damping finds a lower cost. ``verbose`` (the
+    config's ``solver.verbose``) prints one line per iteration to stderr.
     """
     values = vg.values
     err = total_error(vg, values)
@@ -211,8 +213,14 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
                 break
             lam *= 10.0
         if not accepted:
+            if verbose:
+                print(f"roamcal: LM iteration {it}: error {err:.6g}; no damping lowers it, "
+                      f"stopping", file=sys.stderr, flush=True)
             converged = True
             break
+        if verbose:
+            print(f"roamcal: LM iteration {it}: error {err:.6g} -> {new_err:.6g} "
+                  f"(lambda {lam:.0e})", file=sys.stderr, flush=True)
         decrease = (err - new_err) / max(err, 1e-300)
         values, err = new, new_err
         lam = max(lam / 10.0, 1e-9)
