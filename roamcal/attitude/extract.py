@@ -12,7 +12,7 @@ import pandas as pd
 from gtsam.symbol_shorthand import B, R, S
 
 from roamcal.attitude.base import AttitudeError
-from roamcal.attitude.graph import bias_series, mag_errors
+from roamcal.attitude.graph import MagGate, bias_series, mag_errors
 from roamcal.attitude.initial import MagInit
 from roamcal.attitude.prepare import Inputs, MagInputs
 from roamcal.attitude.solve import Solved
@@ -46,7 +46,7 @@ def extract(inputs: Inputs, solved: Solved) -> Solution:
         method="LevenbergMarquardt (attitude-only graph)")
     residuals = {inputs.imu.name: tilt_residuals(inputs, solved)}
     for m, init, gate in zip(inputs.mags, solved.mags, solved.gates, strict=True):
-        residuals[m.name] = mag_residuals(inputs, m, init, solved, gate.keep, gate.sigma)
+        residuals[m.name] = mag_residuals(inputs, m, init, gate, solved)
     notes = [*inputs.notes, *solved.notes, *observability_notes(params), WORLD_NOTE]
     return Solution(params=params, trajectory=trajectory(inputs, result), residuals=residuals,
                     solver=summary, datum=None, bias_series=bias_table(inputs, result, marginals),
@@ -266,11 +266,12 @@ def tilt_residuals(inputs: Inputs, solved: Solved) -> SensorResiduals:
                            ("rad", "rad", "rad"), table, int(np.sum(down)))
 
 
-def mag_residuals(inputs: Inputs, m: MagInputs, init: MagInit, solved: Solved,
-                  keep: np.ndarray, sigma: float) -> SensorResiduals:
+def mag_residuals(inputs: Inputs, m: MagInputs, init: MagInit, gate: MagGate,
+                  solved: Solved) -> SensorResiduals:
     """Return every reading's residual; gated-out readings are marked as outliers."""
-    err = mag_errors(inputs.imu, m, init, solved.values, solved.nominal)
-    white = err / sigma
+    err = mag_errors(m, init, imu=inputs.imu, values=solved.values, nominal=solved.nominal)
+    keep = gate.keep
+    white = err / gate.sigma
     table = pd.DataFrame({"t_ns": inputs.imu.t0_ns + np.round(m.t * 1e9).astype(np.int64)})
     for i, a in enumerate("xyz"):  # component names as the vehicle graph's
         table[a] = err[:, i]

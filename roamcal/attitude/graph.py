@@ -72,8 +72,8 @@ def full_graph(inputs: Inputs, nominal: Nominal, *, mags: tuple[MagInit, ...],
         add_yaw_prior(graph, rot0)
     gauge = yaw_gauge(inputs.mags, mags)
     for m, init, gate in zip(inputs.mags, mags, gates, strict=True):
-        add_mag_factors(graph, imu, m, init, gate, nominal, east=m.index == gauge,
-                        options=inputs.options)
+        add_mag_factors(graph, m, imu=imu, init=init, gate=gate, nominal=nominal,
+                        east=m.index == gauge, options=inputs.options)
     return Built(graph, gravity)
 
 
@@ -149,8 +149,8 @@ def yaw_gauge(mags: tuple[MagInputs, ...], inits: tuple[MagInit, ...]) -> int | 
     return mags[0].index if mags else None
 
 
-def add_mag_factors(graph: gtsam.NonlinearFactorGraph, imu: ImuInputs, m: MagInputs,
-                    init: MagInit, gate: MagGate, nominal: Nominal, *, east: bool,
+def add_mag_factors(graph: gtsam.NonlinearFactorGraph, m: MagInputs, *, imu: ImuInputs,
+                    init: MagInit, gate: MagGate, nominal: Nominal, east: bool,
                     options: AttitudeOptions) -> None:
     """Add one magnetometer's chunked factors (kept readings), priors and gauge factors."""
     idx, d_r = mag.gyro_delta_rotations(imu.t_kf, imu.t, imu.rates(nominal), np.zeros(3),
@@ -173,7 +173,7 @@ def add_mag_factors(graph: gtsam.NonlinearFactorGraph, imu: ImuInputs, m: MagInp
                                              east=east))
 
 
-def mag_errors(imu: ImuInputs, m: MagInputs, init: MagInit, values: gtsam.Values,
+def mag_errors(m: MagInputs, init: MagInit, *, imu: ImuInputs, values: gtsam.Values,
                nominal: Nominal) -> np.ndarray:
     """Return prediction − reading of every reading (kept or not), (n, 3)."""
     idx, d_r = mag.gyro_delta_rotations(imu.t_kf, imu.t, imu.rates(nominal), np.zeros(3), m.t)

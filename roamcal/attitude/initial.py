@@ -8,7 +8,9 @@ readings, turned into the world, scatter least.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import gtsam
 import numpy as np
@@ -29,7 +31,7 @@ class MagInit:
     soft_iron: np.ndarray  # (3, 3) initial M
     field: np.ndarray  # (3,) initial h
     field_norm: float  # |h| gauge: median |z − s| (or of the corrected readings)
-    prior: dict[str, np.ndarray]  # prior sigmas of hard_iron, soft_iron (flat), field
+    prior: Mapping[str, np.ndarray]  # prior sigmas of hard_iron, soft_iron (flat), field
 
 
 @dataclass(frozen=True)
@@ -148,7 +150,8 @@ def _mag_init(m: MagInputs, est: set[str], s0: np.ndarray, m0: np.ndarray, h0: n
                            field=np.asarray(m.cfg.param("field"), float))
     return MagInit(params=params, hard_iron=readonly(s0), soft_iron=readonly(m0),
                    field=readonly(h0), field_norm=norm,
-                   prior={k: readonly(v) for k, v in mag.prior_sigmas(norm).items()})
+                   prior=MappingProxyType({k: readonly(v)
+                                           for k, v in mag.prior_sigmas(norm).items()}))
 
 
 def full_values(imu: ImuInputs, stage_one: gtsam.Values, nominal: Nominal,

@@ -133,6 +133,17 @@ def still_bias(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray
     return np.median(np.array(means), axis=0) if means else None
 
 
+def keyframe_times(t: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Return keyframe times every 1/rate from the first sample, ending at the last one.
+
+    A last interval shorter than a quarter period is merged into the one before.
+    """
+    t_kf = np.append(np.arange(t[0], t[-1], 1.0 / rate_hz), t[-1])
+    if t_kf[-1] - t_kf[-2] < 0.25 / rate_hz:
+        t_kf = np.delete(t_kf, -2)
+    return t_kf
+
+
 def _the_imu(stream: MeasurementStream) -> SensorData:
     imus = stream.of_kind(SensorKind.IMU)
     if len(imus) != 1:
@@ -161,10 +172,7 @@ def _imu_inputs(stream: MeasurementStream, config: Config | None,
             f"IMU {data.name!r} ({data.source}): {len(t)} samples over "
             f"{t[-1] if len(t) else 0:.1f} s; an attitude-only calibration needs "
             f"at least {options.min_samples} samples over {options.min_duration_s:.0f} s")
-    rate = config.keyframe_rate if config is not None else 10.0
-    t_kf = np.append(np.arange(t[0], t[-1], 1.0 / rate), t[-1])
-    if t_kf[-1] - t_kf[-2] < 0.25 / rate:
-        t_kf = np.delete(t_kf, -2)
+    t_kf = keyframe_times(t, config.keyframe_rate if config is not None else 10.0)
     n_bias = max(1, int(np.ceil(t[-1] / options.bias_interval_s)))
     noise = {**SPECS[SensorKind.IMU].noise_defaults, **cfg.noise}
     turned = np.abs(gyro[:-1] * np.diff(t)[:, None]).sum(axis=0)  # rad per axis

@@ -162,7 +162,7 @@ def first_state(inputs: Inputs, one: StageOne, mags: MagStart) -> PassState:
     values = full_values(inputs.imu, one.values, one.nominal, mags)
     every = tuple(MagGate(sigma=m.sigma, keep=readonly(np.ones(len(m.z), dtype=bool)))
                   for m in inputs.mags)
-    gates, _ = regate(inputs, mags.mags, values, one.nominal, every)
+    gates, _ = regate(inputs, mags.mags, every, values=values, nominal=one.nominal)
     return PassState(values=values, nominal=one.nominal, gates=gates, built=None,
                      iterations=one.iterations, passes=0, settled=False)
 
@@ -183,20 +183,20 @@ def full_pass(inputs: Inputs, mags: MagStart, state: PassState,
              + float(np.abs(scale - state.nominal.scale).max()) * imu.max_rate) * imu.kf_dt
     stale = drift > inputs.options.stale_rotation_rad
     nominal = Nominal(biases=biases, scale=scale)
-    gates, regated = regate(inputs, mags.mags, result, nominal, state.gates)
+    gates, regated = regate(inputs, mags.mags, state.gates, values=result, nominal=nominal)
     return PassState(values=result, nominal=nominal, gates=gates, built=built,
                      iterations=state.iterations + iterations, passes=state.passes + 1,
                      settled=not regated and not stale)
 
 
-def regate(inputs: Inputs, mags: tuple[MagInit, ...], values: gtsam.Values, nominal: Nominal,
-           gates: tuple[MagGate, ...]) -> tuple[tuple[MagGate, ...], bool]:
+def regate(inputs: Inputs, mags: tuple[MagInit, ...], gates: tuple[MagGate, ...], *,
+           values: gtsam.Values, nominal: Nominal) -> tuple[tuple[MagGate, ...], bool]:
     """Re-estimate reading sigmas and disturbance gates from residuals; tell if any changed."""
     opt = inputs.options
     changed = False
     out = []
     for m, init, gate in zip(inputs.mags, mags, gates, strict=True):
-        err = mag_errors(inputs.imu, m, init, values, nominal)
+        err = mag_errors(m, init, imu=inputs.imu, values=values, nominal=nominal)
         comp = err[gate.keep & np.all(np.isfinite(err), axis=1)]
         if len(comp) < opt.min_mag_readings:
             raise AttitudeError(f"magnetometer {m.name!r} ({m.source}): the solve lost the "
