@@ -23,7 +23,6 @@ class ImuInputs:
     """The IMU's finite samples, keyframe times, bias segments, noise and gyro-scale setup."""
 
     name: str
-    source: Source
     cfg: SensorConfig
     t0_ns: int
     t: np.ndarray  # (N,) s
@@ -180,7 +179,7 @@ def _imu_inputs(stream: MeasurementStream, config: Config | None,
     in_stage_one = options.estimate_gyro_scale and "gyro_scale" in cfg.estimate
     bias = still_bias(t, gyro, accel)
     return ImuInputs(
-        name=data.name, source=data.source, cfg=cfg, t0_ns=t0_ns,
+        name=data.name, cfg=cfg, t0_ns=t0_ns,
         t=readonly(t), gyro=readonly(gyro), accel=readonly(accel), t_kf=readonly(t_kf),
         kf_seg=readonly(np.minimum((t_kf / options.bias_interval_s).astype(int), n_bias - 1)),
         n_bias=n_bias, bias_interval_s=options.bias_interval_s,
