@@ -80,7 +80,6 @@ class GnssSensor(SensorBase):
     name: str
     kind: SensorKind
     source: GnssInput
-    frame: Frame
     kidx: np.ndarray
     lever_key: int | None
 
@@ -91,7 +90,7 @@ class GnssSensor(SensorBase):
 
         kidx = key_index(frame.t_key, source.t_s)
         lk = gtsam.Symbol("l", index).key() if source.estimate else None
-        return cls(source.name, SensorKind.GNSS, source, frame, kidx, lk)
+        return cls(source.name, SensorKind.GNSS, source, kidx, lk)
 
     def add_factors(self, sink: FactorSink, values: gtsam.Values) -> None:
         """Add the lever arm's node and prior (when estimated) and the fixes' factors."""

@@ -52,11 +52,6 @@ class StreamInput:
     data: SensorData
     config: SensorConfig
 
-    @property
-    def name(self) -> str:
-        """The sensor's name."""
-        return self.config.name
-
 
 @dataclass(frozen=True)
 class ImuInput:
