@@ -27,9 +27,9 @@ SCHEDULER_TIMEOUT_S = 15.0
 #: that cannot be imported is skipped by the forkserver).
 PRELOAD = ("roamcal.batch.workers", "roamcal.pipeline", "roamcal.vehicle.calibrate",
            "roamcal.attitude", "roamcal.io.mcap", "roamcal.io.ros1", "roamcal.io.ros2",
-           "roamcal.report.calibration",
-           "roamcal.report.residuals", "roamcal.report.trajectory", "roamcal.report.html",
-           "roamcal.report.plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
+           "roamcal.report.calibration", "roamcal.report.residuals",
+           "roamcal.report.trajectory", "roamcal.report.html", "roamcal.report.plots",
+           "matplotlib.figure", "matplotlib.backends.backend_agg")
 
 #: Thread-count variables of the BLAS/OpenMP libraries numpy, scipy and GTSAM load.
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
