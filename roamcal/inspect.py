@@ -363,11 +363,6 @@ def starter_text(reports: Sequence[TopicReport], frames: dict[str, LogFrames] | 
     return "\n".join(lines) + "\n", doc, warnings
 
 
-def starter_config(reports: Iterable[TopicReport]) -> dict[str, Any]:
-    """Return a config (contract schema) naming every topic roamcal can read, to edit."""
-    return starter_text(list(reports))[1]
-
-
 def write_starter_config(reports: Sequence[TopicReport], path: str | Path, *,
                          force: bool = False) -> list[str]:
     """Validate and write the starter config atomically; return its warnings.

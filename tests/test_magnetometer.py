@@ -162,14 +162,6 @@ def test_default_sigma_follows_the_reading_unit() -> None:
     assert mag.default_sigma("uT", configured=0.4) == 0.4
 
 
-def test_slerp_delta_rotations_interpolate_between_keyframes() -> None:
-    rots = np.array([gtsam.Rot3.Rz(0.0).matrix(), gtsam.Rot3.Rz(0.4).matrix()])
-    idx, d_r = mag.slerp_delta_rotations(np.array([0.0, 1.0]), rots, np.array([0.25, 1.0]))
-    assert idx.tolist() == [0, 1]
-    np.testing.assert_allclose(d_r[0], gtsam.Rot3.Rz(0.1).matrix(), atol=1e-12)
-    np.testing.assert_allclose(d_r[1], np.eye(3), atol=1e-12)
-
-
 @pytest.mark.parametrize("east, norm", [(True, None), (True, 45.0), (False, 45.0)])
 def test_field_gauge_factor_pins_east_and_norm(east: bool, norm: float | None) -> None:
     factor = mag.field_gauge_factor(F(0), norm, 0.01, east=east)

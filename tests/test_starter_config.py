@@ -16,7 +16,6 @@ from cliutil import run_cli
 from roamcal import sim
 from roamcal.config import load_config, parse_config
 from roamcal.io import load_stream
-from roamcal.report.tum import read_tum
 
 TOPIC_SENSOR = {"/imu/data": "imu", "/gnss/fix": "gnss", "/imu/mag": "mag"}
 
@@ -177,12 +176,14 @@ def test_warns_when_the_log_has_no_imu(tmp_path: Path, monkeypatch: pytest.Monke
 
 def test_simulate_writes_truth_tum_matching_truth_csv(tmp_path: Path) -> None:
     sim.simulate_to_dir(tmp_path, sim.SimOptions(duration_s=10.0, seed=4))
-    tum = read_tum(tmp_path / "truth.tum")
+    from evo.tools import file_interface  # evo reads it as `evo_ape tum truth.tum ...` does
+
+    tum = file_interface.read_tum_trajectory_file(str(tmp_path / "truth.tum"))
     truth = sim.simulate(sim.SimOptions(duration_s=10.0, seed=4)).truth
-    assert len(tum) == len(truth)
-    assert np.allclose(tum["timestamp"], truth["t_ns"] * 1e-9, atol=1e-6, rtol=0)
-    assert np.allclose(tum[["tx", "ty", "tz"]], truth[["x", "y", "z"]], atol=1e-6)
-    assert np.allclose(tum[["qx", "qy", "qz", "qw"]], truth[["qx", "qy", "qz", "qw"]], atol=1e-8)
+    assert tum.num_poses == len(truth)
+    assert np.allclose(tum.timestamps, truth["t_ns"] * 1e-9, atol=1e-6, rtol=0)
+    assert np.allclose(tum.positions_xyz, truth[["x", "y", "z"]], atol=1e-6)
+    assert np.allclose(tum.orientations_quat_wxyz, truth[["qw", "qx", "qy", "qz"]], atol=1e-8)
 
 
 def test_vehicle_graph_estimates_a_field_neither_given_nor_estimated(tmp_path: Path) -> None:

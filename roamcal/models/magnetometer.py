@@ -8,9 +8,8 @@ kind's tesla default into that unit.
 A reading is used at its own time: R_WB(t) = R_WB(k)·ΔR(k→t), where k is the keyframe at or
 before t and ΔR the body rotation from the keyframe to the reading, integrated from the gyro
 (:func:`gyro_delta_rotations`, with a fixed nominal bias: a bias error b over an interval Δt
-rotates by |b|·Δt, 1e-4 rad for 1e-3 rad/s over 0.1 s) or interpolated between initial keyframe
-rotations (:func:`slerp_delta_rotations`). ΔR is a constant of the factor, so the factor touches
-only keyframe rotations and the estimated parameters.
+rotates by |b|·Δt, 1e-4 rad for 1e-3 rad/s over 0.1 s). ΔR is a constant of the factor, so the
+factor touches only keyframe rotations and the estimated parameters.
 
 One :class:`gtsam.CustomFactor` holds a whole chunk of readings (several keyframes' worth,
 ``chunk`` readings at most) and evaluates them with numpy, so a 50 Hz magnetometer costs a few
@@ -368,19 +367,6 @@ def gyro_delta_rotations(t_kf: np.ndarray, t_gyro: np.ndarray, gyro: np.ndarray,
     return idx, geo.quat_to_matrix(geo.quat_mul(conj, q_rd))
 
 
-def slerp_delta_rotations(t_kf: np.ndarray, rots_kf: np.ndarray,
-                          t_read: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (keyframe index, ΔR) interpolating initial keyframe rotations (no gyro at hand)."""
-    from scipy.spatial.transform import Rotation
-
-    idx = keyframe_index(t_kf, t_read)
-    nxt = np.minimum(idx + 1, len(t_kf) - 1)
-    rel = Rotation.from_matrix(np.einsum("nba,nbc->nac", rots_kf[idx], rots_kf[nxt]))
-    span = np.where(nxt > idx, np.asarray(t_kf)[nxt] - np.asarray(t_kf)[idx], 1.0)
-    alpha = np.clip((np.asarray(t_read) - np.asarray(t_kf)[idx]) / span, 0.0, 1.0)
-    return idx, Rotation.from_rotvec(rel.as_rotvec() * alpha[:, None]).as_matrix()
-
-
 def fresh_mask(readings: np.ndarray) -> np.ndarray:
     """Return a mask keeping the first of each run of identical readings.
 
@@ -461,17 +447,6 @@ def fit_ellipsoid(readings: np.ndarray) -> EllipsoidFit:
     norm = float(np.median(np.linalg.norm(z_all - s, axis=1)))
     soft = a_inv_half / norm if np.all(evals > 0) else np.eye(3)
     return EllipsoidFit(hard_iron=s, soft_iron=soft, field_norm=norm)
-
-
-@dataclass(frozen=True)
-class TiltFit:
-    """An initial guess: hard iron s, soft iron M, the field's norm and its up component."""
-
-    hard_iron: np.ndarray
-    soft_iron: np.ndarray
-    field_norm: float
-    field_up: float
-    inliers: np.ndarray  # bool per reading: residuals within the robust bound
 
 
 def corrected_field(readings: np.ndarray, hard_iron: np.ndarray,

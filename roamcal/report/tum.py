@@ -51,9 +51,3 @@ def write_tum(path: str | Path, trajectory: pd.DataFrame) -> Path:
     """Write trajectory.tum atomically; return its path."""
     atomic_write_text(path, tum_text(trajectory))
     return Path(path)
-
-
-def read_tum(path: str | Path) -> pd.DataFrame:
-    """Read a TUM file back (for tests and ``roamcal report``)."""
-    table = pd.read_csv(path, sep=r"\s+", comment="#", header=None, names=list(TUM_COLUMNS))
-    return table.astype(float)
