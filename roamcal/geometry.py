@@ -8,7 +8,8 @@ quaternions are Hamilton, scalar first (w, x, y, z); the world frame is ENU at a
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
@@ -194,6 +195,22 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- ENU
+
+
+@dataclass(frozen=True)
+class Datum:
+    """Origin of the local ENU world frame (degrees, degrees, metres above the ellipsoid).
+
+    The config's ``datum:`` (re-exported by roamcal.config); unpacks as (lat, lon, alt).
+    """
+
+    lat: float
+    lon: float
+    alt: float
+
+    def __iter__(self) -> Iterator[float]:
+        """Yield lat, lon, alt (so a Datum is accepted where a triple is)."""
+        return iter((self.lat, self.lon, self.alt))
 
 
 def geodetic_to_enu(lat: np.ndarray, lon: np.ndarray, alt: np.ndarray,

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from roamcal.config import Datum
+from roamcal.geometry import Datum
 
 #: trajectory.csv columns (contract): at least t..qz; the rest when known.
 TRAJECTORY_COLUMNS = (

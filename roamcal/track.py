@@ -38,6 +38,7 @@ from roamcal.config import (
 )
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
+from roamcal.models.gnss import gnss_enu
 from roamcal.models.sensor import key_index
 from roamcal.models.twist import TwistSensor
 from roamcal.solution import Solution
@@ -46,7 +47,7 @@ from roamcal.units import parse_window
 from roamcal.vehicle.assemble import Reporting, assemble
 from roamcal.vehicle.calibrate import initial_graph
 from roamcal.vehicle.graph import VehicleGraph, poses_of
-from roamcal.vehicle.inputs import Inputs, gnss_enu
+from roamcal.vehicle.inputs import Inputs
 from roamcal.vehicle.lm import levenberg_marquardt
 
 Progress = Callable[[str, float | None], None]

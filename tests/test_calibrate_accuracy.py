@@ -181,7 +181,7 @@ def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
     """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
     import gtsam
 
-    from roamcal.vehicle.inputs import gnss_enu
+    from roamcal.models.gnss import gnss_enu
 
     sol, held = husky
     enu = gnss_enu(held, sol.datum)

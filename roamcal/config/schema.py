@@ -12,17 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from roamcal.geometry import Datum
 from roamcal.kinds import SensorKind
 from roamcal.models import SPECS
-
-
-@dataclass(frozen=True)
-class Datum:
-    """Origin of the local ENU world frame (degrees, degrees, metres above the ellipsoid)."""
-
-    lat: float
-    lon: float
-    alt: float
 
 
 @dataclass(frozen=True)

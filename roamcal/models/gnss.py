@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from roamcal import geometry as geo
+from roamcal.errors import SolveError
 from roamcal.kinds import SensorKind
 from roamcal.models.sensor import (
     FactorSink,
@@ -26,8 +28,60 @@ from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
 if TYPE_CHECKING:
     import gtsam
 
+    from roamcal.config import Datum, SensorConfig
     from roamcal.solution import ParamEstimate, SensorResiduals
-    from roamcal.vehicle.inputs import GnssInput
+    from roamcal.stream import SensorData
+
+
+@dataclass(frozen=True)
+class GnssInput:
+    """One GNSS sensor's fixes in ENU at the datum, with sigmas (m)."""
+
+    name: str
+    t_s: np.ndarray
+    enu: np.ndarray
+    sigma: np.ndarray
+    robust: str
+    robust_k: float
+    lever_arm: np.ndarray
+    estimate: bool
+
+
+def gnss_enu(data: SensorData, datum: Datum) -> np.ndarray:
+    """Return fixes as ENU metres at the datum (lat/lon/alt converted, x/y/z kept)."""
+    if data.has("x", "y", "z"):
+        return data.values("x", "y", "z")
+    lat, lon, alt = (data.values("lat", "lon", "alt")[:, i] for i in range(3))
+    return geo.geodetic_to_enu(lat, lon, alt, (datum.lat, datum.lon, datum.alt))
+
+
+def gnss_sigma(data: SensorData, cfg: SensorConfig) -> np.ndarray:
+    """Return per-fix ENU sigmas: the message covariance, or the config's noise."""
+    noise = {**SPEC.noise_defaults, **cfg.noise}
+    n = len(data)
+    sig = np.tile([noise["position"], noise["position"], noise["vertical"]], (n, 1))
+    if data.has("var_e", "var_n", "var_u"):
+        var = data.values("var_e", "var_n", "var_u")
+        ok = np.isfinite(var) & (var > 0)
+        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
+    return sig
+
+
+def prepare_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray,
+                datum: Datum) -> GnssInput:
+    """Return one GNSS sensor's finite fixes within the IMU's span (SolveError if < 5)."""
+    noise = {**SPEC.noise_defaults, **c.noise}
+    enu = gnss_enu(d, datum)
+    ok = np.all(np.isfinite(enu), axis=1)
+    ts = ((d.t_ns - t0).astype(np.float64) * 1e-9)[ok]
+    inside = (ts >= t_imu[0]) & (ts <= t_imu[-1])
+    if np.count_nonzero(inside) < 5:
+        raise SolveError(f"GNSS sensor {d.name!r} has {np.count_nonzero(inside)} fixes within "
+                         f"the IMU's time span: check that both come from the same run")
+    return GnssInput(d.name, ts[inside], enu[ok][inside], gnss_sigma(d, c)[ok][inside],
+                     c.robust, float(noise["robust_k"]), np.asarray(c.param("lever_arm"), float),
+                     "lever_arm" in c.estimate)
+
 
 SPEC = ModelSpec(
     kind="gnss",

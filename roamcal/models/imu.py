@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from roamcal import geometry as geo
 from roamcal.geometry import matrix_to_rpy, so3_exp
 from roamcal.kinds import SensorKind
 from roamcal.models.sensor import FactorSink, Frame, GraphState, LagFactors, Marginals, SensorBase
@@ -22,8 +23,48 @@ if TYPE_CHECKING:
     import gtsam
     import pandas as pd
 
+    from roamcal.config import SensorConfig
     from roamcal.solution import ParamEstimate, SensorResiduals
-    from roamcal.vehicle.inputs import ImuInput
+    from roamcal.stream import SensorData
+
+
+@dataclass(frozen=True)
+class ImuInput:
+    """The IMU's samples and placement; ``gyro`` and ``gyro_bias`` are scaled by gyro_scale."""
+
+    name: str
+    t_s: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    r_bs: np.ndarray
+    t_bs: np.ndarray
+    noise: dict[str, float]
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    estimate: tuple[str, ...]
+    gyro_scale: np.ndarray
+
+
+def prepare_input(d: SensorData, c: SensorConfig, t_imu: np.ndarray) -> tuple[ImuInput, list[str]]:
+    """Return the IMU's finite samples, placement and prior, and a note on gyro_scale."""
+    notes = []
+    gyro = d.values("gyro_x", "gyro_y", "gyro_z")
+    accel = d.values("accel_x", "accel_y", "accel_z")
+    okr = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
+    # The graph works on scaled rates (scale ∘ reading), so its bias is scale ∘ gyro_bias.
+    scale = np.asarray(c.param("gyro_scale"), float)
+    if "gyro_scale" in c.estimate:
+        notes.append(f"IMU {c.name}: gyro_scale is estimated only by the attitude-only graph "
+                     f"(logs without a position source); held at {scale.tolist()} here")
+    imu = ImuInput(c.name, t_imu[okr], gyro[okr] * scale, accel[okr],
+                   geo.rpy_to_matrix(np.asarray(c.param("rotation_rpy"), float)),
+                   np.asarray(c.position, float),
+                   {**SPEC.noise_defaults, **c.noise},
+                   scale * np.asarray(c.param("gyro_bias"), float),
+                   np.asarray(c.param("accel_bias"), float),
+                   tuple(e for e in c.estimate if e != "gyro_scale"), scale)
+    return imu, notes
+
 
 SPEC = ModelSpec(
     kind="imu",

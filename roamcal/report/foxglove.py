@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterator
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +46,7 @@ from roamcal import __version__
 from roamcal.config import Config
 from roamcal.fsutil import atomic_open
 from roamcal.geometry import rpy_to_matrix
+from roamcal.io.writer import typestore
 from roamcal.solution import SensorResiduals, Solution
 from roamcal.stream import MeasurementStream
 
@@ -102,7 +102,8 @@ class _Channels:
     mcap-protobuf-support's and mcap-ros2-support's writers each own a whole file (the ROS 2
     one with the ``ros2`` profile, which allows CDR only), so both kinds of channel are put on
     one plain mcap writer: protobuf schemas through mcap_protobuf's ``register_schema``, the
-    Odometry through rosbags' ``generate_msgdef`` and ``serialize_cdr`` (as roamcal.io.writer).
+    Odometry through the log writers' ROS 2 typestore (roamcal.io.writer.typestore: rosbags'
+    ``generate_msgdef`` and ``serialize_cdr``).
     """
 
     def __init__(self, fh: Any) -> None:
@@ -126,7 +127,7 @@ class _Channels:
     def ros2(self, topic: str, msgtype: str) -> int:
         """Register a ROS 2 CDR channel with its ros2msg schema; return its id."""
         if msgtype not in self._schemas:
-            msgdef, _ = _typestore().generate_msgdef(msgtype, ros_version=2)
+            msgdef, _ = typestore(2).generate_msgdef(msgtype, ros_version=2)
             self._schemas[msgtype] = self.writer.register_schema(msgtype, "ros2msg",
                                                                  msgdef.encode())
         return self.writer.register_channel(topic, "cdr", self._schemas[msgtype])
@@ -159,13 +160,6 @@ class _Channels:
                 add(channel_id=c, log_time=t, data=data[i], publish_time=t, sequence=seq[c])
         self.writer.finish()
         return len(self._data)
-
-
-@lru_cache(maxsize=1)
-def _typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
 
 
 # ----------------------------------------------------------------------------- trajectory
@@ -264,7 +258,7 @@ def _covariance(var3: np.ndarray) -> np.ndarray:
 
 def _odometry(ch: _Channels, traj: pd.DataFrame, t_ns: np.ndarray) -> None:
     """Queue /roamcal/odom: nav_msgs/Odometry, pose in enu, twist in base_link."""
-    store = _typestore()
+    store = typestore(2)
     types = store.types
     header_t, time_t = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
     point_t, quat_t = types["geometry_msgs/msg/Point"], types["geometry_msgs/msg/Quaternion"]

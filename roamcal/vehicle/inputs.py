@@ -12,37 +12,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from roamcal import geometry as geo
 from roamcal.config import Config, Datum, SensorConfig
 from roamcal.errors import SolveError
-from roamcal.models import SENSORS, SPECS
+from roamcal.models import SENSORS, gnss, imu, pose
+from roamcal.models.gnss import GnssInput
+from roamcal.models.imu import ImuInput
+from roamcal.models.pose import PoseInput
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
-
-
-@dataclass(frozen=True)
-class GnssInput:
-    """One GNSS sensor's fixes in ENU at the datum, with sigmas (m)."""
-
-    name: str
-    t_s: np.ndarray
-    enu: np.ndarray
-    sigma: np.ndarray
-    robust: str
-    robust_k: float
-    lever_arm: np.ndarray
-    estimate: bool
-
-
-@dataclass(frozen=True)
-class PoseInput:
-    """One absolute-pose sensor's readings: x y z qw qx qy qz and [roll pitch yaw x y z] sigmas."""
-
-    name: str
-    t_s: np.ndarray
-    values: np.ndarray
-    sigma: np.ndarray
-    config: SensorConfig
 
 
 @dataclass(frozen=True)
@@ -51,23 +28,6 @@ class StreamInput:
 
     data: SensorData
     config: SensorConfig
-
-
-@dataclass(frozen=True)
-class ImuInput:
-    """The IMU's samples and placement; ``gyro`` and ``gyro_bias`` are scaled by gyro_scale."""
-
-    name: str
-    t_s: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-    r_bs: np.ndarray
-    t_bs: np.ndarray
-    noise: dict[str, float]
-    gyro_bias: np.ndarray
-    accel_bias: np.ndarray
-    estimate: tuple[str, ...]
-    gyro_scale: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -97,26 +57,6 @@ class Inputs:
         if self.poses:
             return self.poses[0].t_s
         return np.zeros(0)
-
-
-def gnss_enu(data: SensorData, datum: Datum) -> np.ndarray:
-    """Return fixes as ENU metres at the datum (lat/lon/alt converted, x/y/z kept)."""
-    if data.has("x", "y", "z"):
-        return data.values("x", "y", "z")
-    lat, lon, alt = (data.values("lat", "lon", "alt")[:, i] for i in range(3))
-    return geo.geodetic_to_enu(lat, lon, alt, (datum.lat, datum.lon, datum.alt))
-
-
-def _gnss_sigma(data: SensorData, cfg: SensorConfig) -> np.ndarray:
-    """Return per-fix ENU sigmas: the message covariance, or the config's noise."""
-    noise = {**SPECS[SensorKind.GNSS].noise_defaults, **cfg.noise}
-    n = len(data)
-    sig = np.tile([noise["position"], noise["position"], noise["vertical"]], (n, 1))
-    if data.has("var_e", "var_n", "var_u"):
-        var = data.values("var_e", "var_n", "var_u")
-        ok = np.isfinite(var) & (var > 0)
-        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
-    return sig
 
 
 def keyframe_times(fix_times: list[np.ndarray], t_start: float, t_end: float,
@@ -202,57 +142,6 @@ def _datum(config: Config, gnss: list[SensorData]) -> Datum:
     return Datum(0.0, 0.0, 0.0)
 
 
-def _gnss_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray,
-                datum: Datum) -> GnssInput:
-    """Return one GNSS sensor's finite fixes within the IMU's span (SolveError if < 5)."""
-    noise = {**SPECS[SensorKind.GNSS].noise_defaults, **c.noise}
-    enu = gnss_enu(d, datum)
-    ok = np.all(np.isfinite(enu), axis=1)
-    ts = ((d.t_ns - t0).astype(np.float64) * 1e-9)[ok]
-    inside = (ts >= t_imu[0]) & (ts <= t_imu[-1])
-    if np.count_nonzero(inside) < 5:
-        raise SolveError(f"GNSS sensor {d.name!r} has {np.count_nonzero(inside)} fixes within "
-                         f"the IMU's time span: check that both come from the same run")
-    return GnssInput(d.name, ts[inside], enu[ok][inside], _gnss_sigma(d, c)[ok][inside],
-                     c.robust, float(noise["robust_k"]), np.asarray(c.param("lever_arm"), float),
-                     "lever_arm" in c.estimate)
-
-
-def _pose_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray) -> PoseInput:
-    """Return one pose sensor's finite readings within the IMU's span, with sigmas."""
-    noise = {**SPECS[SensorKind.POSE].noise_defaults, **c.noise}
-    vals = d.values("x", "y", "z", "qw", "qx", "qy", "qz")
-    sig = np.tile([noise["rotation"]] * 3 + [noise["position"]] * 3, (len(d), 1))
-    if d.has("var_roll", "var_pitch", "var_yaw", "var_x", "var_y", "var_z"):
-        var = d.values("var_roll", "var_pitch", "var_yaw", "var_x", "var_y", "var_z")
-        ok = np.isfinite(var) & (var > 0)
-        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
-    ts = (d.t_ns - t0).astype(np.float64) * 1e-9
-    inside = (ts >= t_imu[0]) & (ts <= t_imu[-1]) & np.all(np.isfinite(vals), axis=1)
-    return PoseInput(c.name, ts[inside], vals[inside], sig[inside], c)
-
-
-def _imu_input(d: SensorData, c: SensorConfig, t_imu: np.ndarray) -> tuple[ImuInput, list[str]]:
-    """Return the IMU's finite samples, placement and prior, and a note on gyro_scale."""
-    notes = []
-    gyro = d.values("gyro_x", "gyro_y", "gyro_z")
-    accel = d.values("accel_x", "accel_y", "accel_z")
-    okr = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1)
-    # The graph works on scaled rates (scale ∘ reading), so its bias is scale ∘ gyro_bias.
-    scale = np.asarray(c.param("gyro_scale"), float)
-    if "gyro_scale" in c.estimate:
-        notes.append(f"IMU {c.name}: gyro_scale is estimated only by the attitude-only graph "
-                     f"(logs without a position source); held at {scale.tolist()} here")
-    imu = ImuInput(c.name, t_imu[okr], gyro[okr] * scale, accel[okr],
-                   geo.rpy_to_matrix(np.asarray(c.param("rotation_rpy"), float)),
-                   np.asarray(c.position, float),
-                   {**SPECS[SensorKind.IMU].noise_defaults, **c.noise},
-                   scale * np.asarray(c.param("gyro_bias"), float),
-                   np.asarray(c.param("accel_bias"), float),
-                   tuple(e for e in c.estimate if e != "gyro_scale"), scale)
-    return imu, notes
-
-
 def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     """Check the log can be solved and collect the graph's inputs (SolveError if it cannot)."""
     cfgs = config.sensors
@@ -266,15 +155,15 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     if span < 10.0:
         raise SolveError(f"the IMU {imu_name!r} covers only {span:.1f} s: a calibration needs "
                          f"at least 10 s of driving (a few minutes is better)")
-    gnss = tuple(_gnss_input(d, cfgs[d.name], t0, t_imu, datum) for d in gnss_data)
-    poses = tuple(_pose_input(_sensor(stream, n, c), c, t0, t_imu)
+    gnss_in = tuple(gnss.prepare_input(d, cfgs[d.name], t0, t_imu, datum) for d in gnss_data)
+    poses = tuple(pose.prepare_input(_sensor(stream, n, c), c, t0, t_imu)
                   for n, c in cfgs.items() if c.kind == SensorKind.POSE)
     twist = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
                   if issubclass(SENSORS[c.kind], TwistSensor))
     mags = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
                  if c.kind == SensorKind.MAGNETOMETER)
-    fix_t = [g.t_s for g in gnss]
+    fix_t = [g.t_s for g in gnss_in]
     fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
     t_key = keyframe_times(fix_t, float(t_imu[0]), float(t_imu[-1]), config.keyframe_rate)
-    imu, notes = _imu_input(imu_data, cfgs[imu_name], t_imu)
-    return Inputs(t0, datum, t_key, imu, gnss, poses, twist, mags, tuple(notes))
+    imu_in, notes = imu.prepare_input(imu_data, cfgs[imu_name], t_imu)
+    return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, twist, mags, tuple(notes))
