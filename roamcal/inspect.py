@@ -21,7 +21,7 @@ from rich.table import Table
 
 from roamcal.console import print_table
 from roamcal.errors import LogReadError, RoamcalError
-from roamcal.io import detect_format
+from roamcal.io import FORMATS, detect_format
 from roamcal.io.ros.mapping import default_kind, sensor_name
 from roamcal.io.ros.types import TopicInfo, TopicScan
 from roamcal.io.tf import LogFrames
@@ -76,16 +76,11 @@ def _report(file: str, scan: TopicScan, name: str | None,
 
 def scan_log(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a log's topics with their log times, whatever its format."""
-    fmt = detect_format(path)
-    if fmt == "mcap":
-        from roamcal.io import mcap as mod
-    elif fmt == "ros1":
-        from roamcal.io import ros1 as mod  # type: ignore[no-redef]
-    elif fmt == "ros2":
-        from roamcal.io import ros2 as mod  # type: ignore[no-redef]
-    else:
+    reader = FORMATS[detect_format(path)].reader()
+    scan = getattr(reader, "scan", None)  # formats with topics offer scan(path, warnings)
+    if scan is None:
         raise LogReadError(str(path), "a CSV file has no topics; inspect_logs reads its header")
-    return mod.scan(path, warnings)
+    return scan(path, warnings)
 
 
 def _csv_reports(path: Path) -> list[TopicReport]:

@@ -1,11 +1,11 @@
 """Output writers: one module per file a run leaves in its folder.
 
-``calibration`` (calibration.yaml, and reading one back into a config), ``trajectory``
+``calibration`` (calibration.yaml; roamcal.config reads one back), ``trajectory``
 (trajectory.csv), ``residuals`` (residuals.json), ``tum`` (trajectory.tum), ``kml``
 (trajectory.kml), ``geojson`` (trajectory.geojson), ``residuals_csv`` (residuals.csv),
 ``plotdata`` (plotdata.npz: what the report plots), ``html`` (report.html, with ``plots``),
 ``foxglove`` (estimate.mcap: the estimate in Foxglove's schemas, beside the log), ``diff``
-(comparing two calibrations); ``summary`` and ``junit`` serve batch runs.
+(comparing two calibrations). Batch runs' own outputs (summary, JUnit) live in roamcal.batch.
 :func:`write_outputs` writes a calibrate run's files through :func:`write_staged`, which
 ``roamcal track`` uses too (roamcal.track.write_outputs).
 """

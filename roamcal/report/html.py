@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import yaml
 
-from roamcal.errors import RoamcalError
+from roamcal.config import load_calibration
+from roamcal.errors import ConfigError, RoamcalError
 from roamcal.fsutil import atomic_write_text
 from roamcal.report import TRACK_FILE
 from roamcal.report.plotdata import PLOTDATA_FILE, read_plotdata
@@ -312,14 +312,11 @@ def track_report_html(doc: dict[str, Any], res: dict[str, Any], trajectory: pd.D
 
 
 def _load_yaml(path: Path) -> dict[str, Any]:
+    """Read a run's calibration.yaml with the one calibration reader (ReportError if bad)."""
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as err:
-        raise ReportError(f"{path}: cannot read it ({err}); is this a roamcal run folder?"
-                          ) from None
-    if not isinstance(doc, dict):
-        raise ReportError(f"{path}: not a calibration.yaml (expected a mapping)")
-    return doc
+        return load_calibration(path)
+    except ConfigError as err:
+        raise ReportError(f"{err}; is this a roamcal run folder?") from None
 
 
 def _load_json(path: Path) -> dict[str, Any]:
