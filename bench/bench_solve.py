@@ -25,7 +25,7 @@ def run_one(minutes: float, seed: int) -> dict:
     """Simulate, calibrate, and measure one log (in this process)."""
     from roamcal.config import parse_config
     from roamcal.sim import SimOptions, simulate
-    from roamcal.solve import calibrate
+    from roamcal.vehicle.calibrate import calibrate
 
     t0 = time.perf_counter()
     sim = simulate(SimOptions(duration_s=minutes * 60.0, seed=seed))
@@ -56,7 +56,7 @@ def run_log(minutes: float) -> dict:
     """Import a log written by bench/make_logs.py and calibrate it: the end-to-end time."""
     from roamcal.config import load_config
     from roamcal.io import load_stream
-    from roamcal.solve import calibrate
+    from roamcal.vehicle.calibrate import calibrate
 
     folder = LOGS / f"drive_{minutes:g}min"
     cfg = load_config(folder / "config.yaml")
@@ -74,10 +74,10 @@ def run_log(minutes: float) -> dict:
 def run_husky(holdout_s: float = 60.0) -> dict:
     """Calibrate the real Husky log with 60 s of GNSS held out; report the error over them."""
     from roamcal.config import parse_config
-    from roamcal.graph import gnss_enu
     from roamcal.io import load_stream
-    from roamcal.solve import calibrate
+    from roamcal.models.gnss import gnss_enu
     from roamcal.stream import SensorData
+    from roamcal.vehicle.calibrate import calibrate
 
     cfg = parse_config(HUSKY_CONFIG)
     t0 = time.perf_counter()

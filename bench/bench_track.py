@@ -33,8 +33,8 @@ def run_sim(minutes: float, lag_s: float, smoother: str, seed: int = 11) -> dict
     from roamcal.config import parse_config
     from roamcal.report.calibration import calibration_doc
     from roamcal.sim import SimOptions, simulate
-    from roamcal.solve import calibrate
     from roamcal.track import TrackMode, TrackOptions, track_stream, tracking_config
+    from roamcal.vehicle.calibrate import calibrate
 
     cal_sim = simulate(SimOptions(duration_s=180.0, seed=seed))
     cal_cfg = parse_config(cal_sim.config)
@@ -70,8 +70,8 @@ def run_husky(lag_s: float, smoother: str, holdout_s: float = 60.0) -> dict:
     from roamcal.config import parse_config
     from roamcal.io import load_stream
     from roamcal.report.calibration import calibration_doc
-    from roamcal.solve import calibrate
     from roamcal.track import TrackMode, TrackOptions, drop_gnss, track_stream, tracking_config
+    from roamcal.vehicle.calibrate import calibrate
 
     cfg = parse_config(HUSKY_CONFIG)
     stream = load_stream([REAL], cfg)

@@ -172,3 +172,22 @@ def test_report_and_models_do_not_import_the_use_cases() -> None:
            if m.startswith(("roamcal.report", "roamcal.models", "roamcal.io", "roamcal.config"))
            for d in deps if d.startswith(above)]
     assert not bad, "\n".join(bad)
+
+
+def test_bench_scripts_import_what_exists() -> None:
+    """bench/ is not run by the suite; its imports of roamcal must still resolve."""
+    import importlib
+
+    missing = []
+    for path in sorted((PACKAGE.parent / "bench").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("roamcal"):
+                mod = importlib.import_module(node.module)
+                for alias in node.names:
+                    known = hasattr(mod, alias.name) or f"{node.module}.{alias.name}" in MODULES
+                    if not known:
+                        missing.append(f"{path.name}:{node.lineno} {node.module}.{alias.name}")
+            elif isinstance(node, ast.Import):
+                missing += [f"{path.name}:{node.lineno} {a.name}" for a in node.names
+                            if a.name.startswith("roamcal") and a.name not in MODULES]
+    assert not missing, "\n".join(missing)
