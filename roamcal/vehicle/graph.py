@@ -136,7 +136,7 @@ def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
                    for i, g in enumerate(inp.gnss))
     sensors.extend(SENSORS[SensorKind.POSE].create(p, frame) for p in inp.poses)
     sensors.extend(SENSORS[s.config.kind].create(s.data, s.config, frame)
-                   for s in (*inp.twist, *inp.mags))
+                   for s in inp.readings)
     sensors.sort(key=lambda s: s.GROUP)
     return frame, imu, sensors
 

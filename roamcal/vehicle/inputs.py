@@ -21,10 +21,14 @@ from roamcal.models.pose import PoseInput
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 
+#: Kinds prepared here into their own input records (the motion model and the position sources
+#: that place the keyframes); a sensor of any other kind is built from its readings by its class.
+PREPARED_KINDS = frozenset({SensorKind.IMU, SensorKind.GNSS, SensorKind.POSE})
+
 
 @dataclass(frozen=True)
 class StreamInput:
-    """A sensor whose object is built from its readings directly (odometry, magnetometer)."""
+    """A sensor whose object its class builds from the readings (odometry, magnetometer, ...)."""
 
     data: SensorData
     config: SensorConfig
@@ -40,9 +44,13 @@ class Inputs:
     imu: ImuInput
     gnss: tuple[GnssInput, ...]
     poses: tuple[PoseInput, ...]
-    twist: tuple[StreamInput, ...]
-    mags: tuple[StreamInput, ...] = ()
+    readings: tuple[StreamInput, ...]  # every other sensor, in config order
     notes: tuple[str, ...] = ()
+
+    @property
+    def twist(self) -> tuple[StreamInput, ...]:
+        """Return the odometry-like readings (the initial guess dead-reckons with them)."""
+        return tuple(s for s in self.readings if issubclass(SENSORS[s.config.kind], TwistSensor))
 
     def with_imu_rotation(self, r_bs: np.ndarray, note: str | None = None) -> Inputs:
         """Return the inputs with another IMU rotation (and a note saying why)."""
@@ -158,12 +166,10 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     gnss_in = tuple(gnss.prepare_input(d, cfgs[d.name], t0, t_imu, datum) for d in gnss_data)
     poses = tuple(pose.prepare_input(_sensor(stream, n, c), c, t0, t_imu)
                   for n, c in cfgs.items() if c.kind == SensorKind.POSE)
-    twist = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
-                  if issubclass(SENSORS[c.kind], TwistSensor))
-    mags = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
-                 if c.kind == SensorKind.MAGNETOMETER)
+    readings = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
+                     if c.kind not in PREPARED_KINDS)
     fix_t = [g.t_s for g in gnss_in]
     fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
     t_key = keyframe_times(fix_t, float(t_imu[0]), float(t_imu[-1]), config.keyframe_rate)
     imu_in, notes = imu.prepare_input(imu_data, cfgs[imu_name], t_imu)
-    return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, twist, mags, tuple(notes))
+    return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, readings, tuple(notes))
