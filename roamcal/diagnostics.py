@@ -32,39 +32,56 @@ HINTS = {
 CORRELATION_LIMIT = 0.9
 
 
-def observability_notes(params: Iterable[ParamEstimate]) -> list[str]:
+def observability_notes(params: Iterable[ParamEstimate], *,
+                        advice: str | None = None) -> list[str]:
     """Return a note for every estimated parameter whose sigma is not clearly below its prior.
 
-    Also marks each such parameter's ``note`` with "barely observable".
+    The vehicle graph (``advice`` None) says what driving would show each parameter
+    (:data:`HINTS`) and how far the sigma came down, and marks the parameter's ``note`` with
+    "barely observable"; the attitude-only graph gives one piece of ``advice`` for all
+    (e.g. "turn the sensor through more orientations").
     """
     notes = []
     for p in params:
-        if p.estimated and p.observable is False and p.sigma is not None:
+        if not (p.estimated and p.observable is False):
+            continue
+        if advice is not None:
+            notes.append(f"{p.key} is barely observable in this log: its posterior sigma is "
+                         f"not clearly below the prior; {advice}")
+        elif p.sigma is not None:
             ratio = np.max(np.asarray(p.sigma) / np.asarray(p.prior_sigma))
             hint = HINTS.get(p.name, "the log does not excite it")
-            msg = (f"{p.key} is barely observable in this log: {hint} (posterior sigma is "
-                   f"{ratio:.0%} of the prior)")
+            notes.append(f"{p.key} is barely observable in this log: {hint} (posterior sigma "
+                         f"is {ratio:.0%} of the prior)")
             p.note = (p.note + "; " if p.note else "") + "barely observable"
-            notes.append(msg)
     return notes
 
 
 def correlated_pairs(labels: Sequence[str], joint: np.ndarray | None,
-                     estimated: set[str]) -> list[tuple[str, str, float]]:
-    """Return pairs of estimated calibration components with |ρ| > :data:`CORRELATION_LIMIT`.
+                     estimated: set[str] | None = None, *,
+                     across_params_only: bool = False) -> list[tuple[str, str, float]]:
+    """Return pairs of calibration components with |ρ| > :data:`CORRELATION_LIMIT`.
 
-    ``labels`` name the rows of ``joint`` (``sensor.param[i]``).
+    ``labels`` name the rows of ``joint`` (``sensor.param[i]``); only parameters in
+    ``estimated`` count (all when None). ``across_params_only`` skips pairs within one
+    parameter (the attitude graph's soft-iron elements), and components whose sigma is
+    numerically zero next to the largest (held by a gauge, not estimated).
     """
     if joint is None:
         return []
     sd = np.sqrt(np.maximum(np.diag(joint), 1e-300))
     rho = joint / np.outer(sd, sd)
+    names = [str(n) for n in labels]
+    base = [n.split("[")[0] for n in names]
+    live = sd > 1e-9 * (1 + sd.max()) if across_params_only else np.ones(len(names), bool)
     out = []
-    names = list(labels)
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
-            if names[i].split("[")[0] in estimated and names[j].split("[")[0] in estimated \
-                    and abs(rho[i, j]) > CORRELATION_LIMIT:
+            if estimated is not None and not (base[i] in estimated and base[j] in estimated):
+                continue
+            if across_params_only and (base[i] == base[j] or not (live[i] and live[j])):
+                continue
+            if abs(rho[i, j]) > CORRELATION_LIMIT:
                 out.append((names[i], names[j], float(rho[i, j])))
     return out
 

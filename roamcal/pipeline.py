@@ -248,7 +248,7 @@ def calibrate(logs: Sequence[str | Path], config: Config | None = None,
               out_dir: str | Path | None = None, *, progress: Progress | None = None,
               calibration: str | Path | None = None,
               on_stream: Callable[[MeasurementStream], None] | None = None) -> RunResult:
-    """Calibrate the logs and, if ``out_dir`` is given, write the four output files there.
+    """Calibrate the logs and, if ``out_dir`` is given, write the run's files there (OUTPUT_FILES).
 
     ``calibration``: an earlier calibration.yaml whose values become initial values.
     ``on_stream`` sees the stream right after import (the CLI prints the drop summary).

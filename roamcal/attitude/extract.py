@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from gtsam.symbol_shorthand import B, R, S
 
+from roamcal import diagnostics as dg
 from roamcal.attitude.base import AttitudeError
 from roamcal.attitude.graph import MagGate, bias_series, mag_errors
 from roamcal.attitude.initial import MagInit
@@ -21,6 +22,8 @@ from roamcal.models import magnetometer as mag
 from roamcal.solution import ParamEstimate, SensorResiduals, Solution, SolverSummary
 from roamcal.stream import SensorKind
 
+#: What the attitude-only graph advises for a barely observable parameter.
+ADVICE = "turn the sensor through more orientations"
 WORLD_NOTE = ("attitude-only graph (no GNSS or pose): positions are not estimated; the "
               "world frame is gravity-aligned with y towards magnetic north")
 
@@ -47,18 +50,12 @@ def extract(inputs: Inputs, solved: Solved) -> Solution:
     residuals = {inputs.imu.name: tilt_residuals(inputs, solved)}
     for m, init, gate in zip(inputs.mags, solved.mags, solved.gates, strict=True):
         residuals[m.name] = mag_residuals(inputs, m, init, gate, solved)
-    notes = [*inputs.notes, *solved.notes, *observability_notes(params), WORLD_NOTE]
+    notes = [*inputs.notes, *solved.notes, *dg.observability_notes(params, advice=ADVICE),
+             WORLD_NOTE]
     return Solution(params=params, trajectory=trajectory(inputs, result), residuals=residuals,
                     solver=summary, datum=None, bias_series=bias_table(inputs, result, marginals),
                     notes=notes, correlations=correlations(inputs, solved, marginals),
                     extras=extras(inputs, solved))
-
-
-def observability_notes(params: list[ParamEstimate]) -> list[str]:
-    """Return a note for every estimated parameter whose sigma is not clearly below its prior."""
-    return [f"{p.key} is barely observable in this log: its posterior sigma is not clearly "
-            f"below the prior; turn the sensor through more orientations"
-            for p in params if p.estimated and p.observable is False]
 
 
 def extras(inputs: Inputs, solved: Solved) -> dict[str, object]:
@@ -201,16 +198,7 @@ def correlations(inputs: Inputs, solved: Solved,
     if len(keys) < 2:
         return []
     cov = marginals.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
-    sd = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
-    corr = cov / np.outer(sd, sd)
-    out = []
-    for i in range(len(labels)):
-        for j in range(i + 1, len(labels)):
-            same = labels[i].split("[")[0] == labels[j].split("[")[0]
-            if not same and abs(corr[i, j]) > 0.9 and sd[i] > 1e-9 * (1 + sd.max()) \
-                    and sd[j] > 1e-9 * (1 + sd.max()):
-                out.append((labels[i], labels[j], float(corr[i, j])))
-    return out
+    return dg.correlated_pairs(labels, cov, across_params_only=True)
 
 
 def trajectory(inputs: Inputs, result: gtsam.Values) -> pd.DataFrame:
