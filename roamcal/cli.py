@@ -136,8 +136,8 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None, 
 @CONFIG
 @click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for calibration.yaml, trajectory.csv/.tum/.kml/.geojson, "
-                   "residuals.json/.csv, report.html, plotdata.npz and config.used.yaml "
-                   "[default: ./roamcal_out/<log-stem>].")
+                   "residuals.json/.csv, estimate.mcap, report.html, plotdata.npz and "
+                   "config.used.yaml [default: ./roamcal_out/<log-stem>].")
 @click.option("--force", is_flag=True,
               help="Replace the outputs of an earlier run in --out (each file atomically).")
 @click.option("--calibration", "calibration_path", type=click.Path(path_type=Path),
@@ -398,7 +398,7 @@ def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
 @CONFIG
 @click.option("--out", "-o", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Folder for trajectory.csv/.tum/.kml/.geojson, residuals.json/.csv, "
-                   "track.json, report.html, plotdata.npz and config.used.yaml "
+                   "track.json, estimate.mcap, report.html, plotdata.npz and config.used.yaml "
                    "[default: ./roamcal_out/<log-stem>-track].")
 @click.option("--refine", is_flag=True,
               help="Let the calibration move, starting from the file's values.")
