@@ -1,7 +1,13 @@
 """IMU model: preintegrated gyro and accelerometer between keyframes, with drifting biases.
 
-Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random walk),
-``rotation_rpy`` [rad] (mounting rotation of the IMU in the base frame).
+Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random walk; both in
+the sensor frame), ``rotation_rpy`` [rad] (mounting rotation of the IMU in the base frame).
+
+An IMU at r ≠ 0 in the base frame feels the base origin's acceleration plus the rigid-body
+lever-arm term α×r + ω×(ω×r). GTSAM's ``body_P_sensor`` translation removes only the centripetal
+part ω×(ω×r), so the keyframe state (the base frame) is kept and each reading is compensated
+exactly before preintegration (:func:`base_origin_force`): α comes from differentiating the
+gyro (:func:`angular_acceleration`), and GTSAM gets the mounting rotation only.
 """
 
 from __future__ import annotations
@@ -30,7 +36,11 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class ImuInput:
-    """The IMU's samples and placement; ``gyro`` and ``gyro_bias`` are scaled by gyro_scale."""
+    """The IMU's samples and placement; ``gyro`` and ``gyro_bias`` are scaled by gyro_scale.
+
+    ``gyro_rate`` is d(gyro)/dt (sensor frame, rad/s^2), for the lever-arm compensation of an
+    IMU away from the base origin (None at the origin, where nothing needs it).
+    """
 
     name: str
     t_s: np.ndarray
@@ -43,6 +53,7 @@ class ImuInput:
     accel_bias: np.ndarray
     estimate: tuple[str, ...]
     gyro_scale: np.ndarray
+    gyro_rate: np.ndarray | None = None
 
 
 def prepare_input(d: SensorData, c: SensorConfig, t_imu: np.ndarray) -> tuple[ImuInput, list[str]]:
@@ -56,13 +67,14 @@ def prepare_input(d: SensorData, c: SensorConfig, t_imu: np.ndarray) -> tuple[Im
     if "gyro_scale" in c.estimate:
         notes.append(f"IMU {c.name}: gyro_scale is estimated only by the attitude-only graph "
                      f"(logs without a position source); held at {scale.tolist()} here")
-    imu = ImuInput(c.name, t_imu[okr], gyro[okr] * scale, accel[okr],
-                   geo.rpy_to_matrix(np.asarray(c.param("rotation_rpy"), float)),
-                   np.asarray(c.position, float),
+    t_s, rates, t_bs = t_imu[okr], gyro[okr] * scale, np.asarray(c.position, float)
+    imu = ImuInput(c.name, t_s, rates, accel[okr],
+                   geo.rpy_to_matrix(np.asarray(c.param("rotation_rpy"), float)), t_bs,
                    {**SPEC.noise_defaults, **c.noise},
                    scale * np.asarray(c.param("gyro_bias"), float),
                    np.asarray(c.param("accel_bias"), float),
-                   tuple(e for e in c.estimate if e != "gyro_scale"), scale)
+                   tuple(e for e in c.estimate if e != "gyro_scale"), scale,
+                   angular_acceleration(t_s, rates) if np.any(t_bs) else None)
     return imu, notes
 
 
@@ -85,9 +97,14 @@ SPEC = ModelSpec(
 )
 
 
-def preintegration_params(noise: dict[str, float], r_bs: np.ndarray,
-                          t_bs: np.ndarray) -> gtsam.PreintegrationCombinedParams:
-    """Return GTSAM's combined-IMU parameters: Z-up gravity G0, noise densities, IMU placement."""
+def preintegration_params(noise: dict[str, float],
+                          r_bs: np.ndarray) -> gtsam.PreintegrationCombinedParams:
+    """Return GTSAM's combined-IMU parameters: Z-up gravity G0, noise densities, IMU rotation.
+
+    ``body_P_sensor`` is the rotation alone: the readings reach GTSAM already compensated for
+    the lever arm (:func:`base_origin_force`), so GTSAM must not subtract ω×(ω×r) again.
+    GTSAM subtracts the bias before rotating, so the bias it estimates stays in the sensor frame.
+    """
     import gtsam
 
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(G0)
@@ -97,7 +114,7 @@ def preintegration_params(noise: dict[str, float], r_bs: np.ndarray,
     p.setIntegrationCovariance(eye * 1e-8)
     p.setBiasOmegaCovariance(eye * noise["gyro_bias_walk"] ** 2)
     p.setBiasAccCovariance(eye * noise["accel_bias_walk"] ** 2)
-    p.setBodyPSensor(gtsam.Pose3(gtsam.Rot3(r_bs), np.asarray(t_bs, dtype=float)))
+    p.setBodyPSensor(gtsam.Pose3(gtsam.Rot3(r_bs), np.zeros(3)))
     return p
 
 
@@ -135,6 +152,65 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
             pim.integrateMeasurement(acc_rows[j], gyr_rows[j], taus[j])
         out.append(pim)
     return out
+
+
+#: Span of the local fit that differentiates the gyro, s: 11 samples at 100 Hz. It passes body
+#: motion up to about 10 Hz (suspension pitch and roll are 1–3 Hz) while averaging the gyro's
+#: white noise; the integrated α×r telescopes to (ω̃(t₁) − ω̃(t₀))×r over a keyframe interval,
+#: so the window only sets how smooth the rates ω̃ at the interval ends are.
+ALPHA_WINDOW_S = 0.1
+
+
+def angular_acceleration(t_s: np.ndarray, gyro: np.ndarray, window_s: float = ALPHA_WINDOW_S,
+                         chunk: int = 50_000) -> np.ndarray:
+    """Return the rates' time derivative at every stamp (rows, the rates' frame and unit / s).
+
+    A local quadratic least-squares fit (Savitzky–Golay in form) over an odd number of samples
+    spanning about ``window_s`` (at least 5), fitted on the actual stamps, so jittered stamps and
+    dropped samples are taken as they are; the window is shifted inward at the log's ends.
+    """
+    t = np.asarray(t_s, float)
+    n = len(t)
+    out = np.zeros((n, gyro.shape[1]))
+    if n < 3:
+        return out
+    rate = (n - 1) / max(float(t[-1] - t[0]), 1e-12)
+    width = min(max(5, round(window_s * rate) | 1), n if n % 2 else n - 1)
+    half = width // 2
+    scale = max(half / rate, 1e-12)  # fit in u = Δt/scale (well-conditioned normal equations)
+    for lo in range(0, n, chunk):
+        i = np.arange(lo, min(n, lo + chunk))
+        start = np.clip(i - half, 0, n - width)
+        idx = start[:, None] + np.arange(width)[None, :]
+        u = (t[idx] - t[i][:, None]) / scale
+        a = np.stack([np.ones_like(u), u, u * u], axis=-1)  # (m, width, 3)
+        coef = np.linalg.solve(np.einsum("mwi,mwj->mij", a, a),
+                               np.einsum("mwi,mwk->mik", a, gyro[idx]))
+        out[i] = coef[:, 1, :] / scale
+    return out
+
+
+def lever_arm_acceleration(omega: np.ndarray, alpha: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Return α×r + ω×(ω×r): how much more a body point at r accelerates than the origin."""
+    return np.cross(alpha, r) + np.cross(omega, np.cross(omega, r))
+
+
+def base_origin_force(im: ImuInput, gyro_bias: np.ndarray) -> np.ndarray:
+    """Return the accelerometer readings an IMU of the same mounting at the base origin gives.
+
+    f' = f − R_bsᵀ·(α×r + ω×(ω×r)) with ω = R_bs·(gyro − b_g) and α = R_bs·d(gyro)/dt (a bias
+    constant over the fit drops out of α); rows stay in the sensor frame, bias included, so the
+    graph's accel bias keeps its sensor-frame meaning and GTSAM's bias Jacobians stay exact.
+    ``gyro_bias`` is the preintegration's linearisation point (the centripetal term depends on
+    it weakly: 2|ω||r| per rad/s).
+    """
+    r = np.asarray(im.t_bs, float)
+    if not np.any(r):
+        return im.accel
+    rate = im.gyro_rate if im.gyro_rate is not None else angular_acceleration(im.t_s, im.gyro)
+    omega = (im.gyro - gyro_bias) @ im.r_bs.T
+    alpha = rate @ im.r_bs.T
+    return im.accel - lever_arm_acceleration(omega, alpha, r) @ im.r_bs
 
 
 def mean_specific_force(t_imu: np.ndarray, accel: np.ndarray, gyro: np.ndarray,
@@ -183,8 +259,9 @@ class ImuSensor(SensorBase):
         bias0 = gtsam.imuBias.ConstantBias(self.accel_bias, self.gyro_bias)
         for k in range(len(self.frame.t_key)):
             values.insert(B(k), bias0)
-        params = preintegration_params(im.noise, im.r_bs, im.t_bs)
-        self.pim = preintegrate(im.t_s, im.gyro, im.accel, self.frame.t_key, params, bias0)
+        params = preintegration_params(im.noise, im.r_bs)
+        accel = base_origin_force(im, self.gyro_bias)
+        self.pim = preintegrate(im.t_s, im.gyro, accel, self.frame.t_key, params, bias0)
         pre = sink.to(self.name, "preintegration")
         for k, pim in enumerate(self.pim):
             pre.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
