@@ -248,3 +248,33 @@ def test_offset_turned_imu_calibrates_every_parameter_within_three_sigma(solved)
     ab = sol.param("imu", "accel_bias")  # sensor frame, as the simulator's truth
     assert np.all(np.abs(ab.value - np.asarray(res.calibration["sensors"]["imu"]["accel_bias"]
                                                ["value"])) < 0.01)
+
+
+def _truth_error(traj, truth) -> np.ndarray:
+    tt = truth.t_ns.to_numpy() * 1e-9
+    e = np.column_stack([traj[a] - np.interp(traj.t, tt, truth[a]) for a in "xyz"])
+    return np.linalg.norm(e, axis=1)
+
+
+def test_track_through_a_gnss_cut_is_as_good_as_with_the_imu_at_the_origin() -> None:
+    """Batch and fixed-lag track (true calibration) dead-reckon a 20 s cut as at the origin.
+
+    Both use the batch graph's preintegration; with GTSAM's centripetal-only correction the
+    offset IMU drifted 0.48 m in this cut (0.09 m at the origin).
+    """
+    from roamcal.track import TrackMode, TrackOptions, track_stream, tracking_config
+
+    worst = {}
+    for name, where in (("offset", LEVER), ("origin", (0.0, 0.0, 0.0))):
+        sim = simulate(SimOptions(duration_s=90.0, seed=41, imu_position=where,
+                                  imu_rotation_rpy=TURNED))
+        cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
+        res = track_stream(sim.stream, cfg, TrackOptions(mode=TrackMode.FIXED_LAG, lag_s=5.0,
+                                                         drop_gnss=((50.0, 70.0),),
+                                                         sigmas=False))
+        t_rel = res.fixed_lag.causal.t.to_numpy() - sim.stream.t0_ns * 1e-9
+        cut = (t_rel >= 50.0) & (t_rel <= 70.0)
+        worst[name] = [float(_truth_error(tab, sim.truth)[cut].max())
+                       for tab in (res.fixed_lag.causal, res.batch.trajectory)]
+    assert max(worst["origin"]) < 0.15
+    np.testing.assert_allclose(worst["offset"], worst["origin"], atol=0.02)
