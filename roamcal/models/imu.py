@@ -155,9 +155,12 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
 
 
 #: Span of the local fit that differentiates the gyro, s: 11 samples at 100 Hz. It passes body
-#: motion up to about 10 Hz (suspension pitch and roll are 1–3 Hz) while averaging the gyro's
-#: white noise; the integrated α×r telescopes to (ω̃(t₁) − ω̃(t₀))×r over a keyframe interval,
-#: so the window only sets how smooth the rates ω̃ at the interval ends are.
+#: motion up to about 10 Hz (suspension pitch and roll are 1–3 Hz); its bias is at most
+#: (span/2)²/6·|α''|. Per sample, α's noise is σ·sqrt(12/(W(W²−1)))/Δt, but the integrated α×r
+#: telescopes to (ω̃(t₁) − ω̃(t₀))×r over a keyframe interval (ω̃ the fitted rates): a
+#: velocity jitter of about σ·|r|/sqrt(W) at each keyframe that does not accumulate, so it is
+#: not added to the accelerometer's white-noise density (that would understate every longer
+#: horizon's information).
 ALPHA_WINDOW_S = 0.1
 
 
@@ -200,9 +203,10 @@ def base_origin_force(im: ImuInput, gyro_bias: np.ndarray) -> np.ndarray:
 
     f' = f − R_bsᵀ·(α×r + ω×(ω×r)) with ω = R_bs·(gyro − b_g) and α = R_bs·d(gyro)/dt (a bias
     constant over the fit drops out of α); rows stay in the sensor frame, bias included, so the
-    graph's accel bias keeps its sensor-frame meaning and GTSAM's bias Jacobians stay exact.
-    ``gyro_bias`` is the preintegration's linearisation point (the centripetal term depends on
-    it weakly: 2|ω||r| per rad/s).
+    graph's accel bias keeps its sensor-frame meaning and GTSAM's accel-bias Jacobians stay
+    exact. ``gyro_bias`` is the preintegration's linearisation point: GTSAM's gyro-bias
+    correction does not see the centripetal term's dependence on it (at most 2|ω||r| m/s² per
+    rad/s of bias change, odd in ω, so it averages out over turns both ways).
     """
     r = np.asarray(im.t_bs, float)
     if not np.any(r):
