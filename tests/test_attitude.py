@@ -3,106 +3,24 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import gtsam
 import numpy as np
-import pandas as pd
 import pytest
 from gtsam.symbol_shorthand import B, R, S
+from handheld import IMU, T0_NS, attitude_config, handheld_stream, true_calibration
 
 from roamcal import attitude as att
-from roamcal import geometry as geo
 from roamcal.attitude import extract, initial, prepare, solve
 from roamcal.config import parse_config
 from roamcal.errors import SolveError
-from roamcal.models import magnetometer as mag
 from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
-
-REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
-HANDHELD = REAL / "imu_mag_handheld.csv"
-T0_NS = 1_700_000_000_000_000_000
-
-_AXES = {"gyro": "Gyroscope {} (deg/s)", "accel": "Accelerometer {} (g)",
-         "mag": "Magnetometer {} (uT)"}
-IMU = {"kind": "imu", "estimate": ["gyro_bias", "gyro_scale"]}
-HANDHELD_CONFIG = {"sensors": {
-    "imu": {"kind": "imu", "file": "imu_mag_handheld.csv",
-            "columns": {"t": "Time (s)", **{f"{k}_{a.lower()}": v.format(a)
-                                            for k, v in _AXES.items() if k != "mag"
-                                            for a in "XYZ"}},
-            "units": {"gyro": "deg/s", "accel": "g"}, "estimate": ["gyro_bias", "gyro_scale"]},
-    "mag": {"kind": "magnetometer", "file": "imu_mag_handheld.csv",
-            "columns": {"t": "Time (s)", **{f"mag_{a.lower()}": _AXES["mag"].format(a)
-                                            for a in "XYZ"}},
-            "units": {"mag": "uT"}, "estimate": ["hard_iron", "soft_iron", "field"]},
-}}
-
-
-def _truth() -> dict[str, np.ndarray]:
-    return {
-        "M": np.array([[1.05, 0.03, -0.02], [0.01, 0.96, 0.04], [-0.03, 0.02, 1.01]]),
-        "s": np.array([12.0, -5.0, 8.0]),  # uT
-        "h": np.array([0.0, 20.0, -40.0]),  # uT, world ENU
-        "bias": np.array([0.004, -0.003, 0.006]),  # rad/s
-        "scale": np.array([1.01, 0.99, 1.005]),  # true rate = scale ∘ (reading − bias)
-    }
-
-
-def handheld_stream(duration: float = 60.0, seed: int = 1, mag_every: int = 4,
-                    disturbance: tuple[float, float] | None = (40.0, 45.0),
-                    with_mag: bool = True) -> tuple[MeasurementStream, dict[str, np.ndarray]]:
-    """Simulate a hand-held IMU + magnetometer turned through many orientations.
-
-    The magnetometer updates every ``mag_every`` IMU samples and holds its value in between
-    (as many IMUs do); a magnet near the sensor adds 15 uT during ``disturbance``.
-    """
-    rng = np.random.default_rng(seed)
-    truth = _truth()
-    rate = 100.0
-    t = np.arange(0, duration, 1 / rate)
-    w = np.zeros((len(t), 3))
-    for ax in range(3):
-        for _ in range(4):
-            f, ph, a = rng.uniform(0.05, 0.5), rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.0)
-            w[:, ax] += a * np.sin(2 * np.pi * f * t + ph)
-    w[t < 3] = 0.0
-    rot = geo.quat_to_matrix(mag.integrate_gyro(t, w, np.zeros(3), t))
-    gyro = w / truth["scale"] + truth["bias"] + rng.normal(scale=2e-4 * np.sqrt(rate),
-                                                            size=w.shape)
-    lin = np.zeros_like(w)
-    for ax in range(3):
-        lin[:, ax] = 0.3 * np.sin(2 * np.pi * rng.uniform(0.2, 1.0) * t + rng.uniform(0, 6))
-    lin[t < 3] = 0.0
-    accel = (np.einsum("nba,nb->na", rot, np.array([0, 0, 9.80665]) + lin)
-             + rng.normal(scale=2e-3 * np.sqrt(rate), size=w.shape))
-    z = (np.einsum("ab,nb->na", truth["M"], np.einsum("nba,b->na", rot, truth["h"]))
-         + truth["s"] + rng.normal(scale=0.3, size=w.shape))
-    if disturbance is not None:
-        z[(t >= disturbance[0]) & (t < disturbance[1])] += np.array([15.0, -8.0, 4.0])
-    z = z[(np.arange(len(t)) // mag_every) * mag_every]  # sample and hold
-    t_ns = T0_NS + np.round(t * 1e9).astype(np.int64)
-    imu = pd.DataFrame({"t_ns": t_ns, **{f"gyro_{a}": gyro[:, i] for i, a in enumerate("xyz")},
-                        **{f"accel_{a}": accel[:, i] for i, a in enumerate("xyz")}})
-    stream = MeasurementStream()
-    stream.add(SensorData("imu", SensorKind.IMU, imu, Source("handheld.csv")))
-    if with_mag:
-        table = pd.DataFrame({"t_ns": t_ns, **{f"mag_{a}": z[:, i] for i, a in enumerate("xyz")}})
-        stream.add(SensorData("mag", SensorKind.MAGNETOMETER, table, Source("handheld.csv"),
-                              units={"mag": "uT"}))
-    return stream, truth
-
-
-def _config(**mag_extra: object):
-    mag_cfg = {"kind": "magnetometer", "units": {"mag": "uT"},
-               "estimate": ["hard_iron", "soft_iron", "field"], **mag_extra}
-    return parse_config({"sensors": {"imu": IMU, "mag": mag_cfg}})
 
 
 @pytest.fixture(scope="module")
 def synthetic() -> tuple[object, dict[str, np.ndarray]]:
     stream, truth = handheld_stream()
-    return att.calibrate_attitude(stream, _config()), truth
+    return att.calibrate_attitude(stream, attitude_config()), truth
 
 
 def _within(est: np.ndarray, sigma: np.ndarray, truth: np.ndarray, tol: float) -> None:
@@ -167,12 +85,12 @@ def test_imu_only_log_still_gives_gyro_bias() -> None:
 def test_too_short_log_is_a_clear_error() -> None:
     stream, _ = handheld_stream(duration=2.0)
     with pytest.raises(SolveError, match="at least"):
-        att.calibrate_attitude(stream, _config())
+        att.calibrate_attitude(stream, attitude_config())
 
 
 def test_field_neither_estimated_nor_given_is_estimated_with_a_note() -> None:
     stream, truth = handheld_stream(duration=30.0)
-    sol = att.calibrate_attitude(stream, _config(estimate=["hard_iron", "soft_iron"]))
+    sol = att.calibrate_attitude(stream, attitude_config(estimate=["hard_iron", "soft_iron"]))
     h = sol.param("mag", "field")
     assert h.estimated
     assert any("mag.field: estimated although estimate: does not list it" in n
@@ -270,10 +188,16 @@ def _quiet(stage: str, fraction: float | None) -> None:
 
 
 @pytest.fixture(scope="module")
-def stages() -> tuple[prepare.Inputs, solve.StageOne, initial.MagStart, solve.PassState]:
-    """Prepare a 40 s disturbed log and run it up to the state before the first full pass."""
-    stream, _ = handheld_stream(duration=40.0, disturbance=DISTURBED)
-    inputs = prepare.prepare(stream, _config(), att.AttitudeOptions())
+def stages_log() -> MeasurementStream:
+    """Simulate the stages' 40 s log, a magnet near the sensor in DISTURBED."""
+    return handheld_stream(duration=40.0, disturbance=DISTURBED)[0]
+
+
+@pytest.fixture(scope="module")
+def stages(stages_log: MeasurementStream
+           ) -> tuple[prepare.Inputs, solve.StageOne, initial.MagStart, solve.PassState]:
+    """Prepare the stages' log and run it up to the state before the first full pass."""
+    inputs = prepare.prepare(stages_log, attitude_config(), att.AttitudeOptions())
     one = solve.stage_one(inputs, _quiet)
     start = initial.start_mags(inputs.imu, inputs.mags, rotations=one.values,
                                nominal=one.nominal, options=inputs.options)
@@ -287,7 +211,7 @@ def _snapshot(state: solve.PassState) -> tuple[np.ndarray, ...]:
             *(np.array(g.keep) for g in state.gates), np.array([g.sigma for g in state.gates]))
 
 
-def test_prepared_inputs_are_read_only_and_note_the_held_readings(stages) -> None:
+def test_prepared_inputs_are_read_only_and_note_the_held_readings(stages, stages_log) -> None:
     inputs, _, _, _ = stages
     m = inputs.mags[0]
     assert len(m.z) == pytest.approx(4000 / 4, rel=0.01)  # sample and hold: fresh readings only
@@ -297,13 +221,12 @@ def test_prepared_inputs_are_read_only_and_note_the_held_readings(stages) -> Non
             array[0] = 0.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         inputs.imu.scale = np.ones(3)  # type: ignore[misc]
-    assert att.check_inputs(handheld_stream(duration=40.0, disturbance=DISTURBED)[0],
-                            _config()) == list(inputs.notes)
+    assert att.check_inputs(stages_log, attitude_config()) == list(inputs.notes)
 
 
 def test_stage_one_gives_gyro_bias_and_tilt_before_any_magnetometer(stages) -> None:
     _, one, start, _ = stages
-    truth = _truth()
+    truth = true_calibration()
     assert np.all(np.abs(one.nominal.biases - truth["bias"]) < 1e-3)
     assert one.scale_sigma is not None and np.all(one.scale_sigma < 0.05)
     assert not one.values.exists(start.mags[0].params.hard_iron_key)
@@ -312,7 +235,7 @@ def test_stage_one_gives_gyro_bias_and_tilt_before_any_magnetometer(stages) -> N
 
 def test_initial_guess_is_the_better_of_config_and_ellipsoid_fit(stages) -> None:
     _, _, start, _ = stages
-    truth = _truth()
+    truth = true_calibration()
     guess = start.mags[0]
     assert np.linalg.norm(guess.hard_iron - truth["s"]) < 2.0  # uT, from 0 configured
     assert abs(guess.field[0]) < 0.01 * guess.field_norm  # the world turned: field points north

@@ -19,7 +19,6 @@ from cliutil import run_cli
 from lxml import etree as lxml_etree
 
 from roamcal import batch as bt
-from roamcal import sim
 from roamcal.config import Config, load_config
 
 SEEDS = (1, 2, 3)
@@ -27,19 +26,14 @@ XSD = Path(__file__).parent / "data" / "junit.xsd"
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Three simulated 20 s drives (one folder each, all named drive.mcap) and a corrupt log."""
-    root = tmp_path_factory.mktemp("fleet")
-    logs = []
-    for seed in SEEDS:
-        sim.simulate_to_dir(root / f"car{seed}", sim.SimOptions(duration_s=20, seed=seed),
-                            formats=("mcap",))
-        logs.append(root / f"car{seed}" / "drive.mcap")
-    good = logs[0].read_bytes()
-    corrupt = root / "corrupt.mcap"
-    corrupt.write_bytes(good[:64] + bytes(range(256)) * 8)  # MCAP magic, then garbage
-    return {"root": root, "logs": logs, "corrupt": corrupt, "config": root / "car1/config.yaml",
-            "truth": root / "car1/truth.yaml"}
+def fleet(drives_20s: dict[int, Path], tmp_path_factory: pytest.TempPathFactory
+          ) -> dict[str, Any]:
+    """The three simulated 20 s drives (all named drive.mcap) and a corrupt log."""
+    logs = [drives_20s[seed] for seed in SEEDS]
+    corrupt = tmp_path_factory.mktemp("fleet") / "corrupt.mcap"
+    corrupt.write_bytes(logs[0].read_bytes()[:64] + bytes(range(256)) * 8)  # magic, then garbage
+    return {"logs": logs, "corrupt": corrupt, "config": logs[0].parent / "config.yaml",
+            "truth": logs[0].parent / "truth.yaml"}
 
 
 def entries(out_dir: Path) -> dict[str, dict[str, Any]]:

@@ -70,9 +70,9 @@ def test_trajectory_ate_and_solver_summary(drive) -> None:
     assert 0.7 < float(np.sqrt(np.mean(w ** 2))) < 1.3  # whitened GNSS residuals look right
 
 
-def test_steer_offset_without_turns_both_ways_is_flagged() -> None:
+def test_steer_offset_without_turns_both_ways_is_flagged(sim_drive) -> None:
     """Holding wheelbase and k_steer both estimated makes them trade off: the note says so."""
-    sim = simulate(SimOptions(duration_s=60.0, seed=3))
+    sim = sim_drive(duration_s=60.0, seed=3)
     cfg = dict(sim.config)
     cfg["sensors"] = {k: dict(v) for k, v in sim.config["sensors"].items() if k != "mag"}
     cfg["sensors"]["wheels"]["estimate"] = ["k_speed", "k_steer", "steer_offset", "wheelbase"]
@@ -100,13 +100,13 @@ def test_diff_drive_and_gnss_outage() -> None:
     assert float(np.sqrt(np.mean(exy[out] ** 2))) < 0.5
 
 
-def test_pose_source_instead_of_gnss() -> None:
+def test_pose_source_instead_of_gnss(sim_drive) -> None:
     """An absolute pose topic (e.g. a localiser) anchors the graph like GNSS does."""
     import pandas as pd
 
     from roamcal.stream import SensorData, SensorKind, Source
 
-    sim = simulate(SimOptions(duration_s=60.0, seed=5))
+    sim = sim_drive(duration_s=60.0, seed=5)
     tr = sim.truth.iloc[::10].reset_index(drop=True)  # 10 Hz
     rng = np.random.default_rng(0)
     tab = pd.DataFrame({"t_ns": tr.t_ns + 3_000_000,
@@ -217,10 +217,10 @@ def test_imu_mounting_contradicting_gravity_is_noticed_and_estimated() -> None:
     assert np.all(np.abs(gyro) < 5e-5), gyro
 
 
-def test_configured_gyro_scale_is_applied_by_the_vehicle_graph() -> None:
+def test_configured_gyro_scale_is_applied_by_the_vehicle_graph(sim_drive) -> None:
     """A gyro reading 2 % low is corrected by gyro_scale; the bias comes out in reading units."""
     scale = np.array([1.02, 0.98, 1.02])
-    sim = simulate(SimOptions(duration_s=60.0, seed=5))
+    sim = sim_drive(duration_s=60.0, seed=5)
     imu = sim.stream["imu"]
     cols = ["gyro_x", "gyro_y", "gyro_z"]
     imu.table[cols] = imu.table[cols].to_numpy() / scale  # true rate = scale ∘ (z − b/scale)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 from cliutil import run_cli
-from test_attitude import HANDHELD, HANDHELD_CONFIG, handheld_stream
+from handheld import HANDHELD, HANDHELD_CONFIG, handheld_stream
 
 ROAMCAL = Path(sys.executable).with_name("roamcal")
 OUTPUTS = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.yaml")
@@ -110,15 +110,13 @@ def test_bad_input_is_one_line_and_exit_2(args, needle, handheld_csv, tmp_path, 
     assert len(err.strip().splitlines()) == 1
 
 
-def test_simulated_mcap_uses_the_vehicle_graph(tmp_path, monkeypatch, capsys) -> None:
-    pytest.importorskip("roamcal.sim")
-    sim = tmp_path / "sim"
-    code, _, _ = run(["simulate", "--out", str(sim), "--duration", "40", "--seed", "3"],
-                     monkeypatch, capsys)
-    assert code == 0
+def test_simulated_mcap_uses_the_vehicle_graph(drive_40s, tmp_path, monkeypatch, capsys
+                                               ) -> None:
+    """The drive ``roamcal simulate --duration 40 --seed 3`` wrote (conftest.drive_40s)."""
     out = tmp_path / "run"
-    code, stdout, _ = run(["calibrate", str(sim / "drive.mcap"), "--config",
-                           str(sim / "config.yaml"), "--out", str(out)], monkeypatch, capsys)
+    code, stdout, _ = run(["calibrate", str(drive_40s / "drive.mcap"), "--config",
+                           str(drive_40s / "config.yaml"), "--out", str(out)],
+                          monkeypatch, capsys)
     assert code == 0, stdout
     doc = yaml.safe_load((out / "calibration.yaml").read_text())
     assert doc["datum"] is not None and "vehicle graph" in stdout

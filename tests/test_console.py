@@ -14,7 +14,6 @@ import pytest
 import yaml
 from rich.console import Console
 
-from roamcal import sim
 from roamcal.console import natural_width, print_table, records
 from roamcal.report.calibration import _fmt
 from roamcal.report.residuals import terminal_table as residual_table
@@ -23,12 +22,9 @@ ROAMCAL = Path(sys.executable).with_name("roamcal")
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 20 s simulated drive (IMU, GNSS, magnetometer, Ackermann) with its config."""
-    folder = tmp_path_factory.mktemp("drive")
-    sim.simulate_to_dir(folder, sim.SimOptions(duration_s=20.0, seed=5), formats=("mcap",),
-                        name="drive")
-    return folder
+def drive(drives_20s: dict[int, Path]) -> Path:
+    """The folder of a 20 s simulated drive (IMU, GNSS, magnetometer, Ackermann), its config."""
+    return drives_20s[1].parent
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import yaml
 from cliutil import run_cli
+from simrun import SimRun, simulated_run
 
 from roamcal.report.diff import FLAG_SIGMAS, compare, compare_files, diff_doc
 
@@ -101,19 +102,10 @@ def test_cli_bad_file_is_one_line_exit_2(tmp_path: Path, monkeypatch, capsys) ->
     assert code == 2 and "missing.yaml" in err
 
 
-def test_two_simulated_runs_agree_within_their_sigmas(tmp_path: Path) -> None:
+def test_two_simulated_runs_agree_within_their_sigmas(sim_run: SimRun, tmp_path: Path) -> None:
     """Same vehicle, two seeds: the calibrations differ by a few sigmas at most."""
-    from test_report_files import simulated_run
-
-    from roamcal import pipeline, sim
-    from roamcal.config import load_config
-
-    first = simulated_run(tmp_path / "a", duration_s=30.0)
-    written = sim.simulate_to_dir(tmp_path / "b", sim.SimOptions(duration_s=30.0, seed=1),
-                                  formats=("mcap",))
-    log = next(p for p in written if p.suffix == ".mcap")
-    pipeline.calibrate([log], load_config(tmp_path / "b" / "config.yaml"), tmp_path / "b/out")
-    diffs = _by_key(compare_files(first.out / "calibration.yaml",
-                                  tmp_path / "b/out/calibration.yaml"))
+    other = simulated_run(tmp_path / "b", seed=1)
+    diffs = _by_key(compare_files(sim_run.out / "calibration.yaml",
+                                  other.out / "calibration.yaml"))
     assert diffs["wheels.k_speed"].status == "compared"
     assert diffs["wheels.k_speed"].max_sigmas < 6.0

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_attitude import HANDHELD, HANDHELD_CONFIG, T0_NS, _config, _truth, handheld_stream
+from handheld import (
+    HANDHELD,
+    HANDHELD_CONFIG,
+    T0_NS,
+    attitude_config,
+    handheld_stream,
+    true_calibration,
+)
 
 from roamcal import attitude as att
 from roamcal.config import parse_config
@@ -29,7 +36,7 @@ def _disturbed_stream() -> tuple[object, np.ndarray]:
 @pytest.fixture(scope="module")
 def simulated() -> tuple[dict[str, object], object]:
     stream, _ = _disturbed_stream()
-    sol = att.calibrate_attitude(stream, _config())
+    sol = att.calibrate_attitude(stream, attitude_config())
     return sol.extras["field_norm_spread"]["mag"], stream
 
 
@@ -72,7 +79,7 @@ def test_sphere_fit_recovers_hard_iron_of_a_sphere() -> None:
     rng = np.random.default_rng(4)
     u = rng.normal(size=(2000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    truth = _truth()
+    truth = true_calibration()
     z = 44.7 * u + truth["s"] + rng.normal(scale=0.3, size=u.shape)
     z[:200] += np.array([30.0, -16.0, 8.0])  # a disturbed stretch
     centre, radius = mag.fit_sphere(z, robust=True)
@@ -101,16 +108,15 @@ def test_real_handheld_figures_on_the_same_readings() -> None:
 
 
 @pytest.mark.parametrize("steel", [False, True])
-def test_vehicle_graph_reports_the_same_figures(steel: bool) -> None:
+def test_vehicle_graph_reports_the_same_figures(steel: bool, sim_drive) -> None:
     """A simulated drive (vehicle graph, soft iron), optionally over steel for 5 s.
 
     The 10 uT added to z (the field is mostly vertical) changes the norm by about 20 %; a
     norm rule cannot see a disturbance that turns the field without changing its norm.
     """
-    from roamcal.sim import SimOptions, simulate
     from roamcal.vehicle.calibrate import calibrate
 
-    sim = simulate(SimOptions(duration_s=60.0, seed=3))
+    sim = sim_drive(duration_s=60.0, seed=3)
     table = sim.stream["mag"].table
     t = (table["t_ns"].to_numpy() - table["t_ns"].iloc[0]) * 1e-9
     inside = (t >= 30.0) & (t < 35.0) & steel

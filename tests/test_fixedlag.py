@@ -83,20 +83,24 @@ def test_causal_estimate_does_not_see_the_future() -> None:
     assert np.max(np.abs(pa - pb)) < 1e-6
 
 
-def test_batch_fixed_lag_smoother_agrees() -> None:
+@pytest.fixture(scope="module")
+def short_track():
+    """A 40 s drive tracked in batch mode with its true calibration."""
     sim = simulate(SimOptions(duration_s=40.0, seed=43))
     cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
-    bt = batch_track(sim.stream, cfg, sigmas=False)
+    return batch_track(sim.stream, cfg, sigmas=False)
+
+
+def test_batch_fixed_lag_smoother_agrees(short_track) -> None:
+    bt = short_track
     r = fixedlag.replay(bt.vg, lag_s=3.0, smoother="batch", batch=bt.solution.trajectory,
                         sigmas=False)
     assert r.departure["causal_rms_m"] < 0.5
     assert r.smoother == "batch"
 
 
-def test_bad_lag_or_smoother_is_refused() -> None:
-    sim = simulate(SimOptions(duration_s=30.0, seed=44))
-    cfg, _ = tracking_config(parse_config(sim.config), sim.calibration)
-    bt = batch_track(sim.stream, cfg, sigmas=False)
+def test_bad_lag_or_smoother_is_refused(short_track) -> None:
+    bt = short_track
     with pytest.raises(RoamcalError, match="--lag"):
         fixedlag.replay(bt.vg, lag_s=0.0)
     with pytest.raises(RoamcalError, match="unknown smoother"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import re
+import shutil
 import time
 from html.parser import HTMLParser
 from pathlib import Path
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 from cliutil import run_cli
-from test_report_files import SimRun, simulated_run
+from simrun import SimRun
 
 from roamcal.report.html import build_report
 from roamcal.report.plotdata import MAX_POINTS, read_plotdata, stride_index
@@ -49,40 +50,35 @@ class _Page(HTMLParser):
             self.style += data
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> SimRun:
-    return simulated_run(tmp_path_factory.mktemp("sim"))
-
-
 def _page(path: Path) -> _Page:
     page = _Page()
     page.feed(path.read_text(encoding="utf-8"))
     return page
 
 
-def test_report_is_one_file_with_embedded_images_and_no_outside_links(run: SimRun) -> None:
-    page = _page(run.out / "report.html")
+def test_report_is_one_file_with_embedded_images_and_no_outside_links(sim_run: SimRun) -> None:
+    page = _page(sim_run.out / "report.html")
     assert "script" not in page.tags and "link" not in page.tags and "iframe" not in page.tags
     assert all(value.startswith("data:image/png;base64,") for _, _, value in page.refs)
     assert "url(" not in page.style and "@import" not in page.style
     assert len(page.images) >= 8
     for src in page.images:
         assert base64.b64decode(src.split(",", 1)[1]).startswith(PNG_MAGIC)
-    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", (run.out / "report.html")
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", (sim_run.out / "report.html")
                   .read_text(encoding="utf-8"))
     assert "http://" not in text and "https://" not in text
 
 
-def test_report_shows_calibration_residuals_and_every_figure(run: SimRun) -> None:
-    text = (run.out / "report.html").read_text(encoding="utf-8")
-    cal = yaml.safe_load((run.out / "calibration.yaml").read_text())
+def test_report_shows_calibration_residuals_and_every_figure(sim_run: SimRun) -> None:
+    text = (sim_run.out / "report.html").read_text(encoding="utf-8")
+    cal = yaml.safe_load((sim_run.out / "calibration.yaml").read_text())
     for sensor, params in cal["sensors"].items():
         for name, entry in params.items():
             if isinstance(entry, dict):
                 assert f"{sensor}.{name}" in text
     k = cal["sensors"]["wheels"]["k_speed"]
     assert f"{k['value']:.6g} ± {k['sigma']:.2g}" in text
-    for sensor in run.result.solution.residuals:
+    for sensor in sim_run.result.solution.residuals:
         assert f"{sensor}: whitened residuals" in text  # a figure per sensor
     for caption in ("Top view", "Altitude", "IMU bias over time",
                     "mag: readings before and after calibration",
@@ -92,9 +88,9 @@ def test_report_shows_calibration_residuals_and_every_figure(run: SimRun) -> Non
     assert cal["log"]["files"][0]["sha256"] in text
 
 
-def test_plotdata_is_decimated_and_holds_the_magnetometer_before_and_after(run: SimRun
+def test_plotdata_is_decimated_and_holds_the_magnetometer_before_and_after(sim_run: SimRun
                                                                            ) -> None:
-    data = read_plotdata(run.out / "plotdata.npz")
+    data = read_plotdata(sim_run.out / "plotdata.npz")
     assert all(len(v) <= MAX_POINTS for v in data.values() if v.ndim)
     raw, cal = data["mag/mag/raw"], data["mag/mag/calibrated"]
     spread = [np.std(np.linalg.norm(a, axis=1)) / np.median(np.linalg.norm(a, axis=1))
@@ -104,7 +100,7 @@ def test_plotdata_is_decimated_and_holds_the_magnetometer_before_and_after(run: 
     ok = np.isfinite(est)
     assert np.sqrt(np.mean((est[ok] - pred[ok]) ** 2)) < 0.1  # m/s: gains explain the speed
     assert data["gnss/gnss/downweighted"].sum() == \
-        run.result.solution.residuals["gnss"].table["downweighted"].sum()
+        sim_run.result.solution.residuals["gnss"].table["downweighted"].sum()
     idx = stride_index(1_000_000, 4000)
     assert len(idx) <= 4000 and idx[0] == 0 and idx[-1] == 999_999
 
@@ -120,23 +116,25 @@ def _page_text(text: str) -> _Page:
     return page
 
 
-def test_report_command_rebuilds_the_page_from_the_folder(run: SimRun, monkeypatch,
-                                                          capsys) -> None:
-    original = (run.out / "report.html").read_text(encoding="utf-8")
-    (run.out / "report.html").unlink()
-    code, out, _ = _cli(["report", str(run.out)], monkeypatch, capsys)
+def test_report_command_rebuilds_the_page_from_the_folder(sim_run: SimRun, tmp_path: Path,
+                                                          monkeypatch, capsys) -> None:
+    run_dir = tmp_path / "out"
+    shutil.copytree(sim_run.out, run_dir)
+    original = (run_dir / "report.html").read_text(encoding="utf-8")
+    (run_dir / "report.html").unlink()
+    code, out, _ = _cli(["report", str(run_dir)], monkeypatch, capsys)
     assert code == 0 and "report.html" in out
-    rebuilt = (run.out / "report.html").read_text(encoding="utf-8")
+    rebuilt = (run_dir / "report.html").read_text(encoding="utf-8")
     assert len(_page_text(rebuilt).images) == len(_page_text(original).images)
     assert rebuilt.count("<tr") == original.count("<tr")
-    other = run.out.parent / "elsewhere.html"
-    code, _, _ = _cli(["report", str(run.out), "--out", str(other)], monkeypatch, capsys)
+    other = tmp_path / "elsewhere.html"
+    code, _, _ = _cli(["report", str(run_dir), "--out", str(other)], monkeypatch, capsys)
     assert code == 0 and other.exists()
 
 
-def test_report_is_fast(run: SimRun) -> None:
+def test_report_is_fast(sim_run: SimRun) -> None:
     tic = time.perf_counter()
-    build_report(run.out)
+    build_report(sim_run.out)
     assert time.perf_counter() - tic < 6.0  # 30 s log; about 1 s on an idle machine
 
 
@@ -147,14 +145,12 @@ def test_report_of_a_folder_that_is_not_a_run_says_so(tmp_path: Path, monkeypatc
     assert "calibration.yaml" in err and "Traceback" not in err
 
 
-def test_report_of_an_older_run_without_plot_files_still_builds(run: SimRun, tmp_path: Path
+def test_report_of_an_older_run_without_plot_files_still_builds(sim_run: SimRun, tmp_path: Path
                                                                 ) -> None:
-    import shutil
-
     old = tmp_path / "old"
-    shutil.copytree(run.out, old)
+    shutil.copytree(sim_run.out, old)
     (old / "plotdata.npz").unlink()
     (old / "residuals.csv").unlink()
     page = _page_text(build_report(old))
-    assert 1 <= len(page.images) < len(_page(run.out / "report.html").images)
+    assert 1 <= len(page.images) < len(_page(sim_run.out / "report.html").images)
     assert "wheels.k_speed" in build_report(old)

@@ -9,7 +9,7 @@ import math
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 
@@ -17,9 +17,10 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from simrun import SimRun
 
-from roamcal import pipeline, sim
-from roamcal.config import Config, load_config, merge_calibration
+from roamcal import pipeline
+from roamcal.config import merge_calibration
 from roamcal.report import OUTPUT_FILES, write_outputs
 from roamcal.report.residuals import noise_hint, stat_rows
 from roamcal.report.residuals_csv import RESIDUALS_CSV_COLUMNS, read_residuals_csv
@@ -29,41 +30,16 @@ KML = "{http://www.opengis.net/kml/2.2}"
 GX = "{http://www.google.com/kml/ext/2.2}"
 
 
-@dataclass
-class SimRun:
-    """A short simulated drive calibrated into ``out``."""
-
-    log: Path
-    config: Config
-    out: Path
-    result: pipeline.RunResult
-
-
-def simulated_run(folder: Path, duration_s: float = 30.0) -> SimRun:
-    """Simulate a drive (MCAP), calibrate it into folder/out and return what was made."""
-    written = sim.simulate_to_dir(folder, sim.SimOptions(duration_s=duration_s, seed=0),
-                                  formats=("mcap",))
-    log = next(p for p in written if p.suffix == ".mcap")
-    config = load_config(folder / "config.yaml")
-    result = pipeline.calibrate([log], config, folder / "out")
-    return SimRun(log, config, folder / "out", result)
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> SimRun:
-    return simulated_run(tmp_path_factory.mktemp("sim"))
-
-
-def test_every_output_file_is_written(run: SimRun) -> None:
-    names = {p.name for p in run.out.iterdir()}
+def test_every_output_file_is_written(sim_run: SimRun) -> None:
+    names = {p.name for p in sim_run.out.iterdir()}
     assert names == set(OUTPUT_FILES)
-    assert {p.name for p in run.result.files} == set(OUTPUT_FILES)
+    assert {p.name for p in sim_run.result.files} == set(OUTPUT_FILES)
 
 
-def test_tum_is_read_by_evo_and_matches_the_csv(run: SimRun) -> None:
+def test_tum_is_read_by_evo_and_matches_the_csv(sim_run: SimRun) -> None:
     file_interface = pytest.importorskip("evo.tools.file_interface")
-    traj = file_interface.read_tum_trajectory_file(str(run.out / "trajectory.tum"))
-    csv = read_trajectory(run.out / "trajectory.csv")
+    traj = file_interface.read_tum_trajectory_file(str(sim_run.out / "trajectory.tum"))
+    csv = read_trajectory(sim_run.out / "trajectory.csv")
     assert traj.num_poses == len(csv)
     assert np.allclose(traj.timestamps, csv["t"].to_numpy(), atol=1e-6, rtol=0)
     assert np.allclose(traj.positions_xyz, csv[["x", "y", "z"]].to_numpy(), atol=1e-6)
@@ -73,8 +49,8 @@ def test_tum_is_read_by_evo_and_matches_the_csv(run: SimRun) -> None:
     assert traj.path_length > 10.0  # a real drive, not zeros
 
 
-def test_tum_lines_have_eight_numbers(run: SimRun) -> None:
-    lines = (run.out / "trajectory.tum").read_text().splitlines()
+def test_tum_lines_have_eight_numbers(sim_run: SimRun) -> None:
+    lines = (sim_run.out / "trajectory.tum").read_text().splitlines()
     body = [ln for ln in lines if not ln.startswith("#")]
     assert body and all(len(ln.split()) == 8 for ln in body)
     stamps = [float(ln.split()[0]) for ln in body]
@@ -83,12 +59,12 @@ def test_tum_lines_have_eight_numbers(run: SimRun) -> None:
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
 
 
-def test_kml_is_kml_2_2_with_line_track_and_fixes(run: SimRun) -> None:
-    root = ET.parse(run.out / "trajectory.kml").getroot()
+def test_kml_is_kml_2_2_with_line_track_and_fixes(sim_run: SimRun) -> None:
+    root = ET.parse(sim_run.out / "trajectory.kml").getroot()
     assert root.tag == f"{KML}kml"
     doc = root.find(f"{KML}Document")
     assert doc is not None
-    csv = read_trajectory(run.out / "trajectory.csv")
+    csv = read_trajectory(sim_run.out / "trajectory.csv")
     line = doc.find(f"{KML}Placemark/{KML}LineString/{KML}coordinates")
     coords = np.array([[float(v) for v in c.split(",")] for c in line.text.split()])
     assert coords.shape == (len(csv), 3)
@@ -104,11 +80,11 @@ def test_kml_is_kml_2_2_with_line_track_and_fixes(run: SimRun) -> None:
     folders = {f.findtext(f"{KML}name"): f for f in doc.findall(f"{KML}Folder")}
     fix_folder = next(f for name, f in folders.items() if name.startswith("gnss fixes"))
     fixes = fix_folder.findall(f"{KML}Placemark")
-    n_fixes = len(run.result.stream["gnss"])
+    n_fixes = len(sim_run.result.stream["gnss"])
     assert len(fixes) == n_fixes
     assert all(p.find(f"{KML}TimeStamp/{KML}when") is not None for p in fixes)
     down = sum(p.findtext(f"{KML}styleUrl") == "#outlier" for p in fixes)
-    assert down == run.result.solution.residuals["gnss"].table["downweighted"].sum()
+    assert down == sim_run.result.solution.residuals["gnss"].table["downweighted"].sum()
 
 
 def _strict(text: str) -> object:
@@ -118,12 +94,12 @@ def _strict(text: str) -> object:
     return json.loads(text, parse_constant=bad)
 
 
-def test_geojson_is_rfc7946_lon_lat(run: SimRun) -> None:
-    doc = _strict((run.out / "trajectory.geojson").read_text())
+def test_geojson_is_rfc7946_lon_lat(sim_run: SimRun) -> None:
+    doc = _strict((sim_run.out / "trajectory.geojson").read_text())
     assert doc["type"] == "FeatureCollection" and "crs" not in doc
     line, *points = doc["features"]
     assert line["type"] == "Feature" and line["geometry"]["type"] == "LineString"
-    csv = read_trajectory(run.out / "trajectory.csv")
+    csv = read_trajectory(sim_run.out / "trajectory.csv")
     pos = np.array(line["geometry"]["coordinates"])
     assert pos.shape == (len(csv), 3)
     assert np.allclose(pos[:, 0], csv["lon"], atol=1e-7)
@@ -131,18 +107,18 @@ def test_geojson_is_rfc7946_lon_lat(run: SimRun) -> None:
     assert np.all(np.abs(pos[:, 0]) <= 180) and np.all(np.abs(pos[:, 1]) <= 90)
     lo, hi = np.array(doc["bbox"][:3]), np.array(doc["bbox"][3:])
     assert np.all(pos >= lo - 1e-9) and np.all(pos <= hi + 1e-9)
-    assert len(points) == len(run.result.stream["gnss"])
+    assert len(points) == len(sim_run.result.stream["gnss"])
     assert all(p["geometry"]["type"] == "Point" and p["properties"]["sensor"] == "gnss"
                for p in points)
     n_down = sum(p["properties"]["downweighted"] for p in points)
-    assert n_down == run.result.solution.residuals["gnss"].table["downweighted"].sum()
+    assert n_down == sim_run.result.solution.residuals["gnss"].table["downweighted"].sum()
 
 
-def test_residuals_csv_columns_agree_with_the_json(run: SimRun) -> None:
-    header = (run.out / "residuals.csv").read_text().splitlines()[0].split(",")
+def test_residuals_csv_columns_agree_with_the_json(sim_run: SimRun) -> None:
+    header = (sim_run.out / "residuals.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == RESIDUALS_CSV_COLUMNS
-    table = read_residuals_csv(run.out / "residuals.csv")
-    doc = json.loads((run.out / "residuals.json").read_text())
+    table = read_residuals_csv(sim_run.out / "residuals.csv")
+    doc = json.loads((sim_run.out / "residuals.json").read_text())
     assert set(table["sensor"]) == set(doc["sensors"])
     for sensor, entry in doc["sensors"].items():
         rows = table.loc[(table["sensor"] == sensor) & ~table["outlier"]]
@@ -158,20 +134,20 @@ def test_residuals_csv_columns_agree_with_the_json(run: SimRun) -> None:
         assert per_reading["downweighted"].sum() == entry["downweighted"]
 
 
-def test_calibration_yaml_carries_provenance(run: SimRun) -> None:
-    doc = yaml.safe_load((run.out / "calibration.yaml").read_text())
+def test_calibration_yaml_carries_provenance(sim_run: SimRun) -> None:
+    doc = yaml.safe_load((sim_run.out / "calibration.yaml").read_text())
     from roamcal import __version__
 
     assert doc["roamcal_version"] == __version__
     (entry,) = doc["log"]["files"]
-    assert entry["name"] == run.log.name
-    assert entry["sha256"] == hashlib.sha256(run.log.read_bytes()).hexdigest()
-    cfg_path = Path(run.config.path)
+    assert entry["name"] == sim_run.log.name
+    assert entry["sha256"] == hashlib.sha256(sim_run.log.read_bytes()).hexdigest()
+    cfg_path = Path(sim_run.config.path)
     assert doc["config"]["sha256"] == hashlib.sha256(cfg_path.read_bytes()).hexdigest()
     assert doc["log"]["duration_s"] == pytest.approx(30.0, abs=0.2)
     assert doc["solver"]["iterations"] >= 1 and doc["solver"]["final_error"] > 0
-    assert doc["datum"]["lat"] == pytest.approx(run.result.solution.datum.lat)
-    for p in run.result.solution.params:
+    assert doc["datum"]["lat"] == pytest.approx(sim_run.result.solution.datum.lat)
+    for p in sim_run.result.solution.params:
         e = doc["sensors"][p.sensor][p.name]
         assert e["fixed"] is (not p.estimated)
         assert (e["sigma"] is None) is (not p.estimated)
@@ -179,14 +155,14 @@ def test_calibration_yaml_carries_provenance(run: SimRun) -> None:
     assert all(abs(c["rho"]) > 0.9 for c in doc["correlations"])
 
 
-def test_calibration_chains_as_the_next_run_s_initial_values(run: SimRun, tmp_path: Path
+def test_calibration_chains_as_the_next_run_s_initial_values(sim_run: SimRun, tmp_path: Path
                                                               ) -> None:
-    merged, skipped = merge_calibration(run.config, run.out / "calibration.yaml")
+    merged, skipped = merge_calibration(sim_run.config, sim_run.out / "calibration.yaml")
     assert not skipped
-    k = run.result.solution.param("wheels", "k_speed")
+    k = sim_run.result.solution.param("wheels", "k_speed")
     assert merged.sensors["wheels"].params["k_speed"] == pytest.approx(float(k.value))
-    again = pipeline.calibrate([run.log], run.config, tmp_path / "again",
-                               calibration=run.out / "calibration.yaml")
+    again = pipeline.calibrate([sim_run.log], sim_run.config, tmp_path / "again",
+                               calibration=sim_run.out / "calibration.yaml")
     k2 = again.solution.param("wheels", "k_speed")
     assert abs(float(k2.value) - float(k.value)) < 0.5 * float(k.sigma)
 
@@ -206,13 +182,13 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in folder.iterdir()}
 
 
-def test_failed_write_keeps_the_previous_run_whole(run: SimRun, tmp_path: Path,
+def test_failed_write_keeps_the_previous_run_whole(sim_run: SimRun, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     import roamcal.report.html as html
 
     out = tmp_path / "out"
-    res = run.result
-    write_outputs(out, res.solution, res.config, logs=[run.log], stream=res.stream)
+    res = sim_run.result
+    write_outputs(out, res.solution, res.config, logs=[sim_run.log], stream=res.stream)
     before = _snapshot(out)
 
     def boom(*args: object, **kwargs: object) -> None:
@@ -222,7 +198,7 @@ def test_failed_write_keeps_the_previous_run_whole(run: SimRun, tmp_path: Path,
     moved = replace(res.solution, trajectory=res.solution.trajectory.assign(
         x=res.solution.trajectory["x"] + 1.0))
     with pytest.raises(RuntimeError, match="disk on fire"):
-        write_outputs(out, moved, res.config, logs=[run.log], stream=res.stream)
+        write_outputs(out, moved, res.config, logs=[sim_run.log], stream=res.stream)
     assert _snapshot(out) == before  # nothing of the failed run, not even trajectory.csv
 
 
@@ -236,10 +212,10 @@ with atomic_open(sys.argv[1]) as fh:
 """
 
 
-def test_killed_mid_write_leaves_calibration_intact(run: SimRun, tmp_path: Path) -> None:
+def test_killed_mid_write_leaves_calibration_intact(sim_run: SimRun, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    res = run.result
-    write_outputs(out, res.solution, res.config, logs=[run.log], stream=res.stream)
+    res = sim_run.result
+    write_outputs(out, res.solution, res.config, logs=[sim_run.log], stream=res.stream)
     old = (out / "calibration.yaml").read_bytes()
     proc = subprocess.run([sys.executable, "-c", KILLER, str(out / "calibration.yaml")],
                           capture_output=True, timeout=60)
@@ -248,21 +224,21 @@ def test_killed_mid_write_leaves_calibration_intact(run: SimRun, tmp_path: Path)
     assert yaml.safe_load(old)["sensors"]["wheels"]["k_speed"]["value"] > 0
     debris = [p.name for p in out.iterdir() if p.name.startswith(".")]
     assert debris  # the killed process could not clean up its temporary file ...
-    write_outputs(out, res.solution, res.config, logs=[run.log], stream=res.stream)
+    write_outputs(out, res.solution, res.config, logs=[sim_run.log], stream=res.stream)
     assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # ... the next run did
     assert {p.name for p in out.iterdir()} == set(OUTPUT_FILES)
 
 
-def test_a_run_without_positions_removes_the_earlier_map_files(run: SimRun, tmp_path: Path
+def test_a_run_without_positions_removes_the_earlier_map_files(sim_run: SimRun, tmp_path: Path
                                                               ) -> None:
     out = tmp_path / "out"
-    res = run.result
-    write_outputs(out, res.solution, res.config, logs=[run.log], stream=res.stream)
+    res = sim_run.result
+    write_outputs(out, res.solution, res.config, logs=[sim_run.log], stream=res.stream)
     assert (out / "trajectory.kml").exists()
     traj = res.solution.trajectory.drop(columns=["lat", "lon", "alt"])
     traj[["x", "y", "z"]] = np.nan
     written = write_outputs(out, replace(res.solution, trajectory=traj), res.config,
-                            logs=[run.log], stream=None)
+                            logs=[sim_run.log], stream=None)
     names = {p.name for p in out.iterdir()}
     assert names == {p.name for p in written}
     assert "trajectory.kml" not in names and "trajectory.geojson" not in names
@@ -270,13 +246,13 @@ def test_a_run_without_positions_removes_the_earlier_map_files(run: SimRun, tmp_
     assert len(tum) == len(traj) and (tum[[1, 2, 3]] == 0).all().all()
 
 
-def test_calibrate_prints_the_residual_statistics(run: SimRun, tmp_path: Path,
+def test_calibrate_prints_the_residual_statistics(sim_run: SimRun, tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch,
                                                   capsys: pytest.CaptureFixture) -> None:
     from roamcal import cli
 
-    monkeypatch.setattr(sys, "argv", ["roamcal", "calibrate", str(run.log), "--config",
-                                      str(run.config.path), "--out", str(tmp_path / "o")])
+    monkeypatch.setattr(sys, "argv", ["roamcal", "calibrate", str(sim_run.log), "--config",
+                                      str(sim_run.config.path), "--out", str(tmp_path / "o")])
     monkeypatch.setenv("COLUMNS", "80")
     try:
         cli.main()

@@ -19,9 +19,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
 from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 from scipy.spatial.transform import Rotation
+from simrun import SimRun
 
-from roamcal import pipeline, sim
-from roamcal.config import load_config
+from roamcal import pipeline
 from roamcal.geometry import rpy_to_matrix
 from roamcal.report import ESTIMATE_MCAP_FILE
 from roamcal.report.foxglove import DOWNWEIGHTED_RGBA
@@ -77,27 +77,24 @@ class Run:
     csv: pd.DataFrame
 
 
-def _calibrate(folder: Path, sensors: tuple[str, ...] | None = None) -> Run:
-    written = sim.simulate_to_dir(folder, sim.SimOptions(duration_s=30.0, seed=2),
-                                  formats=("mcap",))
-    log = next(p for p in written if p.suffix == ".mcap")
-    config = load_config(folder / "config.yaml")
-    if sensors is not None:
-        config = replace(config, sensors={n: config.sensors[n] for n in sensors})
-    result = pipeline.calibrate([log], config, folder / "out")
-    out = folder / "out"
+def _decoded(log: Path, out: Path, result: pipeline.RunResult) -> Run:
+    """Return a calibrate run with its estimate.mcap and trajectory.csv read back."""
     return Run(log, out, result, read_estimate(out / ESTIMATE_MCAP_FILE),
                read_trajectory(out / "trajectory.csv"))
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
-    return _calibrate(tmp_path_factory.mktemp("drive"))
+def run(sim_run: SimRun) -> Run:
+    return _decoded(sim_run.log, sim_run.out, sim_run.result)
 
 
 @pytest.fixture(scope="module")
-def attitude_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
-    return _calibrate(tmp_path_factory.mktemp("attitude"), sensors=("imu", "mag"))
+def attitude_run(sim_run: SimRun, tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """Calibrate the same log with only the IMU and the magnetometer (attitude-only graph)."""
+    config = replace(sim_run.config, sensors={n: sim_run.config.sensors[n]
+                                              for n in ("imu", "mag")})
+    out = tmp_path_factory.mktemp("attitude") / "out"
+    return _decoded(sim_run.log, out, pipeline.calibrate([sim_run.log], config, out))
 
 
 def _stamp_ns(ts: Any) -> int:

@@ -20,23 +20,30 @@ from roamcal.io import load_stream
 TOPIC_SENSOR = {"/imu/data": "imu", "/gnss/fix": "gnss", "/imu/mag": "mag"}
 
 
-def _simulate(tmp_path: Path, fmt: str = "mcap", **changes: object) -> Path:
-    opts = sim.SimOptions(duration_s=40.0, seed=3, **changes)  # type: ignore[arg-type]
-    sim.simulate_to_dir(tmp_path, opts, formats=(fmt,))
-    return sim.log_path(tmp_path, "drive", fmt)
+MOUNT = {"imu_position": (0.25, -0.1, 0.4), "imu_rotation_rpy": (0.02, -0.03, 0.5),
+         "mag_rotation_rpy": (0.0, 0.1, -0.2), "lever_arm": (0.9, 0.3, 1.4)}
+
+
+@pytest.fixture(scope="module")
+def mounted(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 40 s drive (seed 3) with the sensors mounted at MOUNT, as MCAP, ROS 1 and ROS 2."""
+    folder = tmp_path_factory.mktemp("mounted")
+    opts = sim.SimOptions(duration_s=40.0, seed=3, **MOUNT)  # type: ignore[arg-type]
+    sim.simulate_to_dir(folder, opts, formats=("mcap", "ros1", "ros2"))
+    return folder
 
 
 def test_round_trip_calibrates_every_parameter_within_three_sigma(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        drive_40s: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    log = _simulate(tmp_path)
+    log = drive_40s / "drive.mcap"
     cfg = tmp_path / "starter.yaml"
     code, _, _ = run_cli(monkeypatch, capsys, "inspect", log, "--write-config", cfg)
     assert code == 0
     code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "--config", cfg,
                            "--out", tmp_path / "out")
     assert code == 0, err
-    truth = yaml.safe_load((tmp_path / "truth.yaml").read_text())["sensors"]
+    truth = yaml.safe_load((drive_40s / "truth.yaml").read_text())["sensors"]
     got = yaml.safe_load((tmp_path / "out" / "calibration.yaml").read_text())["sensors"]
     names = {s.name: TOPIC_SENSOR[s.topic] for s in load_config(cfg).sensors.values()}
     checked = []
@@ -58,11 +65,10 @@ def test_round_trip_calibrates_every_parameter_within_three_sigma(
 
 @pytest.mark.parametrize("fmt", ["mcap", "ros1", "ros2"])
 def test_tf_static_placements_read_back_equal_to_the_truth(
-        tmp_path: Path, fmt: str, monkeypatch: pytest.MonkeyPatch,
+        mounted: Path, tmp_path: Path, fmt: str, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    mount = {"imu_position": (0.25, -0.1, 0.4), "imu_rotation_rpy": (0.02, -0.03, 0.5),
-             "mag_rotation_rpy": (0.0, 0.1, -0.2), "lever_arm": (0.9, 0.3, 1.4)}
-    log = _simulate(tmp_path, fmt, **mount)
+    mount = MOUNT
+    log = sim.log_path(mounted, "drive", fmt)
     cfg = tmp_path / "starter.yaml"
     code, _, err = run_cli(monkeypatch, capsys, "inspect", log, "--write-config", cfg)
     assert code == 0, err
@@ -79,9 +85,9 @@ def test_tf_static_placements_read_back_equal_to_the_truth(
 
 
 def test_custom_topic_is_a_commented_stub_listing_its_fields(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        drive_40s: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    log = _simulate(tmp_path, "ros1")
+    log = drive_40s / "drive.bag"
     cfg = tmp_path / "starter.yaml"
     assert run_cli(monkeypatch, capsys, "inspect", log, "--write-config", cfg)[0] == 0
     text = cfg.read_text()
@@ -99,9 +105,9 @@ def test_custom_topic_is_a_commented_stub_listing_its_fields(
 
 
 def test_write_config_refuses_an_existing_file_without_force(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        drive_40s: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
-    log = _simulate(tmp_path)
+    log = drive_40s / "drive.mcap"
     cfg = tmp_path / "mine.yaml"
     cfg.write_text("# hand edited\n")
     code, _, err = run_cli(monkeypatch, capsys, "inspect", log, "--write-config", cfg)
@@ -127,11 +133,10 @@ def test_inspect_config_reports_what_calibrate_would_refuse(
     assert not (tmp_path / "out" / "calibration.yaml").exists()
 
 
-def test_inspect_config_passes_a_good_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_inspect_config_passes_a_good_config(drive_40s: Path, monkeypatch: pytest.MonkeyPatch,
                                              capsys: pytest.CaptureFixture[str]) -> None:
-    log = _simulate(tmp_path)
-    code, out, _ = run_cli(monkeypatch, capsys, "inspect", log, "--config",
-                           tmp_path / "config.yaml")
+    code, out, _ = run_cli(monkeypatch, capsys, "inspect", drive_40s / "drive.mcap",
+                           "--config", drive_40s / "config.yaml")
     assert code == 0 and "calibrate's checks pass (vehicle graph)" in out
 
 

@@ -162,20 +162,22 @@ def test_bad_drop_window_is_refused(text: str) -> None:
 # ----------------------------------------------------------------------------- mismatches
 
 
-def _sim_config() -> tuple[dict, dict]:
-    sim = simulate(SimOptions(duration_s=30.0, seed=5))
+@pytest.fixture()
+def configs(sim_drive) -> tuple[dict, dict]:
+    """Return a 30 s drive's config and true calibration (each test its own copies)."""
+    sim = sim_drive(duration_s=30.0, seed=5)
     return sim.config, sim.calibration
 
 
-def test_calibrated_sensor_missing_from_the_config_is_named() -> None:
-    cfg, cal = _sim_config()
+def test_calibrated_sensor_missing_from_the_config_is_named(configs) -> None:
+    cfg, cal = configs
     cfg = {**cfg, "sensors": {k: v for k, v in cfg["sensors"].items() if k != "mag"}}
     with pytest.raises(TrackError, match=r"calibrated sensor\(s\) mag are not in the config"):
         tracking_config(parse_config(cfg), cal)
 
 
-def test_sensor_new_to_the_calibration_is_named() -> None:
-    cfg, cal = _sim_config()
+def test_sensor_new_to_the_calibration_is_named(configs) -> None:
+    cfg, cal = configs
     cal = {**cal, "sensors": {k: v for k, v in cal["sensors"].items() if k != "wheels"}}
     with pytest.raises(TrackError, match=r"wheels \(ackermann.*not in the calibration.*--refine"):
         tracking_config(parse_config(cfg), cal)
@@ -183,8 +185,8 @@ def test_sensor_new_to_the_calibration_is_named() -> None:
     assert "k_speed" in refined.sensors["wheels"].estimate
 
 
-def test_kind_mismatch_and_nothing_shared_are_refused() -> None:
-    cfg, cal = _sim_config()
+def test_kind_mismatch_and_nothing_shared_are_refused(configs) -> None:
+    cfg, cal = configs
     cal2 = json.loads(json.dumps(cal))
     cal2["sensors"]["wheels"]["kind"] = "diff_drive"
     with pytest.raises(TrackError, match="'wheels' is diff_drive in the calibration but "
