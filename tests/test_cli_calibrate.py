@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from cliutil import run_cli
+from cliutil import run_cli, run_main
 from handheld import HANDHELD, HANDHELD_CONFIG, handheld_stream
 
 ROAMCAL = Path(sys.executable).with_name("roamcal")
@@ -43,13 +43,19 @@ def handheld_csv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return log, config
 
 
-def test_calibrate_csv_writes_the_four_files(handheld_csv, tmp_path, monkeypatch, capsys
-                                             ) -> None:
+@pytest.fixture(scope="module")
+def calibrated_csv(handheld_csv: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory
+                   ) -> tuple[Path, str]:
+    """Run ``roamcal calibrate`` on the CSV once; return the output folder and stdout."""
     log, config = handheld_csv
-    out = tmp_path / "run"
-    code, stdout, _ = run(["calibrate", str(log), "--config", str(config), "--out", str(out)],
-                          monkeypatch, capsys)
-    assert code == 0
+    out = tmp_path_factory.mktemp("calibrated") / "run"
+    code, stdout, err = run_main("calibrate", log, "--config", config, "--out", out)
+    assert code == 0, err
+    return out, stdout
+
+
+def test_calibrate_csv_writes_the_four_files(calibrated_csv) -> None:
+    out, stdout = calibrated_csv
     assert set(OUTPUTS) <= {p.name for p in out.iterdir()}
     doc = yaml.safe_load((out / "calibration.yaml").read_text())
     hard = doc["sensors"]["mag"]["hard_iron"]
@@ -77,12 +83,10 @@ def test_existing_run_is_refused_unless_force(handheld_csv, tmp_path, monkeypatc
     assert "mag" in yaml.safe_load((out / "calibration.yaml").read_text())["sensors"]
 
 
-def test_calibration_chains_into_the_next_run(handheld_csv, tmp_path, monkeypatch, capsys
-                                              ) -> None:
+def test_calibration_chains_into_the_next_run(handheld_csv, calibrated_csv, tmp_path,
+                                              monkeypatch, capsys) -> None:
     log, config = handheld_csv
-    first = tmp_path / "first"
-    assert run(["calibrate", str(log), "-c", str(config), "-o", str(first)],
-               monkeypatch, capsys)[0] == 0
+    first = calibrated_csv[0]
     second = tmp_path / "second"
     code, _, err = run(["calibrate", str(log), "-c", str(config), "-o", str(second),
                         "--calibration", str(first / "calibration.yaml")], monkeypatch, capsys)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,8 @@ import yaml
 from click.testing import CliRunner
 
 from roamcal.cli import cli
-from roamcal.config import parse_config
+from roamcal.config import load_config, parse_config
+from roamcal.io import load_stream
 from roamcal.report.calibration import calibration_doc
 from roamcal.sim import SimOptions, simulate, simulate_to_dir
 from roamcal.track import (
@@ -211,17 +213,23 @@ def _run(args: list[str]):
     return CliRunner().invoke(cli, args, catch_exceptions=True)
 
 
-def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tmp_path: Path
-                                                           ) -> None:
-    out = tmp_path / "track"
+@pytest.fixture(scope="module")
+def tracked(drive_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """Run ``roamcal track`` on the drive with its true calibration, fixes cut 20-35 s.
+
+    Returns the output folder and what the command printed.
+    """
+    out = tmp_path_factory.mktemp("tracked") / "track"
     r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
               str(drive_dir / "truth.yaml"), "--config", str(drive_dir / "config.yaml"),
               "--out", str(out), "--drop-gnss", "20:35"])
     assert r.exit_code == 0, r.output
-    assert "GNSS cut gnss 20.0-35.0 s" in r.output
-    for name in ("trajectory.csv", "trajectory.tum", "trajectory.kml", "residuals.json",
-                 "track.json", "config.used.yaml"):
-        assert (out / name).is_file(), name
+    return out, r.output
+
+
+def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tracked) -> None:
+    out, output = tracked
+    assert "GNSS cut gnss 20.0-35.0 s" in output
     traj = pd.read_csv(out / "trajectory.csv")
     assert list(traj.columns) == ["t", "x", "y", "z", "qw", "qx", "qy", "qz", "vx", "vy", "vz",
                                   "lat", "lon", "alt", "sigma_x", "sigma_y", "sigma_z"]
@@ -239,24 +247,32 @@ def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tmp_
     lon, lat, _alt = map(float, line[0].split(","))
     assert (lat, lon) == pytest.approx((traj.lat[0], traj.lon[0]), abs=1e-7)
     assert root.findall(".//k:Placemark/k:TimeStamp/k:when", ns)
+    # config.used.yaml: the config with the calibration's values, nothing but biases estimated
+    used = load_config(out / "config.used.yaml")
+    truth = yaml.safe_load((drive_dir / "truth.yaml").read_text())["sensors"]
+    assert used.sensors["wheels"].param("k_speed") == truth["wheels"]["k_speed"]["value"]
+    assert used.sensors["gnss"].param("lever_arm") == truth["gnss"]["lever_arm"]["value"]
+    assert {n: s.estimate for n, s in used.sensors.items()} == {
+        "imu": ("gyro_bias", "accel_bias"), "gnss": (), "mag": (), "wheels": ()}
     report = json.loads((out / "track.json").read_text())
-    assert report["mode"] == "batch" and report["gnss_gaps"][0]["held_out"] > 0
+    stream = load_stream([drive_dir / "drive.mcap"], load_config(drive_dir / "config.yaml"))
+    rel = (stream["gnss"].t_ns - stream.t0_ns) * 1e-9
+    assert report["mode"] == "batch"
+    assert report["gnss_gaps"][0]["held_out"] == int(np.count_nonzero((rel >= 20) & (rel < 35)))
     res = json.loads((out / "residuals.json").read_text())
     assert {"gnss", "wheels", "mag", "imu"} <= set(res["sensors"])
     [gap] = report["gnss_gaps"]
-    assert "fixes' own horizontal noise: sigma 0.42 m" in r.output
+    assert "fixes' own horizontal noise: sigma 0.42 m" in output
     assert f"vs the batch track with every fix (same calibration): max {gap['full_max_m']:.3f}" \
-        in r.output
+        in output
     assert gap["full_max_m"] < gap["fix_sigma_m"] / 4
 
 
-def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_dir: Path, tmp_path: Path
-                                                                 ) -> None:
+def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_dir: Path, tracked,
+                                                                 tmp_path: Path) -> None:
     out = tmp_path / "track"
+    shutil.copytree(tracked[0], out)  # the report is removed and rebuilt below
     cal = drive_dir / "truth.yaml"
-    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration", str(cal), "--config",
-              str(drive_dir / "config.yaml"), "--out", str(out), "--drop-gnss", "20:35"])
-    assert r.exit_code == 0, r.output
     geo = json.loads((out / "trajectory.geojson").read_text())
     traj = pd.read_csv(out / "trajectory.csv")
     [line] = [f for f in geo["features"] if f["geometry"]["type"] == "LineString"]
