@@ -42,6 +42,7 @@ def entries(out_dir: Path) -> dict[str, dict[str, Any]]:
     return {e["stem"]: e for e in doc["logs"]}
 
 
+@pytest.mark.slow
 def test_parallel_run_with_a_corrupt_log(fleet: dict[str, Any], tmp_path: Path,
                                         monkeypatch: pytest.MonkeyPatch,
                                         capsys: pytest.CaptureFixture[str]) -> None:
@@ -92,6 +93,7 @@ def test_parallel_run_with_a_corrupt_log(fleet: dict[str, Any], tmp_path: Path,
     assert junit.is_file()
 
 
+@pytest.mark.slow
 def test_gates_pass_and_fail(fleet: dict[str, Any], tmp_path: Path,
                              monkeypatch: pytest.MonkeyPatch,
                              capsys: pytest.CaptureFixture[str]) -> None:
@@ -136,6 +138,7 @@ def test_bad_options_exit_2_before_any_run(fleet: dict[str, Any], tmp_path: Path
     assert not (out / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_rerun_needs_force_and_clears_a_failed_logs_old_outputs(
         fleet: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
@@ -159,6 +162,7 @@ def test_rerun_needs_force_and_clears_a_failed_logs_old_outputs(
     assert not (out / "drive" / "calibration.yaml").exists()  # no stale result beside a failure
 
 
+@pytest.mark.slow
 def test_track_mode_runs_track_with_the_given_calibration(
         fleet: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:
@@ -182,6 +186,7 @@ def test_track_mode_runs_track_with_the_given_calibration(
     assert code == 2 and "estimates no parameters" in err
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:
@@ -194,6 +199,7 @@ def test_unreachable_scheduler_is_one_line(fleet: dict[str, Any], tmp_path: Path
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in line
 
 
+@pytest.mark.slow
 def test_junit_validates_and_counts(fleet: dict[str, Any], tmp_path: Path) -> None:
     config = load_config(fleet["config"])
     from roamcal.batch.gates import parse_gates
@@ -235,6 +241,7 @@ def crash_on_marked_log(log: Path, config: Config, out: Path) -> int | None:
     return bt.calibrate_runner(log, config, out)
 
 
+@pytest.mark.slow
 def test_dying_worker_fails_only_its_own_log(fleet: dict[str, Any], tmp_path: Path) -> None:
     crash = tmp_path / "crash.mcap"
     crash.write_bytes(fleet["logs"][0].read_bytes())
@@ -248,6 +255,7 @@ def test_dying_worker_fails_only_its_own_log(fleet: dict[str, Any], tmp_path: Pa
     assert outcome.exit_code == 2
 
 
+@pytest.mark.slow
 def test_url_logs_are_fetched_by_the_worker(fleet: dict[str, Any], tmp_path: Path) -> None:
     mem = fsspec.filesystem("memory")
     mem.pipe("/fleet/car1.mcap", fleet["logs"][0].read_bytes())
@@ -272,6 +280,7 @@ def test_unique_folder_names() -> None:
         ["v1_drive", "v2_drive"]
 
 
+@pytest.mark.slow
 def test_local_cluster_equals_process_pool(fleet: dict[str, Any], tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch,
                                            capsys: pytest.CaptureFixture[str]) -> None:

@@ -25,6 +25,7 @@ def _truth(sim, sensor: str, name: str) -> np.ndarray:
     return np.asarray(sim.calibration["sensors"][sensor][name]["value"], float)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensor,name,tol", [
     ("imu", "gyro_bias", 1e-4),
     ("imu", "accel_bias", 0.03),
@@ -42,6 +43,7 @@ def test_parameter_error_within_tolerance(drive, sensor, name, tol) -> None:
     assert np.all(err < tol), f"{p.key}: error {err} >= {tol}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensor,name", [
     ("imu", "gyro_bias"), ("gnss", "lever_arm"), ("wheels", "k_speed"), ("wheels", "k_steer"),
     ("wheels", "steer_offset"), ("mag", "hard_iron"),
@@ -53,6 +55,7 @@ def test_error_within_three_reported_sigmas(drive, sensor, name) -> None:
     assert np.all(err <= 3 * p.sigma + 1e-12), f"{p.key}: error {err} vs sigma {p.sigma}"
 
 
+@pytest.mark.slow
 def test_trajectory_ate_and_solver_summary(drive) -> None:
     sim, sol = drive
     t = sol.trajectory
@@ -81,6 +84,7 @@ def test_steer_offset_without_turns_both_ways_is_flagged(sim_drive) -> None:
         "wheelbase" in a + b for a, b, _ in sol.correlations)
 
 
+@pytest.mark.slow
 def test_diff_drive_and_gnss_outage() -> None:
     """Wheel radii and track calibrate; the trajectory bridges a 20 s GNSS outage."""
     sim = simulate(SimOptions(duration_s=120.0, seed=3, diff_drive=True,
@@ -163,6 +167,7 @@ def husky():
     return calibrate(stream, cfg), held
 
 
+@pytest.mark.slow
 def test_real_husky_log_calibrates_with_sane_values(husky) -> None:
     """The mounting contradiction is noticed and fixed; the odometry scales stay near 1."""
     sol, _ = husky
@@ -177,6 +182,7 @@ def test_real_husky_log_calibrates_with_sane_values(husky) -> None:
     assert (rpy_to_matrix(np.asarray(up)) @ np.array([0.0, 1.0, 0.0]))[2] > 0.99
 
 
+@pytest.mark.slow
 def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
     """Hold out 60 s of fixes mid-run: the solved track stays within a few metres of them."""
     import gtsam
@@ -195,6 +201,7 @@ def test_real_husky_holdout_gnss_error_is_bounded(husky) -> None:
     assert float(np.sqrt(np.mean(horiz ** 2))) < 3.0  # fixes are ~1 m (1 sigma) SBAS
 
 
+@pytest.mark.slow
 def test_imu_mounting_contradicting_gravity_is_noticed_and_estimated() -> None:
     """An upside-down configured IMU rotation is replaced and then estimated from the drive."""
     import copy

@@ -128,6 +128,7 @@ def test_simulated_mcap_uses_the_vehicle_graph(drive_40s, tmp_path, monkeypatch,
     assert doc["log"]["files"][0]["name"] == "drive.mcap"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
 def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
     """The real hand-held log: 135 s, magnetometer at 20 Hz held to 100 Hz, two disturbances."""
@@ -166,6 +167,7 @@ def test_real_handheld_through_the_installed_command(tmp_path: Path) -> None:
 PHIDGETS = HANDHELD.parent / "phidgets_imu_mag_nan.bag"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not PHIDGETS.exists(), reason="real Phidgets bag absent")
 def test_ros_bag_without_config_is_auto_mapped(tmp_path, monkeypatch, capsys) -> None:
     """A ROS 1 bag, half its MagneticField samples NaN, upside down, turned about z only."""

@@ -89,6 +89,7 @@ def test_sphere_fit_recovers_hard_iron_of_a_sphere() -> None:
     assert (~quiet[:200]).mean() > 0.85 and (~quiet[200:]).mean() < 0.01
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HANDHELD.exists(), reason="real hand-held log absent")
 def test_real_handheld_figures_on_the_same_readings() -> None:
     """The real hand-held log: 4.8 % raw over all readings, 1.2 % → 1.0 % undisturbed."""

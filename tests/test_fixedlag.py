@@ -30,6 +30,7 @@ def drive():
     return sim, cfg, res
 
 
+@pytest.mark.slow
 def test_causal_track_is_within_half_a_metre_rms_of_batch(drive) -> None:
     _sim, _cfg, res = drive
     fl = res.fixed_lag
@@ -43,6 +44,7 @@ def test_causal_track_is_within_half_a_metre_rms_of_batch(drive) -> None:
     assert res.solution.trajectory is fl.smoothed
 
 
+@pytest.mark.slow
 def test_fixed_lag_dead_reckons_through_the_cut(drive) -> None:
     sim, _cfg, res = drive
     fl = res.fixed_lag
@@ -53,6 +55,7 @@ def test_fixed_lag_dead_reckons_through_the_cut(drive) -> None:
     assert g.causal_end_m is not None and g.causal_end_m < 1.5
 
 
+@pytest.mark.slow
 def test_latency_is_measured_per_update(drive) -> None:
     _sim, _cfg, res = drive
     stats = res.fixed_lag.latency_stats()

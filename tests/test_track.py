@@ -16,7 +16,7 @@ from roamcal.cli import cli
 from roamcal.config import load_config, parse_config
 from roamcal.io import load_stream
 from roamcal.report.calibration import calibration_doc
-from roamcal.sim import SimOptions, simulate, simulate_to_dir
+from roamcal.sim import SimOptions, simulate
 from roamcal.track import (
     TrackError,
     TrackOptions,
@@ -53,6 +53,7 @@ def test_batch_track_with_true_calibration_is_accurate() -> None:
     assert np.all(np.isfinite(sig)) and np.all(sig > 0) and np.all(sig < 0.5)
 
 
+@pytest.mark.slow
 def test_calibration_is_held_fixed_but_biases_are_tracked(estimated_calibration) -> None:
     sim = simulate(SimOptions(duration_s=90.0, seed=22))
     cfg, _ = tracking_config(parse_config(sim.config), estimated_calibration)
@@ -87,6 +88,7 @@ def test_refine_moves_the_calibration_from_the_file() -> None:
     assert float(held.param("wheels", "k_speed").value) == pytest.approx(true_k * 1.05)
 
 
+@pytest.mark.slow
 def test_thirty_second_outage_in_five_minute_drive_stays_within_a_metre(
         estimated_calibration) -> None:
     """A real gap in the log (no fixes 135-165 s): dead reckoning on odometry + IMU."""
@@ -202,32 +204,25 @@ def test_kind_mismatch_and_nothing_shared_are_refused(configs) -> None:
 # ----------------------------------------------------------------------------- CLI and files
 
 
-@pytest.fixture(scope="module")
-def drive_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("drive")
-    simulate_to_dir(out, SimOptions(duration_s=60.0, seed=31), formats=("mcap",))
-    return out
-
-
 def _run(args: list[str]):
     return CliRunner().invoke(cli, args, catch_exceptions=True)
 
 
 @pytest.fixture(scope="module")
-def tracked(drive_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+def tracked(drive_40s: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """Run ``roamcal track`` on the drive with its true calibration, fixes cut 20-35 s.
 
     Returns the output folder and what the command printed.
     """
     out = tmp_path_factory.mktemp("tracked") / "track"
-    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
-              str(drive_dir / "truth.yaml"), "--config", str(drive_dir / "config.yaml"),
+    r = _run(["track", str(drive_40s / "drive.mcap"), "--calibration",
+              str(drive_40s / "truth.yaml"), "--config", str(drive_40s / "config.yaml"),
               "--out", str(out), "--drop-gnss", "20:35"])
     assert r.exit_code == 0, r.output
     return out, r.output
 
 
-def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, tracked) -> None:
+def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_40s: Path, tracked) -> None:
     out, output = tracked
     assert "GNSS cut gnss 20.0-35.0 s" in output
     traj = pd.read_csv(out / "trajectory.csv")
@@ -249,13 +244,13 @@ def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, trac
     assert root.findall(".//k:Placemark/k:TimeStamp/k:when", ns)
     # config.used.yaml: the config with the calibration's values, nothing but biases estimated
     used = load_config(out / "config.used.yaml")
-    truth = yaml.safe_load((drive_dir / "truth.yaml").read_text())["sensors"]
+    truth = yaml.safe_load((drive_40s / "truth.yaml").read_text())["sensors"]
     assert used.sensors["wheels"].param("k_speed") == truth["wheels"]["k_speed"]["value"]
     assert used.sensors["gnss"].param("lever_arm") == truth["gnss"]["lever_arm"]["value"]
     assert {n: s.estimate for n, s in used.sensors.items()} == {
         "imu": ("gyro_bias", "accel_bias"), "gnss": (), "mag": (), "wheels": ()}
     report = json.loads((out / "track.json").read_text())
-    stream = load_stream([drive_dir / "drive.mcap"], load_config(drive_dir / "config.yaml"))
+    stream = load_stream([drive_40s / "drive.mcap"], load_config(drive_40s / "config.yaml"))
     rel = (stream["gnss"].t_ns - stream.t0_ns) * 1e-9
     assert report["mode"] == "batch"
     assert report["gnss_gaps"][0]["held_out"] == int(np.count_nonzero((rel >= 20) & (rel < 35)))
@@ -268,11 +263,11 @@ def test_cli_track_writes_files_evo_and_kml_readers_accept(drive_dir: Path, trac
     assert gap["full_max_m"] < gap["fix_sigma_m"] / 4
 
 
-def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_dir: Path, tracked,
+def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_40s: Path, tracked,
                                                                  tmp_path: Path) -> None:
     out = tmp_path / "track"
     shutil.copytree(tracked[0], out)  # the report is removed and rebuilt below
-    cal = drive_dir / "truth.yaml"
+    cal = drive_40s / "truth.yaml"
     geo = json.loads((out / "trajectory.geojson").read_text())
     traj = pd.read_csv(out / "trajectory.csv")
     [line] = [f for f in geo["features"] if f["geometry"]["type"] == "LineString"]
@@ -302,14 +297,14 @@ def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_dir: Path,
     assert f"<td>{gap['full_max_m']:.3g}</td>" in rebuilt
 
 
-def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_dir: Path, tmp_path: Path
+def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_40s: Path, tmp_path: Path
                                                            ) -> None:
     cal_dir = tmp_path / "cal"
-    r = _run(["calibrate", str(drive_dir / "drive.mcap"), "-c", str(drive_dir / "config.yaml"),
+    r = _run(["calibrate", str(drive_40s / "drive.mcap"), "-c", str(drive_40s / "config.yaml"),
               "--out", str(cal_dir)])
     assert r.exit_code == 0, r.output
     out = tmp_path / "track"
-    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
+    r = _run(["track", str(drive_40s / "drive.mcap"), "--calibration",
               str(cal_dir / "calibration.yaml"), "--out", str(out), "--mode", "fixed-lag",
               "--lag", "3"])
     assert r.exit_code == 0, r.output
@@ -321,28 +316,28 @@ def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_dir: Path, tmp_
     lat = report["fixed_lag"]["latency_ms"]
     assert "Fixed-lag replay" in page and f"p50 {lat['p50_ms']:.3g} ms" in page
     # a calibrate run into a track folder leaves no track files behind (two runs never mix)
-    r = _run(["calibrate", str(drive_dir / "drive.mcap"), "-c", str(drive_dir / "config.yaml"),
+    r = _run(["calibrate", str(drive_40s / "drive.mcap"), "-c", str(drive_40s / "config.yaml"),
               "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert not (out / "track.json").exists() and not (out / "trajectory_causal.csv").exists()
     assert "roamcal calibration" in (out / "report.html").read_text(encoding="utf-8")
     # a calibrate folder is not overwritten by accident
-    r = _run(["track", str(drive_dir / "drive.mcap"), "--calibration",
+    r = _run(["track", str(drive_40s / "drive.mcap"), "--calibration",
               str(cal_dir / "calibration.yaml"), "--out", str(cal_dir)])
     assert r.exit_code != 0 and "holds a calibrate run" in str(r.exception)
 
 
-def test_cli_mismatch_is_one_line_exit_two(drive_dir: Path, tmp_path: Path) -> None:
+def test_cli_mismatch_is_one_line_exit_two(drive_40s: Path, tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    cal = yaml.safe_load((drive_dir / "truth.yaml").read_text())
+    cal = yaml.safe_load((drive_40s / "truth.yaml").read_text())
     del cal["sensors"]["mag"]
     bad = tmp_path / "cal.yaml"
     bad.write_text(yaml.safe_dump(cal))
     p = subprocess.run([sys.executable, "-c", "from roamcal.cli import main; main()", "track",
-                        str(drive_dir / "drive.mcap"), "--calibration", str(bad), "--config",
-                        str(drive_dir / "config.yaml"), "--out", str(tmp_path / "o")],
+                        str(drive_40s / "drive.mcap"), "--calibration", str(bad), "--config",
+                        str(drive_40s / "config.yaml"), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, check=False)
     assert p.returncode == 2, p.stderr
     assert "Traceback" not in p.stderr
