@@ -57,11 +57,13 @@ def test_fixed_lag_dead_reckons_through_the_cut(drive) -> None:
 
 @pytest.mark.slow
 def test_latency_is_measured_per_update(drive) -> None:
+    """One latency per keyframe update; how low it is is bench/bench_track.py's figure."""
     _sim, _cfg, res = drive
+    lat = res.fixed_lag.latency_ms
     stats = res.fixed_lag.latency_stats()
-    assert stats["updates"] == len(res.fixed_lag.causal) - 1
-    assert 0 < stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"]
-    assert stats["p50_ms"] < 100.0  # generous: real-time at 10 Hz needs < 100 ms
+    assert stats["updates"] == len(lat) == len(res.fixed_lag.causal) - 1
+    assert np.all(np.isfinite(lat)) and np.all(lat > 0)
+    assert 0 < stats["p50_ms"] <= stats["p99_ms"] <= stats["max_ms"] == float(lat.max())
 
 
 def test_causal_estimate_does_not_see_the_future() -> None:

@@ -6,7 +6,8 @@ from __future__ import annotations
 import base64
 import re
 import shutil
-import time
+import subprocess
+import sys
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -120,22 +121,43 @@ def test_report_command_rebuilds_the_page_from_the_folder(sim_run: SimRun, tmp_p
                                                           monkeypatch, capsys) -> None:
     run_dir = tmp_path / "out"
     shutil.copytree(sim_run.out, run_dir)
-    original = (run_dir / "report.html").read_text(encoding="utf-8")
+    original = (run_dir / "report.html").read_bytes()
     (run_dir / "report.html").unlink()
     code, out, _ = _cli(["report", str(run_dir)], monkeypatch, capsys)
     assert code == 0 and "report.html" in out
-    rebuilt = (run_dir / "report.html").read_text(encoding="utf-8")
-    assert len(_page_text(rebuilt).images) == len(_page_text(original).images)
-    assert rebuilt.count("<tr") == original.count("<tr")
+    rebuilt = (run_dir / "report.html").read_bytes()
+    assert rebuilt == original  # the same files give the same page, figures and tables alike
     other = tmp_path / "elsewhere.html"
     code, _, _ = _cli(["report", str(run_dir), "--out", str(other)], monkeypatch, capsys)
-    assert code == 0 and other.exists()
+    assert code == 0 and other.read_bytes() == rebuilt
+    assert {p.name for p in run_dir.iterdir()} == {p.name for p in sim_run.out.iterdir()}
 
 
-def test_report_is_fast(sim_run: SimRun) -> None:
-    tic = time.perf_counter()
-    build_report(sim_run.out)
-    assert time.perf_counter() - tic < 6.0  # 30 s log; about 1 s on an idle machine
+BUILD = """
+import sys
+from pathlib import Path
+from roamcal.report.html import build_report
+Path(sys.argv[2]).write_text(build_report(Path(sys.argv[1])), encoding="utf-8")
+print(*sys.modules)
+"""
+
+
+def test_report_is_built_from_the_run_folder_alone(sim_run: SimRun, tmp_path: Path) -> None:
+    """The page comes from the run's files: no log read, no solve, no GTSAM (it stays quick).
+
+    How long it takes is bench/bench_report.py's figure.
+    """
+    run_dir = tmp_path / "run"
+    shutil.copytree(sim_run.out, run_dir)  # a folder away from the log
+    page = tmp_path / "page.html"
+    proc = subprocess.run([sys.executable, "-c", BUILD, str(run_dir), str(page)],
+                          capture_output=True, text=True, timeout=120, check=True)
+    assert page.read_bytes() == (sim_run.out / "report.html").read_bytes()
+    loaded = set(proc.stdout.split())
+    heavy = {m for m in loaded if m.split(".")[0] in ("gtsam", "mcap", "rosbags")
+             or m.startswith(("roamcal.io", "roamcal.vehicle", "roamcal.attitude",
+                              "roamcal.pipeline"))}
+    assert not heavy, sorted(heavy)
 
 
 def test_report_of_a_folder_that_is_not_a_run_says_so(tmp_path: Path, monkeypatch, capsys
