@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import gtsam
 import numpy as np
@@ -71,7 +72,11 @@ def test_trajectory_and_bias_series_cover_the_log(synthetic) -> None:
     assert traj["t_ns"].iloc[0] == T0_NS
     assert np.allclose(np.linalg.norm(traj[["qw", "qx", "qy", "qz"]].to_numpy(), axis=1), 1.0)
     assert traj["x"].isna().all()  # no position source
-    assert sol.bias_series is not None and len(sol.bias_series) >= 3
+    # one gyro-bias node per interval of the 60 s log, stamped at the interval's middle
+    step = att.AttitudeOptions().bias_interval_s
+    n = math.ceil(60.0 / step)
+    assert sol.bias_series["t"].to_numpy() - T0_NS * 1e-9 == pytest.approx(
+        (np.arange(n) + 0.5) * step, abs=1e-3)
 
 
 def test_imu_only_log_still_gives_gyro_bias() -> None:
@@ -261,7 +266,9 @@ def test_full_pass_is_a_function_of_its_state_and_leaves_it_unchanged(stages) ->
     for a, b in zip(_snapshot(first), _snapshot(again), strict=True):
         np.testing.assert_array_equal(a, b)
     assert first.passes == 1 and first.iterations > state.iterations
-    assert first.built is not None and first.built.graph.size() > 0
+    assert first.built is not None  # the full graph: the magnetometer's factors are in it
+    keys = first.built.graph.keys()
+    assert start.mags[0].params.hard_iron_key in keys
 
 
 def test_regating_loop_keeps_the_disturbed_stretch_out_and_settles(stages) -> None:
@@ -283,9 +290,10 @@ def test_regating_loop_keeps_the_disturbed_stretch_out_and_settles(stages) -> No
 
 
 def test_no_passes_still_assesses_the_estimate_on_a_full_graph(stages) -> None:
-    inputs, _, _, _ = stages
+    inputs, _, start, _ = stages
     solved = solve.solve(dataclasses.replace(
         inputs, options=dataclasses.replace(inputs.options, max_passes=0)))
     assert solved.passes == 0 and not solved.settled
-    assert solved.built.graph.size() > 0
+    keys = solved.built.graph.keys()
+    assert start.mags[0].params.hard_iron_key in keys  # the full graph, not stage one's
     assert solved.initial is solved.values  # nothing solved after the initial guess

@@ -20,6 +20,7 @@ from lxml import etree as lxml_etree
 
 from roamcal import batch as bt
 from roamcal.config import Config, load_config
+from roamcal.io import load_stream
 
 SEEDS = (1, 2, 3)
 XSD = Path(__file__).parent / "data" / "junit.xsd"
@@ -40,6 +41,14 @@ def entries(out_dir: Path) -> dict[str, dict[str, Any]]:
     """Return summary.json's log entries by folder name."""
     doc = json.loads((out_dir / "summary.json").read_text())
     return {e["stem"]: e for e in doc["logs"]}
+
+
+def assert_residuals_match(entry: dict[str, Any], folder: Path) -> None:
+    """Check that a summary entry repeats the statistics of the log's own residuals.json."""
+    sensors = json.loads((folder / "residuals.json").read_text())["sensors"]
+    assert set(entry["residuals"]) == set(sensors)
+    for sensor, stats in entry["residuals"].items():
+        assert stats == pytest.approx({k: sensors[sensor][k] for k in stats}, rel=1e-12)
 
 
 @pytest.mark.slow
@@ -68,12 +77,14 @@ def test_parallel_run_with_a_corrupt_log(fleet: dict[str, Any], tmp_path: Path,
     assert bad["status"] == "failed" and bad["exit_code"] == 2
     assert "corrupt.mcap" in bad["error"] and bad["error_type"] == "LogReadError"
     truth = yaml.safe_load(fleet["truth"].read_text())["sensors"]
-    for seed in SEEDS:
+    config = load_config(fleet["config"])
+    for seed, log in zip(SEEDS, fleet["logs"], strict=True):
         e = by[f"car{seed}_drive"]
         folder = out / f"car{seed}_drive"
-        assert e["status"] == "ok" and e["duration_s"] > 0 and e["messages"] > 1000
-        assert (folder / "calibration.yaml").is_file() and (folder / "residuals.json").is_file()
+        assert e["status"] == "ok" and e["duration_s"] > 0
+        assert e["messages"] == load_stream([log], config).n_messages  # every measurement read
         cal = yaml.safe_load((folder / "calibration.yaml").read_text())["sensors"]
+        assert_residuals_match(e, folder)
         # the summary repeats the log's own calibration.yaml, and that is near the truth
         k = e["params"]["wheels.k_speed"]
         assert k["value"] == pytest.approx(cal["wheels"]["k_speed"]["value"], rel=1e-12)
@@ -90,7 +101,10 @@ def test_parallel_run_with_a_corrupt_log(fleet: dict[str, Any], tmp_path: Path,
                 "gnss.whitened_rms"):
         assert col in header  # columns are spelled as gates
     assert len(rows) == 5
-    assert junit.is_file()
+    # JUnit: 4 logs x (run + 1 gate); the corrupt log's run errs and its gate is skipped
+    suites = ET.parse(junit).getroot()
+    assert (suites.get("tests"), suites.get("failures"), suites.get("errors"),
+            suites.get("skipped")) == ("8", "0", "1", "1")
 
 
 @pytest.mark.slow
@@ -176,8 +190,10 @@ def test_track_mode_runs_track_with_the_given_calibration(
     assert doc["mode"] == "track" and doc["counts"]["ok"] == 2 and doc["counts"]["failed"] == 1
     for stem in ("car1_drive", "car2_drive"):
         e = entries(out)[stem]
-        assert (out / stem / "track.json").is_file()
+        track = json.loads((out / stem / "track.json").read_text())
+        assert track["mode"] == "batch" and track["keyframes"] > 0 and track["gnss_gaps"] == []
         assert not (out / stem / "calibration.yaml").exists()  # nothing estimated
+        assert_residuals_match(e, out / stem)
         assert 0.3 < e["residuals"]["gnss"]["whitened_rms"] < 3 and e["gates"][0]["passed"]
     cases = ET.parse(tmp_path / "j.xml").getroot().iter("testcase")
     assert {c.get("name") for c in cases} == {"track", "gate gnss.whitened_rms>3"}
@@ -311,7 +327,10 @@ def test_local_cluster_equals_process_pool(fleet: dict[str, Any], tmp_path: Path
         assert [g["passed"] for g in a["gates"]] == [g["passed"] for g in b["gates"]]
     # the Dask workers shipped the per-log files back into DIR
     for stem in ("car1_drive", "car2_drive"):
-        assert (tmp_path / "dask" / stem / "calibration.yaml").is_file()
+        shipped = yaml.safe_load((tmp_path / "dask" / stem / "calibration.yaml").read_text())
+        assert shipped["sensors"]["wheels"]["k_speed"]["value"] == \
+            pytest.approx(dask[stem]["params"]["wheels.k_speed"]["value"], rel=1e-12)
+        assert_residuals_match(dask[stem], tmp_path / "dask" / stem)
     assert json.loads((tmp_path / "dask" / "summary.json").read_text())["scheduler"] == \
         cluster.scheduler_address
 

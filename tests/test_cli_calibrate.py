@@ -12,6 +12,8 @@ import yaml
 from cliutil import run_cli, run_main
 from handheld import HANDHELD, HANDHELD_CONFIG, handheld_stream
 
+from roamcal.report.trajectory import read_trajectory
+
 ROAMCAL = Path(sys.executable).with_name("roamcal")
 OUTPUTS = ("calibration.yaml", "trajectory.csv", "residuals.json", "config.used.yaml")
 
@@ -64,7 +66,9 @@ def test_calibrate_csv_writes_the_four_files(calibrated_csv) -> None:
     assert "field-norm spread" in stdout and "mag.hard_iron" in stdout
     lines = (out / "trajectory.csv").read_text().splitlines()
     assert lines[0].startswith("t,x,y,z,qw")
-    assert len(lines) > 250  # 10 Hz keyframes over 30 s
+    t = read_trajectory(out / "trajectory.csv")["t"].to_numpy()  # the log's clock: 0 to 29.99 s
+    assert len(t) == 301 and t[0] == 0.0 and t[-1] == pytest.approx(29.99)  # 10 Hz and the end
+    assert np.diff(t).max() == pytest.approx(0.1)
 
 
 def test_existing_run_is_refused_unless_force(handheld_csv, tmp_path, monkeypatch, capsys
@@ -123,7 +127,8 @@ def test_simulated_mcap_uses_the_vehicle_graph(drive_40s, tmp_path, monkeypatch,
                           monkeypatch, capsys)
     assert code == 0, stdout
     doc = yaml.safe_load((out / "calibration.yaml").read_text())
-    assert doc["datum"] is not None and "vehicle graph" in stdout
+    truth = yaml.safe_load((drive_40s / "truth.yaml").read_text())
+    assert doc["datum"] == truth["datum"] and "vehicle graph" in stdout
     assert doc["sensors"]["mag"]["hard_iron"]["unit"] == "T"  # MagneticField keeps tesla
     assert doc["log"]["files"][0]["name"] == "drive.mcap"
 

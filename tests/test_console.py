@@ -14,7 +14,9 @@ import pytest
 import yaml
 from rich.console import Console
 
+from roamcal.config import load_config
 from roamcal.console import natural_width, print_table, records
+from roamcal.io import load_stream
 from roamcal.report.calibration import _fmt
 from roamcal.report.residuals import terminal_table as residual_table
 
@@ -100,6 +102,8 @@ def test_calibrate_json_summary(drive, tmp_path) -> None:
     assert np.all(np.abs(np.asarray(lever["value"]) - true_lever)
                   < 4 * np.asarray(lever["sigma"]))
     assert set(summary["checks"]) >= {"notes", "correlations", "noise_hints"}
-    assert summary["residuals"]["gnss"]["count"] > 0
+    assert summary["residuals"] == json.loads((out / "residuals.json").read_text())["sensors"]
+    fixes = load_stream([drive / "drive.mcap"], load_config(drive / "config.yaml"))["gnss"]
+    assert summary["residuals"]["gnss"]["count"] == len(fixes)  # every fix has its residual
     assert sorted(summary["files"]) == sorted(str(p) for p in out.iterdir()
                                               if not p.name.startswith("."))

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from roamcal import geometry as geo
@@ -137,7 +136,10 @@ def test_gnss_jump_is_downweighted_not_followed(short) -> None:
     tt = truth.t_ns.to_numpy() * 1e-9
     err = np.hypot(t.x - np.interp(t.t, tt, truth.x), t.y - np.interp(t.t, tt, truth.y))
     assert float(np.max(err)) < 1.0
-    assert isinstance(sol.trajectory, pd.DataFrame)
+    # one pose per keyframe, in time order, within a keyframe step of the log's start and end
+    assert len(t) == sol.solver.n_keyframes and np.all(np.diff(t.t_ns.to_numpy()) > 0)
+    step_ns = 100_000_000
+    assert t.t_ns.iloc[0] - stream.t0_ns < step_ns and stream.t1_ns - t.t_ns.iloc[-1] < step_ns
 
 
 def test_factor_handles_name_each_sensors_own_factors(short) -> None:
@@ -187,7 +189,9 @@ def test_levenberg_marquardt_lowers_the_cost_and_stops(short) -> None:
     assert res.final_error == pytest.approx(total_error(vg, res.values), rel=1e-12)
     accepted = [err for _, err, _, ok in res.trace if ok]
     assert accepted == sorted(accepted, reverse=True)  # accepted steps never raise the cost
-    assert res.linear.size() > 0  # the system the marginals use
+    # the system the marginals use: every factor, linearised at the solution (no step left)
+    assert res.linear.size() >= vg.nonlinear.size()
+    assert np.abs(res.linear.optimize(vg.ordering).vector()).max() < 1e-3
 
 
 def test_mounting_profile_steps_back_toward_the_solved_rotation(short) -> None:

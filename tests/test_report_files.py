@@ -145,13 +145,20 @@ def test_calibration_yaml_carries_provenance(sim_run: SimRun) -> None:
     cfg_path = Path(sim_run.config.path)
     assert doc["config"]["sha256"] == hashlib.sha256(cfg_path.read_bytes()).hexdigest()
     assert doc["log"]["duration_s"] == pytest.approx(30.0, abs=0.2)
-    assert doc["solver"]["iterations"] >= 1 and doc["solver"]["final_error"] > 0
+    solver = sim_run.result.solution.solver
+    assert doc["solver"]["iterations"] == solver.iterations
+    assert doc["solver"]["final_error"] == pytest.approx(solver.final_error, rel=1e-9)
+    assert doc["solver"]["initial_error"] == pytest.approx(solver.initial_error, rel=1e-9)
     assert doc["datum"]["lat"] == pytest.approx(sim_run.result.solution.datum.lat)
     for p in sim_run.result.solution.params:
         e = doc["sensors"][p.sensor][p.name]
         assert e["fixed"] is (not p.estimated)
         assert (e["sigma"] is None) is (not p.estimated)
         assert e["unit"] == p.unit
+    pairs = sim_run.result.solution.correlations
+    assert [(c["a"], c["b"]) for c in doc["correlations"]] == [(a, b) for a, b, _ in pairs]
+    assert [c["rho"] for c in doc["correlations"]] == pytest.approx([r for *_, r in pairs],
+                                                                    abs=1e-3)
     assert all(abs(c["rho"]) > 0.9 for c in doc["correlations"])
 
 
@@ -221,7 +228,8 @@ def test_killed_mid_write_leaves_calibration_intact(sim_run: SimRun, tmp_path: P
                           capture_output=True, timeout=60)
     assert proc.returncode == -9
     assert (out / "calibration.yaml").read_bytes() == old
-    assert yaml.safe_load(old)["sensors"]["wheels"]["k_speed"]["value"] > 0
+    k = float(res.solution.param("wheels", "k_speed").value)
+    assert yaml.safe_load(old)["sensors"]["wheels"]["k_speed"]["value"] == pytest.approx(k)
     debris = [p.name for p in out.iterdir() if p.name.startswith(".")]
     assert debris  # the killed process could not clean up its temporary file ...
     write_outputs(out, res.solution, res.config, logs=[sim_run.log], stream=res.stream)
