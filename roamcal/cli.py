@@ -67,16 +67,22 @@ def _load_config(config_path: Path | None):
               help="Start config.yaml's parameters at the truth instead of 10 % off.")
 @click.option("--truth-rate", type=float, default=100.0, show_default=True,
               help="Rows per second of truth.csv (must divide the IMU's 100 Hz).")
+@click.option("--gnss-lag", type=float, default=0.0, show_default=True, metavar="S",
+              help="Seconds the GNSS stamps are late against the IMU clock (the truth's "
+                   "time_offset; non-zero lists it under estimate: in config.yaml).")
+@click.option("--wheel-lag", type=float, default=0.0, show_default=True, metavar="S",
+              help="Seconds the wheel-odometry stamps are late against the IMU clock.")
 def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...],
              diff_drive: bool, gnss_outage: str | None, gnss_sigma: float, name: str,
-             truth_init: bool, truth_rate: float) -> None:
+             truth_init: bool, truth_rate: float, gnss_lag: float, wheel_lag: float) -> None:
     """Write a simulated drive with known ground truth and calibration."""
     from roamcal import sim
 
     outage = sim.parse_window(gnss_outage) if gnss_outage else None
     opts = sim.SimOptions(duration_s=duration, seed=seed, diff_drive=diff_drive,
                           gnss_outage_s=outage, gnss_sigma_m=gnss_sigma,
-                          truth_init=truth_init, truth_rate_hz=truth_rate)
+                          truth_init=truth_init, truth_rate_hz=truth_rate,
+                          gnss_lag_s=gnss_lag, wheel_lag_s=wheel_lag)
     written = sim.simulate_to_dir(out_dir, opts, formats=formats, name=name)
     for path in written:
         console.print(f"wrote {path}")

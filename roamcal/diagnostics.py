@@ -27,6 +27,7 @@ HINTS = {
                     "speed changes and slopes show pitch and yaw)",
     "hard_iron": "it needs turning through many headings (and tilt for the vertical axis)",
     "soft_iron": "it needs turning through many headings (and tilt for the vertical terms)",
+    "time_offset": "it needs speed changes and turns",
 }
 #: |ρ| above which two estimated components are reported as correlated.
 CORRELATION_LIMIT = 0.9
@@ -96,7 +97,8 @@ def downweighted_notes(residuals: dict[str, SensorResiduals], robust_k: float) -
 def lag_note(sensor: str, dx: float, enu: np.ndarray, t_s: np.ndarray) -> str | None:
     """Flag a lever arm that moved far along x: a GNSS time lag looks the same when driving.
 
-    ``dx`` is the estimate minus the initial value (m); ``enu`` and ``t_s`` the fixes.
+    ``dx`` is the estimate minus the initial value (m); ``enu`` and ``t_s`` the fixes. Made only
+    when the sensor's ``time_offset`` is not estimated (an estimated one is reported itself).
     """
     if abs(dx) < 0.3:
         return None
@@ -106,5 +108,5 @@ def lag_note(sensor: str, dx: float, enu: np.ndarray, t_s: np.ndarray) -> str | 
         return None
     return (f"{sensor}.lever_arm x moved {dx:+.2f} m from its initial value: at this log's "
             f"mean speed ({speed:.1f} m/s) a GNSS stamp lag of {-dx / speed:+.2f} s fits the "
-            f"fixes the same way; check the fix stamps, or hold the lever arm fixed if it is "
-            f"known")
+            f"fixes the same way; list it as estimate: [time_offset] to estimate it, or hold "
+            f"the lever arm fixed if it is known")

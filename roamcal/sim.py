@@ -29,6 +29,11 @@ Sensors (names, topics and message types match the generated config):
 * ``diff`` (/joint_states, sensor_msgs/msg/JointState, optional) 50 Hz: wheel rates
   ω_l = (v − ω_z·T/2)/r_l, ω_r = (v + ω_z·T/2)/r_r, plus noise.
 
+``gnss_lag_s`` and ``wheel_lag_s`` make the GNSS and wheel (Ackermann, diff-drive) stamps late:
+a reading stamped t is the truth at t − lag, so truth.yaml's ``time_offset`` of those sensors is
+the lag (0 by default); config.yaml lists ``time_offset`` under ``estimate:`` only for a
+non-zero lag, starting from 0.
+
 All noise comes from numpy Generators seeded from ``seed`` (one child stream per sensor), so the
 same options give the same values to the bit.
 """
@@ -89,6 +94,9 @@ class SimOptions:
     gnss_sigma_m: float = 0.3  # horizontal; vertical is 1.5x
     gnss_outliers: int = 0  # this many fixes (after the standing start) jump far away
     gnss_outlier_m: float = 1000.0  # size of each jump, metres, random horizontal direction
+    # stamps late against the IMU clock by this much (s): a reading stamped t was taken at t − lag
+    gnss_lag_s: float = 0.0
+    wheel_lag_s: float = 0.0  # the Ackermann and diff-drive readings
     # motion
     still_s: float = 5.0  # standing still at the start (gravity / bias initialisation)
     stop_every_s: float = 150.0  # a smooth stop this often (0: never)
@@ -147,6 +155,10 @@ class SimOptions:
         if self.imu_rate_hz % self.truth_rate_hz > 1e-9:
             raise SimError(f"truth rate {self.truth_rate_hz:g} Hz must divide the IMU rate "
                            f"{self.imu_rate_hz:g} Hz")
+        for lag in ("gnss_lag_s", "wheel_lag_s"):
+            if not abs(getattr(self, lag)) < 0.5 * self.duration_s:
+                raise SimError(f"--{lag[:-2].replace('_', '-')} must be a finite number of "
+                               f"seconds well within the drive, got {getattr(self, lag)}")
         if self.gnss_outage_s is not None:
             t0, t1 = self.gnss_outage_s
             if not 0 <= t0 < t1:
@@ -334,9 +346,9 @@ def _sample_idx(path: _Path, rate_hz: float, offset_ms: int, name: str) -> np.nd
     return np.arange(_PAD + offset_ms, last, period, dtype=np.int64)
 
 
-def _stamps(path: _Path, idx: np.ndarray) -> np.ndarray:
-    """Nanosecond stamps of grid indices."""
-    return path.opts.start_time_ns + (idx - _PAD) * round(DT_S * 1e9)
+def _stamps(path: _Path, idx: np.ndarray, lag_s: float = 0.0) -> np.ndarray:
+    """Nanosecond stamps of grid indices, ``lag_s`` late."""
+    return path.opts.start_time_ns + (idx - _PAD) * round(DT_S * 1e9) + round(lag_s * 1e9)
 
 
 # ---------------------------------------------------------------- sensors
@@ -434,7 +446,7 @@ def _gnss(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData
     sig = 0.0 if opts.noiseless else opts.gnss_sigma_m
     sigmas = np.array([sig, sig, 1.5 * sig])
     ant = ant + rng.standard_normal(ant.shape) * sigmas
-    t_ns = _stamps(path, idx)
+    t_ns = _stamps(path, idx, opts.gnss_lag_s)
     if opts.gnss_outliers > 0:
         moving = np.flatnonzero((t_ns - opts.start_time_ns) * 1e-9 > opts.still_s)
         pick = np.sort(rng.choice(moving, size=min(opts.gnss_outliers, len(moving)),
@@ -492,7 +504,8 @@ def _wheels(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorDa
     # encoders read exactly zero when the vehicle stands still
     v = np.where(kin.speed > 0.0, kin.speed + rng.standard_normal(n) * sv, 0.0)
     delta = _steer_angle(kin, opts.wheelbase) + rng.standard_normal(n) * sd
-    table = pd.DataFrame({"t_ns": _stamps(path, idx), "speed": v / opts.k_speed,
+    table = pd.DataFrame({"t_ns": _stamps(path, idx, opts.wheel_lag_s),
+                          "speed": v / opts.k_speed,
                           "steer": (delta - opts.steer_offset) / opts.k_steer})
     return SensorData("wheels", SensorKind.ACKERMANN, table, _source("wheels"))
 
@@ -506,7 +519,8 @@ def _diff(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData
     half = 0.5 * opts.track_width * kin.omega[:, 2]
     wl = (kin.speed - half) / opts.wheel_radius_left + rng.standard_normal(n) * sw
     wr = (kin.speed + half) / opts.wheel_radius_right + rng.standard_normal(n) * sw
-    table = pd.DataFrame({"t_ns": _stamps(path, idx), "wheel_left": wl, "wheel_right": wr})
+    table = pd.DataFrame({"t_ns": _stamps(path, idx, opts.wheel_lag_s), "wheel_left": wl,
+                          "wheel_right": wr})
     return SensorData("diff", SensorKind.DIFF_DRIVE, table, _source("diff"))
 
 
@@ -545,17 +559,19 @@ def _truth_params(opts: SimOptions, bg_mean: np.ndarray, ba_mean: np.ndarray
     out: dict[str, dict[str, tuple[Any, str]]] = {
         "imu": {"gyro_bias": (bg_mean, "rad/s"), "accel_bias": (ba_mean, "m/s^2"),
                 "rotation_rpy": (opts.imu_rotation_rpy, "rad")},
-        "gnss": {"lever_arm": (opts.lever_arm, "m")},
+        "gnss": {"lever_arm": (opts.lever_arm, "m"), "time_offset": (opts.gnss_lag_s, "s")},
         "mag": {"hard_iron": (opts.hard_iron_t, "T"), "soft_iron": (opts.soft_iron, "1"),
                 "field": (opts.mag_field_t, "T")},
         "wheels": {"k_speed": (opts.k_speed, "m/s per raw unit"),
                    "k_steer": (opts.k_steer, "rad per raw unit"),
-                   "steer_offset": (opts.steer_offset, "rad"), "wheelbase": (opts.wheelbase, "m")},
+                   "steer_offset": (opts.steer_offset, "rad"),
+                   "wheelbase": (opts.wheelbase, "m"), "time_offset": (opts.wheel_lag_s, "s")},
     }
     if opts.diff_drive:
         out["diff"] = {"wheel_radius_left": (opts.wheel_radius_left, "m"),
                        "wheel_radius_right": (opts.wheel_radius_right, "m"),
-                       "track_width": (opts.track_width, "m")}
+                       "track_width": (opts.track_width, "m"),
+                       "time_offset": (opts.wheel_lag_s, "s")}
     return out
 
 
@@ -592,6 +608,8 @@ _KINDS = {"imu": SensorKind.IMU, "gnss": SensorKind.GNSS, "mag": SensorKind.MAGN
           "wheels": SensorKind.ACKERMANN, "diff": SensorKind.DIFF_DRIVE}
 #: Parameters the config gives their true value and holds fixed (the usual ones are estimated).
 _KNOWN = {"mag": ("field",)}
+#: The stamp lag option of each sensor that has one (time_offset: estimated when non-zero).
+_LAGS = {"gnss": "gnss_lag_s", "wheels": "wheel_lag_s", "diff": "wheel_lag_s"}
 _FIELDS = {"wheels": {"speed": "speed", "steer": "steer"},
            "diff": {"wheel_left": "velocity[0]", "wheel_right": "velocity[1]"}}
 
@@ -629,7 +647,11 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
         estimated = [p for p in ps if p in estimate]
         init = {p: _offset(ps[p][0], rel, first=k) for k, p in enumerate(estimated)}
         fixed = {p: np.asarray(v, float).tolist() for p, (v, _) in ps.items()
-                 if p not in estimate and p != "rotation_rpy"}
+                 if p not in estimate and p not in ("rotation_rpy", "time_offset")}
+        if name in _LAGS and getattr(opts, _LAGS[name]) != 0.0:
+            estimate = (*estimate, "time_offset")  # starts at 0 (the lag is what is unknown)
+            if opts.truth_init:
+                init["time_offset"] = float(getattr(opts, _LAGS[name]))
         if name == "imu":
             entry["position"] = list(opts.imu_position)
             entry["rotation_rpy"] = list(opts.imu_rotation_rpy)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
@@ -18,6 +18,7 @@ SPEC = ModelSpec(
         ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain"),
         ParamSpec("steer_offset", (), "rad", 0.0, 0.1, "steering offset ψ"),
         ParamSpec("wheelbase", (), "m", 1.0, 0.5, "wheelbase L"),
+        TIME_OFFSET,
     ),
     noise=(
         NoiseSpec("speed", "m/s", 0.05, "forward speed sigma"),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
@@ -13,6 +13,7 @@ SPEC = ModelSpec(
         ParamSpec("wheel_radius_left", (), "m", 0.1, 0.05, "left wheel radius"),
         ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius"),
         ParamSpec("track_width", (), "m", 0.5, 0.2, "distance between the wheels"),
+        TIME_OFFSET,
     ),
     noise=(
         NoiseSpec("speed", "m/s", 0.05, "forward speed sigma"),

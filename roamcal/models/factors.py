@@ -46,7 +46,9 @@ class TwistPieces:
 
     Each reading holds over the time halfway to its neighbours (capped at 1.5 median periods, so
     gaps stay gaps); ``tau`` is the piece length and ``period`` its reading's full hold time.
-    ``covered`` tells which intervals the readings cover to at least 90 %.
+    ``covered`` tells which intervals the readings cover to at least 90 %. ``dtau`` is each
+    piece's dτ/d(dt) when every reading moves to t − dt: −1 for a piece that starts at its
+    interval's first keyframe, +1 for one that ends at the next, 0 for both or neither.
     """
 
     interval: np.ndarray
@@ -55,6 +57,23 @@ class TwistPieces:
     period: np.ndarray
     covered: np.ndarray
     n_intervals: int
+    dtau: np.ndarray | None = None
+    reading2: np.ndarray | None = None  # linear pieces: the segment's second reading ...
+    u: np.ndarray | None = None  # ... the midpoint's fraction between the two ...
+    du: np.ndarray | None = None  # ... and du/d(dt)
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        """Return a per-reading series (n, ...) at the pieces: held, or linear in time."""
+        if self.reading2 is None or self.u is None:
+            return x[self.reading]
+        u = self.u.reshape(-1, *([1] * (x.ndim - 1)))
+        return (1.0 - u) * x[self.reading] + u * x[self.reading2]
+
+    def value_rate(self, x: np.ndarray) -> np.ndarray:
+        """Return d(values)/d(dt) of a per-reading series (0 for held pieces)."""
+        if self.reading2 is None or self.du is None:
+            return np.zeros(len(self.reading))
+        return self.du * (x[self.reading2] - x[self.reading])
 
 
 def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
@@ -62,7 +81,8 @@ def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
     n_int = len(t_key) - 1
     if len(t_read) == 0 or n_int < 1:
         empty = np.zeros(0, dtype=np.int64)
-        return TwistPieces(empty, empty, np.zeros(0), np.zeros(0), np.zeros(n_int, bool), n_int)
+        return TwistPieces(empty, empty, np.zeros(0), np.zeros(0), np.zeros(n_int, bool), n_int,
+                           np.zeros(0))
     dt = np.diff(t_read)
     cap = 0.75 * float(np.median(dt)) if len(dt) else 0.05
     half_prev = np.minimum(np.concatenate([[cap], dt / 2]), cap)
@@ -76,11 +96,67 @@ def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
     inside = (lo[r] <= mid) & (mid < hi[r])
     k = np.searchsorted(t_key, mid, side="right") - 1
     keep = inside & (k >= 0) & (k < n_int) & (tau > 0)
+    kc = np.clip(k, 0, n_int - 1)
+    dtau = ((edges[1:] == t_key[kc + 1]).astype(float)
+            - (edges[:-1] == t_key[kc]).astype(float))[keep]
     k, r, tau = k[keep], r[keep], tau[keep]
     period = (hi - lo)[r]
     cover = np.bincount(k, weights=tau, minlength=n_int)
     covered = cover >= 0.9 * np.diff(t_key)
-    return TwistPieces(k, r, tau, period, covered, n_int)
+    return TwistPieces(k, r, tau, period, covered, n_int, dtau)
+
+
+def linear_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
+    """Cut the readings' linear interpolant at keyframe times (for a time offset).
+
+    Between two readings less than 1.5 median periods apart the twist is linear in time (a
+    piece's value is the interpolant at its midpoint, exact for the midpoint rule); beside a
+    gap and at the ends a reading holds for 0.75 median periods, as in :func:`twist_pieces`.
+    Unlike held readings, the integral over an interval then barely depends on where the
+    readings fall against the keyframes, so the cost is smooth in the offset (held readings
+    trapped the offset at the offsets where hold edges meet keyframes). ``dtau`` and ``du``
+    are the derivatives for every reading moved to t − dt: a piece edge that is a reading time
+    or a hold end moves by −1, a keyframe stays; u of a segment piece moves by (dm + 1)/Δ.
+    """
+    n_int = len(t_key) - 1
+    if len(t_read) < 2 or n_int < 1:
+        return twist_pieces(t_read, t_key)
+    dt = np.diff(t_read)
+    cap = 0.75 * float(np.median(dt))
+    seg = dt <= 2.0 * cap  # segment r..r+1 is interpolated
+    alone_before = np.r_[True, ~seg]  # reading r holds for cap before itself
+    alone_after = np.r_[~seg, True]  # ... and after
+    edges = np.unique(np.concatenate([t_read, t_read[alone_before] - cap,
+                                      t_read[alone_after] + cap, t_key]))
+    a, b = edges[:-1], edges[1:]
+    mid = 0.5 * (a + b)
+    tau = b - a
+    r = np.clip(np.searchsorted(t_read, mid, side="right") - 1, 0, len(t_read) - 2)
+    in_seg = (t_read[r] <= mid) & (mid < t_read[r + 1]) & seg[r]
+    after = (mid >= t_read[r]) & (mid < t_read[r] + cap) & alone_after[r] & ~in_seg
+    rr = np.minimum(r + 1, len(t_read) - 1)
+    before = ((mid < t_read[rr]) & (mid >= t_read[rr] - cap) & alone_before[rr] & ~in_seg
+              & ~after)
+    first = (mid < t_read[0]) & (mid >= t_read[0] - cap)
+    last = (mid >= t_read[-1]) & (mid < t_read[-1] + cap)
+    r1 = np.where(in_seg | after, r, rr)
+    r1 = np.where(first, 0, np.where(last, len(t_read) - 1, r1))
+    r2 = np.where(in_seg, r + 1, r1)
+    inside = in_seg | after | before | first | last
+    k = np.searchsorted(t_key, mid, side="right") - 1
+    keep = inside & (k >= 0) & (k < n_int) & (tau > 0)
+    kc = np.clip(k, 0, n_int - 1)
+    d_a = np.where(a == t_key[kc], 0.0, -1.0)
+    d_b = np.where(b == t_key[kc + 1], 0.0, -1.0)
+    span = np.where(in_seg, t_read[r2] - t_read[r1], 1.0)
+    u = np.where(in_seg, (mid - t_read[r1]) / span, 0.0)
+    du = np.where(in_seg, (0.5 * (d_a + d_b) + 1.0) / span, 0.0)
+    period = np.where(in_seg, span, 2.0 * cap)
+    k, r1, r2, tau = k[keep], r1[keep], r2[keep], tau[keep]
+    cover = np.bincount(k, weights=tau, minlength=n_int)
+    covered = cover >= 0.9 * np.diff(t_key)
+    return TwistPieces(k, r1, tau, period[keep], covered, n_int, (d_b - d_a)[keep], r2,
+                       u[keep], du[keep])
 
 
 def _segment_cumsum(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
@@ -94,15 +170,23 @@ def _segment_cumsum(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
 
 
 def preintegrate_twist(pieces: TwistPieces, v: np.ndarray, w: np.ndarray, dv: np.ndarray,
-                       dw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       dw: np.ndarray, *, shift: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Integrate the planar twist (v forward, w yaw rate, per reading) over every interval.
 
     Returns (delta (n_int, 3) = [x, y, yaw] in the sensor frame at the interval start,
-    jac (n_int, 3, p) = d delta / d params), ``dv``/``dw`` being (n_readings, p).
+    jac (n_int, 3, p) = d delta / d params), ``dv``/``dw`` being (n_readings, p). With
+    ``shift`` jac gets one more column, d delta / d(dt) for readings moved to t − dt (the
+    pieces cut at t − dt): Σ_j dτ_j·∂delta/∂τ_j over the pieces at the interval's ends, with
+    ∂yaw/∂τ_j = w_j, ∂x/∂τ_j = v_j·cos ψ_j − w_j·(½·v_j·τ_j·sin ψ_j + Σ_{i>j} v_i·τ_i·sin ψ_i)
+    and ∂y/∂τ_j = v_j·sin ψ_j + w_j·(½·v_j·τ_j·cos ψ_j + Σ_{i>j} v_i·τ_i·cos ψ_i).
     """
-    k, r, tau = pieces.interval, pieces.reading, pieces.tau
+    k, tau = pieces.interval, pieces.tau
     n, p = pieces.n_intervals, dv.shape[1]
-    vj, wj, dvj, dwj = v[r], w[r], dv[r], dw[r]
+    vj, wj, dvj, dwj = pieces.values(v), pieces.values(w), pieces.values(dv), pieces.values(dw)
+    if shift:  # the values' own change with dt, as one more parameter column
+        dvj = np.hstack([dvj, pieces.value_rate(v)[:, None]])
+        dwj = np.hstack([dwj, pieces.value_rate(w)[:, None]])
+        p += 1
     turn = wj * tau
     psi = _segment_cumsum(turn, k) + 0.5 * turn
     dpsi = _segment_cumsum(dwj * tau[:, None], k) + 0.5 * dwj * tau[:, None]
@@ -118,6 +202,18 @@ def preintegrate_twist(pieces: TwistPieces, v: np.ndarray, w: np.ndarray, dv: np
         jac[:, 0, i] = np.bincount(k, weights=gx[:, i], minlength=n)
         jac[:, 1, i] = np.bincount(k, weights=gy[:, i], minlength=n)
         jac[:, 2, i] = np.bincount(k, weights=dwj[:, i] * tau, minlength=n)
+    if not shift:
+        return delta, jac
+    assert pieces.dtau is not None  # the pieces' lengths' change with dt
+    sx, sy = vj * s * tau, vj * c * tau  # per piece: its y and x steps
+    after_x = delta[k, 1] - (_segment_cumsum(sx, k) + sx)  # Σ_{i>j} v_i·τ_i·sin ψ_i
+    after_y = delta[k, 0] - (_segment_cumsum(sy, k) + sy)  # Σ_{i>j} v_i·τ_i·cos ψ_i
+    g = pieces.dtau
+    ex = vj * c - wj * (0.5 * sx + after_x)
+    ey = vj * s + wj * (0.5 * sy + after_y)
+    jac[:, 0, -1] += np.bincount(k, weights=g * ex, minlength=n)
+    jac[:, 1, -1] += np.bincount(k, weights=g * ey, minlength=n)
+    jac[:, 2, -1] += np.bincount(k, weights=g * wj, minlength=n)
     return delta, jac
 
 
@@ -206,3 +302,4 @@ def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray
     d0 = np.swapaxes(es, 1, 2) - jrs @ jri @ np.swapaxes(rrel, 1, 2)
     d1 = jrs @ jri
     return rt, d0, d1
+

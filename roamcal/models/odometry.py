@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
@@ -15,6 +15,7 @@ SPEC = ModelSpec(
     params=(
         ParamSpec("speed_scale", (), "1", 1.0, 0.2, "forward speed scale"),
         ParamSpec("yaw_rate_scale", (), "1", 1.0, 0.2, "yaw rate scale"),
+        TIME_OFFSET,
     ),
     noise=(
         NoiseSpec("speed", "m/s", 0.05, "forward speed sigma"),

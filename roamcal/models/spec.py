@@ -40,6 +40,13 @@ class ParamSpec:
         return int(np.prod(self.shape)) if self.shape else 1
 
 
+#: The ``time_offset`` parameter of every kind whose readings are not on the IMU's clock.
+TIME_OFFSET = ParamSpec(
+    "time_offset", (), "s", 0.0, 1.0,
+    "stamp offset against the IMU clock: a reading stamped t was taken at IMU time "
+    "t − time_offset (positive: the stamps are late)")
+
+
 @dataclass(frozen=True)
 class NoiseSpec:
     """One noise setting: name, unit and default value (a sigma unless the unit says otherwise)."""

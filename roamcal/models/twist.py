@@ -4,14 +4,16 @@ A kind module gives its ``SPEC``, the reading ``COLUMNS`` and ``MODEL``, a funct
 ``(*readings, *params) -> (v, ω, dv/dθ, dω/dθ)``; this base does the rest. Readings at 50 Hz are
 not per-sample factors: they are integrated per keyframe interval with numpy
 (:mod:`roamcal.models.factors`) into whitened rows [x, y, z, yaw] over (X_k, X_k+1, c0), which
-the solver re-linearises in bulk each iteration. In the fixed-lag replay the calibrated motion
+the solver re-linearises in bulk each iteration. Every kind has a ``time_offset`` (last in its
+SPEC, not a MODEL argument): each reading's hold period moves to its IMU time, stamp − offset
+(:meth:`TwistSensor.pieces_at`). In the fixed-lag replay the calibrated motion
 of an interval becomes one BetweenFactorPose3.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -29,7 +31,7 @@ from roamcal.models.sensor import (
     SensorBase,
     slice_rows,
 )
-from roamcal.models.spec import ModelSpec
+from roamcal.models.spec import TIME_OFFSET, ModelSpec
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -62,9 +64,12 @@ class TwistSensor(SensorBase):
     r_bs: np.ndarray
     t_bs: np.ndarray
     sigma: np.ndarray  # per reading: speed, lateral, vertical, yaw_rate
-    pieces: fx.TwistPieces
+    pieces: fx.TwistPieces  # at the configured time offset dt0
+    t_key: np.ndarray
+    dt0: float = 0.0
     slots: tuple[CalibEntry | None, ...] = ()
     n_calib: int = 0
+    _cache: list[tuple[float, fx.TwistPieces]] = field(default_factory=list, repr=False)
 
     # ------------------------------------------------------------------ per-kind model
 
@@ -76,15 +81,25 @@ class TwistSensor(SensorBase):
 
     @classmethod
     def reverse_speed(cls, z: tuple[np.ndarray, ...], th: np.ndarray) -> np.ndarray:
-        """Return the signed speed the initial guess tests for reversing (< −0.3 m/s)."""
-        return cls.MODEL(*z, *th)[0]
+        """Return the signed speed the initial guess tests for reversing (< −0.3 m/s).
+
+        ``th`` is in SPEC order; its last entry, the time offset, does not enter the model.
+        """
+        return cls.MODEL(*z, *th[:cls.n_model()])[0]
+
+    @classmethod
+    def n_model(cls) -> int:
+        """Return how many of the SPEC's parameters the MODEL takes (all but ``time_offset``)."""
+        names = cls.SPEC.param_names
+        assert names[-1] == TIME_OFFSET.name, f"{cls.SPEC.kind}: time_offset must come last"
+        return len(names) - 1
 
     @classmethod
     def predicted_speed(cls, table: pd.DataFrame, value: Callable[[str], float]
                         ) -> np.ndarray:
         """Return the forward speed (m/s) of logged readings at the given parameter values."""
         z = tuple(table[c].to_numpy(float) for c in cls.COLUMNS)
-        return cls.MODEL(*z, *(value(p) for p in cls.SPEC.param_names))[0]
+        return cls.MODEL(*z, *(value(p) for p in cls.SPEC.param_names[:cls.n_model()]))[0]
 
     # ------------------------------------------------------------------ building
 
@@ -96,6 +111,9 @@ class TwistSensor(SensorBase):
         t_s = frame.seconds(data.t_ns)
         z = cls.readings(data)
         ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        dt0 = float(cfg.param(TIME_OFFSET.name))
+        timed = dt0 != 0.0 or TIME_OFFSET.name in cfg.estimate
+        cut = fx.linear_pieces if timed else fx.twist_pieces
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s[ok],
                    z=tuple(a[ok] for a in z),
                    fixed=np.array([float(cfg.param(p)) for p in spec.param_names]),
@@ -103,7 +121,7 @@ class TwistSensor(SensorBase):
                    t_bs=np.asarray(cfg.position, float),
                    sigma=np.array([noise["speed"], noise["lateral"], noise["vertical"],
                                    noise["yaw_rate"]]),
-                   pieces=fx.twist_pieces(t_s[ok], frame.t_key))
+                   pieces=cut(t_s[ok] - dt0, frame.t_key), t_key=frame.t_key, dt0=dt0)
 
     def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Return the kind's parameters listed under ``estimate:``, in spec order."""
@@ -127,24 +145,59 @@ class TwistSensor(SensorBase):
         return out
 
     def twist(self, cvec: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Return (v, ω, dv/dθ, dω/dθ) per reading at the current parameters."""
-        return self.MODEL(*self.z, *self.params(cvec))
+        """Return (v, ω, dv/dθ, dω/dθ) per reading at the current parameters (θ: the MODEL's)."""
+        return self.MODEL(*self.z, *self.params(cvec)[:self.n_model()])
+
+    def time_offset(self, cvec: np.ndarray) -> float:
+        """Return the time offset dt at c0 (the configured one when fixed)."""
+        return float(self.params(cvec)[self.n_model()])
+
+    def pieces_at(self, dt: float) -> fx.TwistPieces:
+        """Return the readings' hold pieces with every reading moved to its IMU time t − dt.
+
+        A reading stamped t describes the motion at t − time_offset, so its hold period moves
+        with it and the keyframes cut the moved periods (the last two offsets are cached: a
+        line search asks for the same one again). Moving the readings, unlike resampling them
+        at their stamps + dt, keeps each interval's noise: resampling averages neighbouring
+        readings, which lowers the cost at half-period shifts and pulled a 50 Hz estimate 5 ms
+        off. With an offset the twist is linear between readings (:func:`fx.linear_pieces`);
+        without one the readings hold, as before.
+        """
+        if dt == self.dt0:
+            return self.pieces
+        for d, p in self._cache:
+            if d == dt:
+                return p
+        p = fx.linear_pieces(self.t_s - dt, self.t_key)
+        self._cache[:] = [*self._cache[-1:], (dt, p)]
+        return p
 
     def motion(self, cvec: np.ndarray) -> np.ndarray:
         """Return the integrated motion [x, y, yaw] per interval in the sensor frame."""
         v, w, dv, dw = self.twist(cvec)
-        return fx.preintegrate_twist(self.pieces, v, w, dv, dw)[0]
+        return fx.preintegrate_twist(self.pieces_at(self.time_offset(cvec)), v, w, dv, dw)[0]
 
     def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray) -> fx.IntervalRows:
-        """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``)."""
+        """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``).
+
+        The calibration Jacobian's columns follow the SPEC; the last, the time offset's,
+        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``). The whitening
+        stays that of the pieces at the configured offset (inside a fully covered interval
+        it does not depend on the offset; at the log's ends and gaps it would, and the cost
+        would then fall by spreading the noise instead of fitting the motion); an interval the
+        moved readings no longer cover is left out.
+        """
         v, w, dv, dw = self.twist(cvec)
-        delta, jd = fx.preintegrate_twist(self.pieces, v, w, dv, dw)
+        pieces = self.pieces_at(self.time_offset(cvec))
+        delta, jd = fx.preintegrate_twist(pieces, v, w, dv, dw, shift=True)
         jfull = np.zeros((len(delta), 3, self.n_calib))
         for i, s in enumerate(self.slots):
             if s is not None:
                 jfull[:, :, s.start] = jd[:, :, i]
-        return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, self.pieces, delta, jfull,
-                             self.sigma)
+        noise = self.pieces  # the noise model stays that of the configured offset
+        if pieces is not noise:
+            noise = replace(noise, covered=noise.covered & pieces.covered)
+        return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull, self.sigma)
 
     def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
                    ) -> Callable[[int, int], fx.IntervalRows]:
@@ -166,8 +219,9 @@ class TwistSensor(SensorBase):
         from roamcal.solution import SensorResiduals
 
         rot, vel, t_key = state.rot, state.vel, state.frame.t_key
-        ok = (self.t_s >= t_key[0]) & (self.t_s < t_key[-1])
-        t = self.t_s[ok]
+        t_imu = self.t_s - self.time_offset(state.c)  # each reading at its own IMU time
+        ok = (t_imu >= t_key[0]) & (t_imu < t_key[-1])
+        t = t_imu[ok]
         k, frac = state.frame.interval_of(t)
         rt, _, _ = fx.interpolate_rotation(rot, k, frac)
         w_int = geo.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
@@ -181,7 +235,7 @@ class TwistSensor(SensorBase):
         sg = self.sigma
         r = np.column_stack([v_s[:, 0] - v, w_s[:, 2] - w, v_s[:, 1], v_s[:, 2]])
         wr = r / np.array([sg[0], sg[3], sg[1], sg[2]])
-        tab = pd.DataFrame({"t_ns": state.frame.stamps(t),
+        tab = pd.DataFrame({"t_ns": state.frame.stamps(self.t_s[ok]),  # the reading's stamp
                             "speed": r[:, 0], "yaw_rate": r[:, 1], "lateral": r[:, 2],
                             "vertical": r[:, 3], "w_speed": wr[:, 0], "w_yaw_rate": wr[:, 1],
                             "w_lateral": wr[:, 2], "w_vertical": wr[:, 3],
@@ -213,8 +267,9 @@ class TwistSensor(SensorBase):
         from gtsam.symbol_shorthand import X
 
         delta = self.motion(state.c)
-        sd = np.sqrt(fx.twist_variance(self.pieces, self.sigma))  # speed, lateral, vertical, yaw
-        ok = self.pieces.covered & np.all(sd > 0, axis=1)
+        pieces = self.pieces_at(self.time_offset(state.c))
+        sd = np.sqrt(fx.twist_variance(pieces, self.sigma))  # speed, lateral, vertical, yaw
+        ok = pieces.covered & np.all(sd > 0, axis=1)
         t_bs = gtsam.Pose3(gtsam.Rot3(self.r_bs), self.t_bs)
         ad = t_bs.AdjointMap()
         inv = t_bs.inverse()

@@ -1,0 +1,197 @@
+"""Sensor time offsets (time_offset, s: a reading stamped t was taken at IMU time t − dt).
+
+The GNSS rows (pose interpolated at t − dt) and the odometry rows (readings moved to t − dt)
+against numerical differences; config validation; the simulator's lags; and a 150 s drive with
+late GNSS and wheel stamps whose offsets, lever arm and k_speed come out within 3σ.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roamcal import geometry as geo
+from roamcal import sim
+from roamcal.config import parse_config
+from roamcal.kinds import SensorKind
+from roamcal.models import SPECS, gnss
+from roamcal.models import factors as fx
+from roamcal.models.ackermann import twist as ackermann_twist
+from roamcal.models.sensor import Frame
+
+RNG = np.random.default_rng(7)
+LAGS = {"gnss": 0.15, "wheels": 0.05}
+
+
+def _poses(n: int) -> tuple[np.ndarray, np.ndarray]:
+    rot = np.empty((n, 3, 3))
+    rot[0] = geo.so3_exp(RNG.normal(0, 0.3, 3))
+    for k in range(1, n):
+        rot[k] = rot[k - 1] @ geo.so3_exp(RNG.normal(0, 0.05, 3))
+    return rot, np.cumsum(RNG.normal(0, 0.5, (n, 3)), axis=0)
+
+
+def _perturb(rot: np.ndarray, pos: np.ndarray, k: int, i: int, h: float):
+    r, p = rot.copy(), pos.copy()
+    d = np.zeros(6)
+    d[i] = h
+    p[k] = p[k] + r[k] @ d[3:]
+    r[k] = r[k] @ geo.so3_exp(d[:3])
+    return r, p
+
+
+def test_gnss_antenna_at_offset_jacobians_match_numerical() -> None:
+    n = 8
+    rot, pos = _poses(n)
+    frame = Frame(0, np.cumsum(np.r_[0.0, RNG.uniform(0.08, 0.12, n - 1)]), rot)
+    t_s = RNG.uniform(0.3, frame.t_key[-1] - 0.05, 12)
+    lever = np.array([0.7, -0.4, 1.2])
+    dt = 0.137
+    at = gnss.antenna_at(frame, rot, pos, t_s, lever, dt)
+    h = 1e-6
+    f = lambda r, p, lv=lever, d=dt: gnss.antenna_at(frame, r, p, t_s, lv, d).pred  # noqa: E731
+    num_dt = (f(rot, pos, d=dt + h) - f(rot, pos, d=dt - h)) / (2 * h)
+    np.testing.assert_allclose(at.jdt, num_dt, atol=1e-6)
+    for i in range(3):
+        e = np.eye(3)[i] * h
+        num = (f(rot, pos, lv=lever + e) - f(rot, pos, lv=lever - e)) / (2 * h)
+        np.testing.assert_allclose(at.jl[:, :, i], num, atol=1e-7)
+    for k in range(n):
+        for i in range(6):
+            rp, pp = _perturb(rot, pos, k, i, h)
+            rm, pm = _perturb(rot, pos, k, i, -h)
+            num = (f(rp, pp) - f(rm, pm)) / (2 * h)
+            ana = (np.where((at.interval == k)[:, None], at.jp0[:, :, i], 0.0)
+                   + np.where((at.interval + 1 == k)[:, None], at.jp1[:, :, i], 0.0))
+            np.testing.assert_allclose(ana, num, atol=1e-6)
+
+
+def test_gnss_prediction_is_the_pose_at_the_earlier_time() -> None:
+    """A straight constant-velocity track: the fix stamped t is the antenna at t − dt."""
+    t_key = np.arange(0.0, 2.0001, 0.1)
+    rot = np.tile(np.eye(3), (len(t_key), 1, 1))
+    pos = np.column_stack([3.0 * t_key, np.zeros_like(t_key), np.zeros_like(t_key)])
+    frame = Frame(0, t_key, rot)
+    at = gnss.antenna_at(frame, rot, pos, np.array([1.0, 1.55]), np.zeros(3), 0.25)
+    np.testing.assert_allclose(at.pred[:, 0], 3.0 * (np.array([1.0, 1.55]) - 0.25))
+    np.testing.assert_allclose(at.jdt, [[-3.0, 0, 0], [-3.0, 0, 0]], atol=1e-12)
+
+
+@pytest.mark.parametrize("dt", [0.0, 0.0137, -0.031, 0.07])
+def test_odometry_time_offset_jacobian_matches_numerical(dt: float) -> None:
+    t_key = np.cumsum(np.r_[0.0, RNG.uniform(0.08, 0.12, 20)])
+    t_read = np.arange(0.005, t_key[-1], 0.02)
+    t_read = np.delete(t_read, [40, 41, 42])  # a gap
+    n = len(t_read)
+    speed = 60.0 + 20.0 * np.sin(t_read) + RNG.normal(0, 0.5, n)
+    steer = 0.3 * np.cos(1.3 * t_read) + RNG.normal(0, 0.01, n)
+    th = (0.0584, -0.5622, -0.006, 1.25)
+
+    def delta(d: float) -> tuple[np.ndarray, np.ndarray]:
+        pieces = fx.linear_pieces(t_read - d, t_key)
+        v, w, dv, dw = ackermann_twist(speed, steer, *th)
+        return fx.preintegrate_twist(pieces, v, w, dv, dw, shift=True)
+
+    _, jac = delta(dt)
+    h = 1e-7
+    num = (delta(dt + h)[0] - delta(dt - h)[0]) / (2 * h)
+    np.testing.assert_allclose(jac[:, :, -1], num, rtol=1e-5, atol=1e-6)
+    assert np.abs(jac[:, :, -1]).max() > 0.1  # the check is not vacuous
+    for i in range(4):  # the model parameters' columns stay right with linear pieces
+        tp = np.array(th)
+        tp[i] += h
+        tm = np.array(th)
+        tm[i] -= h
+        pieces = fx.linear_pieces(t_read - dt, t_key)
+        f = [fx.preintegrate_twist(pieces, *ackermann_twist(speed, steer, *x))[0]
+             for x in (tp, tm)]
+        np.testing.assert_allclose(jac[:, :, i], (f[0] - f[1]) / (2 * h), rtol=1e-5,
+                                   atol=1e-6)
+
+
+def test_linear_pieces_integrate_a_ramp_exactly() -> None:
+    """A speed ramp sampled at 50 Hz integrates exactly whatever the offset (no hold error)."""
+    t_key = np.arange(0.0, 2.0001, 0.1)
+    t_read = np.arange(-0.5, 2.5, 0.02)
+    for dt in (0.0, 0.013, 0.05):
+        v = 1.0 + 2.0 * (t_read - dt)  # the speed at each reading's IMU time t − dt
+        pieces = fx.linear_pieces(t_read - dt, t_key)
+        z = np.zeros((len(v), 1))
+        d, _ = fx.preintegrate_twist(pieces, v, np.zeros_like(v), z, z)
+        exact = t_key[1:] - t_key[:-1] + (t_key[1:] ** 2 - t_key[:-1] ** 2)
+        np.testing.assert_allclose(d[:, 0], exact, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["gnss", "ackermann", "diff_drive", "odometry"])
+def test_config_accepts_time_offset(kind: str) -> None:
+    doc = {"sensors": {"s": {"kind": kind, "topic": "/s", "params": {"time_offset": 0.12},
+                             "estimate": ["time_offset"]}}}
+    s = parse_config(doc).sensors["s"]
+    assert s.param("time_offset") == pytest.approx(0.12)
+    assert s.estimate == ("time_offset",)
+    p = SPECS[SensorKind(kind)].param("time_offset")
+    assert p.unit == "s" and "t − time_offset" in p.doc
+
+
+def test_simulator_lags_the_stamps_and_lists_time_offset() -> None:
+    base = sim.simulate(sim.SimOptions(duration_s=20.0, seed=3))
+    late = sim.simulate(sim.SimOptions(duration_s=20.0, seed=3, gnss_lag_s=0.15,
+                                       wheel_lag_s=0.05))
+    for name, lag in LAGS.items():
+        dt = late.stream[name].t_ns - base.stream[name].t_ns
+        assert np.all(dt == round(lag * 1e9))
+        np.testing.assert_array_equal(late.stream[name].table.iloc[:, 1:],
+                                      base.stream[name].table.iloc[:, 1:])
+        assert late.calibration["sensors"][name]["time_offset"]["value"] == lag
+        assert "time_offset" in late.config["sensors"][name]["estimate"]
+        assert "time_offset" not in base.config["sensors"][name]["estimate"]
+        assert "time_offset" not in base.config["sensors"][name]["params"]
+        assert base.calibration["sensors"][name]["time_offset"]["value"] == 0.0
+
+
+def _drive(estimate: bool, duration: float = 150.0):
+    from roamcal.vehicle.calibrate import calibrate
+
+    r = sim.simulate(sim.SimOptions(duration_s=duration, seed=0, gnss_lag_s=LAGS["gnss"],
+                                    wheel_lag_s=LAGS["wheels"]))
+    cfg = r.config
+    if not estimate:
+        for s in cfg["sensors"].values():
+            s["estimate"] = [p for p in s["estimate"] if p != "time_offset"]
+    sol = calibrate(r.stream, parse_config(cfg, "<sim>"))
+    return {p.key: p for p in sol.params}, sol, r.calibration["sensors"]
+
+
+@pytest.fixture(scope="module")
+def estimated():  # one 150 s calibration for the slow test below
+    return _drive(True)
+
+
+@pytest.mark.slow
+def test_offsets_come_out_within_three_sigma(estimated) -> None:
+    params, sol, truth = estimated
+    for name, lag in LAGS.items():
+        p = params[f"{name}.time_offset"]
+        assert p.estimated and p.unit == "s"
+        assert abs(float(p.value) - lag) < 3 * float(p.sigma), (name, p.value, p.sigma)
+    # the wheels' offset is held by every 50 Hz reading: within 5 ms here already; the GNSS
+    # one (σ ≈ 7 ms at 0.3 m fixes over 150 s) reaches 5 ms on the 10-minute bench drive
+    assert abs(float(params["wheels.time_offset"].value) - LAGS["wheels"]) < 0.005
+    assert float(params["gnss.time_offset"].sigma) < 0.01
+    lever = params["gnss.lever_arm"]
+    z = np.abs(lever.value - np.asarray(truth["gnss"]["lever_arm"]["value"])) / lever.sigma
+    assert np.all(z < 3.0), z
+    k = params["wheels.k_speed"]
+    assert abs(float(k.value) - truth["wheels"]["k_speed"]["value"]) < 3 * float(k.sigma)
+    assert not any("stamp lag" in n for n in sol.notes)
+
+
+@pytest.mark.slow
+def test_without_estimating_the_lag_drags_the_lever_and_the_note_says_so() -> None:
+    params, sol, truth = _drive(False)
+    lever = params["gnss.lever_arm"]
+    dx = float(lever.value[0] - truth["gnss"]["lever_arm"]["value"][0])
+    assert dx < -0.3  # 0.15 s at a few m/s drags the antenna back along x
+    note = next(n for n in sol.notes if "stamp lag" in n)
+    assert "estimate: [time_offset] to estimate it" in note
+    assert params["gnss.time_offset"].estimated is False
