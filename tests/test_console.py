@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import yaml
 from rich.console import Console
+from simrun import SimRun
 
 from roamcal.config import load_config
 from roamcal.console import natural_width, print_table, records
@@ -41,6 +42,7 @@ def piped(drive: Path, tmp_path_factory: pytest.TempPathFactory
     return proc, out
 
 
+@pytest.mark.slow
 def test_piped_tables_keep_every_number_and_name_whole(piped) -> None:
     proc, out = piped
     assert proc.returncode == 0, proc.stderr
@@ -62,9 +64,8 @@ def test_piped_tables_keep_every_number_and_name_whole(piped) -> None:
     assert max(len(ln) for ln in lines) > 80  # wide lines, not folded to the default width
 
 
-def test_narrow_terminal_prints_records_not_folded_cells(piped) -> None:
-    _, out = piped
-    table = residual_table(json.loads((out / "residuals.json").read_text()))
+def test_narrow_terminal_prints_records_not_folded_cells(sim_run: SimRun) -> None:
+    table = residual_table(json.loads((sim_run.out / "residuals.json").read_text()))
     assert natural_width(table) > 50
     buf = io.StringIO()
     narrow = Console(file=buf, width=50, force_terminal=True, color_system=None)
@@ -80,6 +81,7 @@ def test_narrow_terminal_prints_records_not_folded_cells(piped) -> None:
     assert "sensor.component" in buf.getvalue().splitlines()[2]
 
 
+@pytest.mark.slow
 def test_calibrate_json_summary(drive, tmp_path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run([str(ROAMCAL), "calibrate", str(drive / "drive.mcap"), "--config",

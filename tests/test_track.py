@@ -297,6 +297,7 @@ def test_cli_track_writes_a_report_that_roamcal_report_rebuilds(drive_40s: Path,
     assert f"<td>{gap['full_max_m']:.3g}</td>" in rebuilt
 
 
+@pytest.mark.slow
 def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_40s: Path, tmp_path: Path
                                                            ) -> None:
     cal_dir = tmp_path / "cal"
