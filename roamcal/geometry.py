@@ -106,6 +106,22 @@ def matrix_to_rpy(rot: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def rpy_jacobian(rot: np.ndarray) -> np.ndarray:
+    """Return d rpy / dξ (..., 3, 3) of R·Exp(ξ) at ξ = 0 (ξ in R's own frame, as GTSAM's Rot3).
+
+    The inverse of the body-rate relation ω = E(roll, pitch)·d(rpy)/dt of R = Rz·Ry·Rx; it is
+    singular at pitch ±90°.
+    """
+    r, p, _ = np.moveaxis(matrix_to_rpy(rot), -1, 0)
+    cr, sr, cp, tp = np.cos(r), np.sin(r), np.cos(p), np.tan(p)
+    out = np.zeros((*np.shape(r), 3, 3))
+    out[..., 0, 0] = 1.0
+    out[..., 0, 1], out[..., 0, 2] = sr * tp, cr * tp
+    out[..., 1, 1], out[..., 1, 2] = cr, -sr
+    out[..., 2, 1], out[..., 2, 2] = sr / cp, cr / cp
+    return out
+
+
 # ----------------------------------------------------------------------------- quaternions
 
 

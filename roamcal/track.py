@@ -462,7 +462,7 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     """
     tic = time.perf_counter()
     step = progress or (lambda stage, frac: None)
-    vg, guess = initial_graph(stream, config, step)
+    vg, _ = initial_graph(stream, config, step)
     bridge_gaps(vg)
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations,
@@ -472,7 +472,7 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=sigmas,
                                       every_sigma=True, calibration_notes=False,
                                       field_spread=False),
-                   started=tic, mounting_sigma=guess.mounting_sigma)
+                   started=tic)
     moved = {p.key for p in sol.params if p.estimated} - _state_keys(config)
     sol.solver.method += f" (calibration {'refined' if moved else 'fixed'})"
     step("done", 1.0)

@@ -1,19 +1,29 @@
 """IMU model: preintegrated gyro and accelerometer between keyframes, with drifting biases.
 
 Parameters: ``gyro_bias`` [rad/s], ``accel_bias`` [m/s^2] (time-varying: random walk; both in
-the sensor frame), ``rotation_rpy`` [rad] (mounting rotation of the IMU in the base frame).
+the sensor frame), ``rotation_rpy`` [rad] (mounting rotation of the IMU in the base frame; when
+estimated, a Rot3 node ``m0`` of the graph: :func:`mounted_imu_factor`).
 
 An IMU at r ≠ 0 in the base frame feels the base origin's acceleration plus the rigid-body
 lever-arm term α×r + ω×(ω×r). GTSAM's ``body_P_sensor`` translation removes only the centripetal
 part ω×(ω×r), so the keyframe state (the base frame) is kept and each reading is compensated
 exactly before preintegration (:func:`base_origin_force`): α comes from differentiating the
 gyro (:func:`angular_acceleration`), and GTSAM gets the mounting rotation only.
+
+GTSAM's preintegration takes the mounting as a constant, so an estimated mounting M enters
+through the keyframe poses instead: preintegrated with ``body_P_sensor`` = R0 (the rotation the
+graph was built at), the deltas are those of a frame m turned by R_δ = M·R0ᵀ from the base, and
+the CombinedImuFactor is applied, unchanged, to the poses X(k)·(R_δ, 0). This is exact for the
+preintegration (ΔR → R_δ·ΔR·R_δᵀ, Δv → R_δ·Δv, Δp → R_δ·Δp, bias Jacobians alike); only the
+lever-arm compensation was made at R0, which :mod:`roamcal.vehicle.mounting` renews at the
+solved M.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -39,7 +49,10 @@ class ImuInput:
     """The IMU's samples and placement; ``gyro`` and ``gyro_bias`` are scaled by gyro_scale.
 
     ``gyro_rate`` is d(gyro)/dt (sensor frame, rad/s^2), for the lever-arm compensation of an
-    IMU away from the base origin (None at the origin, where nothing needs it).
+    IMU away from the base origin (None at the origin, where nothing needs it). ``r_bs`` is the
+    rotation the preintegration is made at; ``r_prior`` the centre of an estimated mounting's
+    prior (the pre-solve alignment; None: ``r_bs``), kept when the graph is rebuilt elsewhere;
+    ``r_prior_sigma`` its sigmas about the base axes x, y, z (None: the spec's, on every axis).
     """
 
     name: str
@@ -54,6 +67,8 @@ class ImuInput:
     estimate: tuple[str, ...]
     gyro_scale: np.ndarray
     gyro_rate: np.ndarray | None = None
+    r_prior: np.ndarray | None = None
+    r_prior_sigma: tuple[float, float, float] | None = None
 
 
 def prepare_input(d: SensorData, c: SensorConfig, t_imu: np.ndarray) -> tuple[ImuInput, list[str]]:
@@ -154,6 +169,57 @@ def preintegrate(t_imu: np.ndarray, gyro: np.ndarray, accel: np.ndarray, t_key: 
     return out
 
 
+#: Key of the mounting node: gtsam.Symbol("m", 0), spelt without importing gtsam.
+MOUNT_KEY = ord("m") << 56
+
+
+def mounted_imu_error(inner: gtsam.CombinedImuFactor, r0: gtsam.Rot3, keys: list[int],
+                      this: gtsam.CustomFactor, values: gtsam.Values,
+                      jacobians: list[np.ndarray] | None) -> np.ndarray:
+    """Return ``inner``'s error at the poses X(k)·(R_δ, 0), R_δ = M·R0ᵀ (a CustomFactor callback).
+
+    Keys: X(k), V(k), X(k+1), V(k+1), B(k), B(k+1), M. With Y = X·(R_δ, 0), ∂Y/∂X =
+    Ad((R_δ, 0)⁻¹) = diag(R_δᵀ, R_δᵀ), and M·Exp(ξ)·R0ᵀ = R_δ·Exp(R0·ξ), so
+    ∂e/∂ξ = (∂e/∂Y(k) + ∂e/∂Y(k+1))[:, :3]·R0.
+    """
+    import gtsam
+
+    rd = values.atRot3(keys[6]).compose(r0.inverse())
+    td = gtsam.Pose3(rd, np.zeros(3))
+    args = (values.atPose3(keys[0]).compose(td), values.atVector(keys[1]),
+            values.atPose3(keys[2]).compose(td), values.atVector(keys[3]),
+            values.atConstantBias(keys[4]), values.atConstantBias(keys[5]))
+    if jacobians is None:
+        return inner.evaluateError(*args)
+    h = [np.zeros((15, d), order="F") for d in (6, 3, 6, 3, 6, 6)]
+    e = inner.evaluateError(*args, *h)
+    ad_inv = np.kron(np.eye(2), rd.matrix().T)  # Ad((R_δ, 0)⁻¹)
+    jacobians[0] = h[0] @ ad_inv
+    jacobians[1] = h[1]
+    jacobians[2] = h[2] @ ad_inv
+    jacobians[3] = h[3]
+    jacobians[4] = h[4]
+    jacobians[5] = h[5]
+    jacobians[6] = (h[0][:, :3] + h[2][:, :3]) @ r0.matrix()
+    return e
+
+
+def mounted_imu_factor(pim: gtsam.PreintegratedCombinedMeasurements, k: int,
+                       r0: np.ndarray) -> gtsam.CustomFactor:
+    """Return the factor of interval k → k+1 with the mounting node M (see the module docstring).
+
+    ``pim`` was preintegrated with ``body_P_sensor`` = R0; at M = R0 the factor equals GTSAM's
+    CombinedImuFactor on X(k), X(k+1), noise model included.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    inner = gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
+    keys = [X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), MOUNT_KEY]
+    return gtsam.CustomFactor(inner.noiseModel(), keys,
+                              partial(mounted_imu_error, inner, gtsam.Rot3(r0), keys))
+
+
 #: Span of the local fit that differentiates the gyro, s: 11 samples at 100 Hz. It passes body
 #: motion up to about 10 Hz (suspension pitch and roll are 1–3 Hz); its bias is at most
 #: (span/2)²/6·|α''|. Per sample, α's noise is σ·sqrt(12/(W(W²−1)))/Δt, but the integrated α×r
@@ -234,7 +300,9 @@ class ImuSensor(SensorBase):
     """The IMU in the vehicle graph: CombinedImuFactors between keyframes, a prior on B(0).
 
     It owns the bias nodes ``B(k)``; the biases stay time-varying (a random walk per keyframe).
-    Its rotation is an input of the preintegration, not a node (see ``roamcal.vehicle``).
+    When ``rotation_rpy`` is estimated it also owns the mounting node M (:data:`MOUNT_KEY`, a
+    Rot3 starting at the preintegration's R0, its prior centred on the pre-solve alignment) and
+    its factors are :func:`mounted_imu_factor`; otherwise they are GTSAM's CombinedImuFactor.
     """
 
     GROUP: ClassVar[int] = 0
@@ -254,8 +322,22 @@ class ImuSensor(SensorBase):
         """Return the sensor; every keyframe's bias starts at the given (initial guess) values."""
         return cls(source.name, SensorKind.IMU, source, frame, gyro_bias, accel_bias)
 
+    @property
+    def mounting_key(self) -> int | None:
+        """Return the mounting node's key, or None when the rotation is held fixed."""
+        return MOUNT_KEY if "rotation_rpy" in self.source.estimate else None
+
+    def preintegrated(self, r_bs: np.ndarray) -> list[gtsam.PreintegratedCombinedMeasurements]:
+        """Return the intervals' preintegration at that mounting rotation (initial biases)."""
+        import gtsam
+
+        im = replace(self.source, r_bs=r_bs)
+        bias0 = gtsam.imuBias.ConstantBias(self.accel_bias, self.gyro_bias)
+        return preintegrate(im.t_s, im.gyro, base_origin_force(im, self.gyro_bias),
+                            self.frame.t_key, preintegration_params(im.noise, r_bs), bias0)
+
     def add_factors(self, sink: FactorSink, values: gtsam.Values) -> None:
-        """Add B(k), the preintegrated factors and the prior on B(0)."""
+        """Add B(k), the preintegrated factors, the prior on B(0) and the mounting node if any."""
         import gtsam
         from gtsam.symbol_shorthand import B, V, X
 
@@ -263,13 +345,41 @@ class ImuSensor(SensorBase):
         bias0 = gtsam.imuBias.ConstantBias(self.accel_bias, self.gyro_bias)
         for k in range(len(self.frame.t_key)):
             values.insert(B(k), bias0)
-        params = preintegration_params(im.noise, im.r_bs)
-        accel = base_origin_force(im, self.gyro_bias)
-        self.pim = preintegrate(im.t_s, im.gyro, accel, self.frame.t_key, params, bias0)
+        self.pim = self.preintegrated(im.r_bs)
         pre = sink.to(self.name, "preintegration")
-        for k, pim in enumerate(self.pim):
-            pre.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+        if self.mounting_key is None:
+            for k, pim in enumerate(self.pim):
+                pre.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1),
+                                                pim))
+        else:
+            for k, pim in enumerate(self.pim):
+                pre.add(mounted_imu_factor(pim, k, im.r_bs))
+            values.insert(MOUNT_KEY, gtsam.Rot3(im.r_bs))
+            sink.to(self.name, "mounting_prior").add(self.mounting_prior())
         sink.to(self.name, "bias_prior").add(self.bias_prior())
+
+    def mounting_prior(self) -> gtsam.NonlinearFactor:
+        """Return the prior on M about the pre-solve alignment (the spec's sigma on every axis).
+
+        Sigmas about base axes (``r_prior_sigma``) act on M's own tangent through Rᵀ·Σ·R.
+        """
+        import gtsam
+
+        im = self.source
+        centre = im.r_bs if im.r_prior is None else im.r_prior
+        if im.r_prior_sigma is None:
+            sigma = float(np.max(SPEC.param("rotation_rpy").prior_sigma))
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+        else:
+            cov = centre.T @ np.diag(np.square(im.r_prior_sigma)) @ centre
+            noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+        return gtsam.PriorFactorRot3(MOUNT_KEY, gtsam.Rot3(centre), noise)
+
+    def mounting(self, values: gtsam.Values) -> np.ndarray:
+        """Return the mounting rotation R_bs at the values (the fixed one when not a node)."""
+        if self.mounting_key is None:
+            return self.source.r_bs
+        return values.atRot3(MOUNT_KEY).matrix()
 
     def bias_prior(self) -> gtsam.NonlinearFactor:
         """Return the prior on B(0): the spec's sigmas, tightened 1e4x on what is fixed."""
@@ -341,24 +451,31 @@ class ImuSensor(SensorBase):
             out.append(ParamEstimate(im.name, name, val, sig, p.unit, est,
                                      np.asarray(p.prior_sigma, float)))
         p = SPEC.param("rotation_rpy")
-        rest = "rotation_rpy" in im.estimate
-        out.append(ParamEstimate(im.name, "rotation_rpy", matrix_to_rpy(im.r_bs),
-                                 marginals.mounting_sigma if rest else None, p.unit, rest,
-                                 np.asarray(p.prior_sigma, float),
-                                 note="pre-solve alignment, then profiled (not a graph node)"
-                                 if rest else ""))
+        rest = self.mounting_key is not None
+        sig = (np.sqrt(np.diag(marginals.mounting)) if rest and marginals.mounting is not None
+               else None)
+        out.append(ParamEstimate(im.name, "rotation_rpy",
+                                 matrix_to_rpy(self.mounting(state.values)), sig, p.unit, rest,
+                                 np.asarray(p.prior_sigma, float)))
         p = SPEC.param("gyro_scale")
         out.append(ParamEstimate(im.name, "gyro_scale", im.gyro_scale.copy(), None, p.unit,
                                  False, np.asarray(p.prior_sigma, float)))
         return out
 
     def fixed_lag_factors(self, state: GraphState) -> LagFactors:
-        """Return update 0 → the prior on B(0); update k → the factor of interval k−1 → k."""
+        """Return update 0 → the prior on B(0); update k → the factor of interval k−1 → k.
+
+        GTSAM's own factors only: an estimated mounting is held at the state's value, by
+        preintegrating again at it when it is not the rotation the graph was built at.
+        """
         import gtsam
         from gtsam.symbol_shorthand import B, V, X
 
         out: LagFactors = {0: state.factors(self.name, "bias_prior")}
-        for k, pim in enumerate(self.pim):
+        r_bs = self.mounting(state.values)
+        pims = self.pim if np.allclose(r_bs, self.source.r_bs, atol=1e-12) else (
+            self.preintegrated(r_bs))
+        for k, pim in enumerate(pims):
             out[k + 1] = [gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k),
                                                   B(k + 1), pim)]
         return out

@@ -161,14 +161,13 @@ class GraphState:
 class Marginals:
     """Marginal covariances of the calibration: IMU bias (at mid-log), lever arms, c0.
 
-    ``mounting_sigma`` is the IMU rotation's sigma from its alignment or profiling (the
-    rotation is no graph node, so it has no marginal).
+    ``mounting`` is the estimated IMU rotation's, in roll/pitch/yaw (rad²).
     """
 
     bias: np.ndarray | None = None
     lever: dict[str, np.ndarray] = field(default_factory=dict)
     calib: np.ndarray | None = None
-    mounting_sigma: np.ndarray | None = None
+    mounting: np.ndarray | None = None
 
 
 #: Keyframe update k → the factors a sensor contributes to it (fixed-lag replay).

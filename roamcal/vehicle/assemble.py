@@ -11,8 +11,6 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
 from roamcal import diagnostics as dg
 from roamcal.solution import ParamEstimate, Solution, SolverSummary
 from roamcal.vehicle import extract as ex
@@ -51,13 +49,13 @@ def lag_notes(inp: Inputs, params: list[ParamEstimate]) -> list[str]:
 
 
 def assemble(vg: VehicleGraph, res: LMResult, reporting: Reporting, *, started: float,
-             mounting_sigma: np.ndarray | None = None, notes: Sequence[str] = ()) -> Solution:
+             notes: Sequence[str] = ()) -> Solution:
     """Return the solution of a solved graph (SolveError when its system is degenerate).
 
     ``started`` is the run's ``time.perf_counter()`` at its start; ``notes`` come after the
     graph's own (e.g. the mounting refinement's).
     """
-    marginals, labels, joint = ex.calibration_covariances(vg, res.linear, mounting_sigma)
+    marginals, labels, joint = ex.calibration_covariances(vg, res.linear, res.values)
     state = vg.state(res.values)
     params = ex.param_estimates(vg, state, marginals)
     residuals = ex.residuals(vg, state)

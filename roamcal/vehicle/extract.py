@@ -80,13 +80,14 @@ def trajectory_table(vg: VehicleGraph, values: gtsam.Values,
 
 
 def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
-                            mounting_sigma: np.ndarray | None = None
-                            ) -> tuple[Marginals, list[str], np.ndarray]:
+                            values: gtsam.Values) -> tuple[Marginals, list[str], np.ndarray]:
     """Return the calibration's marginals, the joint matrix and its component labels.
 
     Every keyframe node except the middle bias is eliminated in time order (linear cost); the
-    remaining small dense information matrix over the calibration nodes is inverted. Raises
-    the graph's SolveError when the system is degenerate.
+    remaining small dense information matrix over the calibration nodes is inverted. The IMU
+    mounting's rows (a Rot3 tangent at its ``values``) are turned into roll/pitch/yaw, so its
+    sigma and correlations read as ``rotation_rpy``. Raises the graph's SolveError when the
+    system is degenerate.
     """
     n = vg.n_keyframes
     mid = n // 2
@@ -104,8 +105,12 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
         for e in vg.layout.entries:
             labels.extend(f"{e.sensor}.{e.param}" + (f"[{i}]" if e.size > 1 else "")
                           for i in range(e.size))
-    keys.append(B(mid))
     im = vg.imu.name
+    mkey = vg.imu.mounting_key
+    if mkey is not None:
+        keys.append(mkey)
+        labels.extend(f"{im}.rotation_rpy[{i}]" for i in range(3))
+    keys.append(B(mid))
     labels.extend(f"{im}.accel_bias[{i}]" for i in range(3))
     labels.extend(f"{im}.gyro_bias[{i}]" for i in range(3))
     aug = rem.augmentedHessian(gtsam.Ordering(keys))
@@ -114,13 +119,19 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
     w, vec = np.linalg.eigh(info * np.outer(scale, scale))
     w = np.maximum(w, 1e-12 * w.max())
     joint = (vec / w) @ vec.T * np.outer(scale, scale)
+    mounting = None
+    if mkey is not None:
+        t = np.eye(len(joint))
+        t[-9:-6, -9:-6] = geo.rpy_jacobian(values.atRot3(mkey).matrix())
+        joint = t @ joint @ t.T
+        mounting = joint[-9:-6, -9:-6]
     lever = {}
     off = 0
     for name in vg.lever_keys:
         lever[name] = joint[off:off + 3, off:off + 3]
         off += 3
     calib = joint[off:off + vg.layout.dim, off:off + vg.layout.dim] if vg.layout.dim else None
-    return Marginals(joint[-6:, -6:], lever, calib, mounting_sigma), labels, joint
+    return Marginals(joint[-6:, -6:], lever, calib, mounting), labels, joint
 
 
 def param_estimates(vg: VehicleGraph, state: GraphState, marginals: Marginals

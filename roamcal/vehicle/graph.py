@@ -3,7 +3,8 @@
 The only place that assembles the vehicle's GTSAM graph. Keys: ``X(k)`` Pose3 (base frame in
 ENU), ``V(k)`` world velocity, ``B(k)`` IMU bias at keyframe k (the IMU sensor's); ``c0`` one
 Vector of every estimated odometry/magnetometer parameter (layout in
-:class:`~roamcal.models.sensor.CalibLayout`); ``l<i>`` the lever arm of GNSS sensor i.
+:class:`~roamcal.models.sensor.CalibLayout`); ``l<i>`` the lever arm of GNSS sensor i; ``m0`` the
+IMU's mounting rotation (Rot3) when it is estimated.
 
 C++ factors live in a NonlinearFactorGraph, their indices kept by sensor name and role
 (:attr:`VehicleGraph.handles`). Odometry-type sensors and magnetometers give numpy rows instead,
@@ -99,6 +100,8 @@ class VehicleGraph:
                 where = f" in the calibration ({names})"
             elif sym == "l":
                 where = " in a GNSS lever arm"
+            elif sym == "m":
+                where = " in the IMU mounting (rotation_rpy)"
         return SolveError(f"the graph is degenerate{where}: the log does not constrain it (a "
                           f"sensor gap, no motion, or a parameter nothing observes); estimate "
                           f"fewer parameters or use a longer drive")
@@ -168,6 +171,8 @@ def build(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray, *,
     keys = block_ordering(n)
     keys.extend(s.lever_key for s in sensors
                 if isinstance(s, GnssSensor) and s.lever_key is not None)
+    if imu.mounting_key is not None:
+        keys.append(imu.mounting_key)
     if layout.dim:
         keys.append(C_KEY)
     return VehicleGraph(inp, frame, g, values, layout, imu, sensors, sink.handles,

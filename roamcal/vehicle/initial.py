@@ -5,7 +5,8 @@ smoothed derivative, heading from the GNSS course blended with the integrated gy
 reversing do not break it), roll/pitch from the accelerometer's gravity direction. Before that
 the IMU's configured mounting rotation is checked against gravity, and, when ``rotation_rpy`` is
 estimated, aligned with the vehicle's motion (Wahba's problem on rates and specific force).
-Both choose the IMU rotation once: :func:`start` returns the inputs carrying it.
+Both choose the IMU rotation the graph starts from (:func:`start` returns the inputs carrying
+it); an estimated rotation is then a graph node whose prior is centred on it.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ class InitialGuess:
     """Keyframe states: rotations (N,3,3), positions, world velocities; initial biases.
 
     ``inputs`` are the inputs the guess was made with: the IMU rotation chosen (configured,
-    gravity-corrected or aligned); ``mounting_sigma`` the alignment's sigma when estimated.
+    gravity-corrected or aligned).
     """
 
     inputs: Inputs
@@ -39,7 +40,6 @@ class InitialGuess:
     vel: np.ndarray
     gyro_bias: np.ndarray
     accel_bias: np.ndarray
-    mounting_sigma: np.ndarray | None = None
 
 
 def start(inp: Inputs) -> InitialGuess:
@@ -169,10 +169,9 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     spd = np.maximum(hspeed, 1e-3)
     good = moving & (sig_vz / spd < np.radians(2.0))
     pitch_geo = np.where(good, -np.arctan2(vz, spd), 0.0)
-    mounting_sigma = None
     if "rotation_rpy" in im.estimate:
         rot_geo = geo.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
-        inp, mounting_sigma = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
+        inp = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
         im = inp.imu
         w_b = (im.gyro - gyro_bias) @ im.r_bs.T
     # roll/pitch from gravity: accel averaged ±0.5 s, minus the motion's acceleration
@@ -184,7 +183,7 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
     rot = geo.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
     pos = ant_s - rot @ lever
-    return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias, mounting_sigma)
+    return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias)
 
 
 def _still_start(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray | None:
@@ -216,12 +215,12 @@ def _reverse_sign(inp: Inputs, t_key: np.ndarray) -> np.ndarray:
 
 
 def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np.ndarray,
-                    accel_bias: np.ndarray, moving: np.ndarray) -> tuple[Inputs, np.ndarray]:
-    """Estimate the IMU rotation R_bs by Wahba's problem; return the inputs with it, and sigma.
+                    accel_bias: np.ndarray, moving: np.ndarray) -> Inputs:
+    """Estimate the IMU rotation R_bs by Wahba's problem; return the inputs with it.
 
     Pairs: the gyro rate against the rate of the geometric attitude (yaw from the course,
     pitch from the climb, roll 0), and the specific force against Rᵀ(a + g) from the fixes'
-    velocity, both averaged per keyframe interval. The graph then holds the result fixed.
+    velocity, both averaged per keyframe interval. The graph starts its mounting node there.
     """
     im = inp.imu
     t_key = inp.t_key
@@ -245,14 +244,9 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     u, _, vt = np.linalg.svd(h)
     dfix = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
     r = vt.T @ dfix @ u.T
-    res = xb - xs @ r.T
-    s2 = float(np.sum(res * res)) / max(len(xs) * 3 - 3, 1)
-    info = sum(geo.hat(x).T @ geo.hat(x) for x in (xb[::max(1, len(xb) // 2000)]))
-    info = info * max(1, len(xb) // 2000)
-    cov = s2 * np.linalg.inv(info + 1e-9 * np.eye(3))
     before = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
     after = np.degrees(geo.matrix_to_rpy(r)).round(2).tolist()
     return inp.with_imu_rotation(r, (
         f"IMU {im.name}: rotation_rpy estimated before the solve by aligning the IMU's rates "
-        f"and specific force with the vehicle's motion from the fixes (Wahba), then held fixed "
-        f"in the graph: {after} deg (was {before} deg)")), np.sqrt(np.diag(cov))
+        f"and specific force with the vehicle's motion from the fixes (Wahba), the graph's "
+        f"starting value: {after} deg (was {before} deg)"))

@@ -3,9 +3,9 @@
 Each iteration linearises the C++ factors with ``NonlinearFactorGraph.linearize``, adds every
 sensor's numpy rows as one JacobianFactor per keyframe interval (built in chunks), and solves
 with a two-level time ordering (calibration last), which keeps the cost linear in the log's
-length. The damping λ·I sits on the poses and lever arms, Marquardt-scaled on the calibration
-vector; velocities and biases enter the cost quadratically once the poses are fixed, so they
-take the Gauss–Newton step.
+length. The damping λ·I sits on the poses, lever arms and IMU mounting, Marquardt-scaled on
+the calibration vector; velocities and biases enter the cost quadratically once the poses are
+fixed, so they take the Gauss–Newton step.
 """
 
 from __future__ import annotations
@@ -135,6 +135,9 @@ def row_factors(vg: VehicleGraph, values: gtsam.Values, lam: float) -> gtsam.Gau
         out.push_back(gtsam.JacobianFactor(X(n - 1), sq * np.eye(6), np.zeros(6), _unit(6)))
         for key in vg.lever_keys.values():
             out.push_back(gtsam.JacobianFactor(key, sq * np.eye(3), np.zeros(3), _unit(3)))
+        if vg.imu.mounting_key is not None:
+            out.push_back(gtsam.JacobianFactor(vg.imu.mounting_key, sq * np.eye(3), np.zeros(3),
+                                               _unit(3)))
         if nc:
             # Marquardt scaling on c0: its entries span 1e-6 T to 1 and can be nearly collinear
             # (e.g. hard iron vs. the soft-iron column of a field that never tilts)
