@@ -25,7 +25,8 @@ class Reporting:
 
     ``every_sigma``: position sigmas at every keyframe (a track reports its gaps) rather than
     sampled and interpolated; ``sigmas``: any at all. ``calibration_notes``: notes on
-    down-weighted fixes and GNSS lag. ``field_spread``: the magnetometers' field-norm spreads.
+    down-weighted fixes and GNSS lag (where time_offset is not estimated). ``field_spread``:
+    the magnetometers' field-norm spreads.
     """
 
     method: str
@@ -36,10 +37,13 @@ class Reporting:
 
 
 def lag_notes(inp: Inputs, params: list[ParamEstimate]) -> list[str]:
-    """Return a GNSS-lag note per estimated lever arm that moved far along x."""
+    """Return a GNSS-lag note per estimated lever arm that moved far along x.
+
+    None for a sensor whose time_offset is estimated: its estimate is the answer.
+    """
     notes = []
     for gi in inp.gnss:
-        if not gi.estimate:
+        if not gi.estimate or gi.estimate_offset:
             continue
         est = next(p for p in params if p.sensor == gi.name and p.name == "lever_arm")
         note = dg.lag_note(gi.name, float(est.value[0] - gi.lever_arm[0]), gi.enu, gi.t_s)
