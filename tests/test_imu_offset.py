@@ -235,6 +235,7 @@ def solved() -> dict[str, tuple[SimResult, object]]:
     return out
 
 
+@pytest.mark.slow
 def test_offset_turned_imu_calibrates_every_parameter_within_three_sigma(solved) -> None:
     """Every estimated parameter within 3 sigma, and as close as with the IMU at the origin."""
     z_off, z_origin = (_z_scores(*solved[k]) for k in ("offset", "origin"))
@@ -256,6 +257,7 @@ def _truth_error(traj, truth) -> np.ndarray:
     return np.linalg.norm(e, axis=1)
 
 
+@pytest.mark.slow
 def test_track_through_a_gnss_cut_is_as_good_as_with_the_imu_at_the_origin() -> None:
     """Batch and fixed-lag track (true calibration) dead-reckon a 20 s cut as at the origin.
 

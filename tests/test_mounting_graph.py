@@ -128,6 +128,7 @@ def _errors_over_sigma(sol: Solution, truth: dict) -> dict[str, np.ndarray]:
     return out
 
 
+@pytest.mark.slow
 def test_turned_imu_mounting_is_estimated_within_its_sigma(two_minutes) -> None:
     sol, truth = two_minutes
     est = sol.param("imu", "rotation_rpy")
@@ -141,6 +142,7 @@ def test_turned_imu_mounting_is_estimated_within_its_sigma(two_minutes) -> None:
     assert any("estimated in the graph" in n and "renewed" in n for n in sol.notes)
 
 
+@pytest.mark.slow
 def test_mounting_has_correlations_and_its_uncertainty_reaches_the_other_sigmas(
         two_minutes) -> None:
     """Held at its true value the mounting hides its uncertainty; estimated it widens others."""
@@ -189,6 +191,7 @@ def test_fixed_lag_factors_hold_the_solved_mounting() -> None:
     assert lag[6][0].error(values) == pytest.approx(mounted.error(values), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_mounting_sigma_shrinks_with_a_longer_drive(two_minutes) -> None:
     """Ten minutes: a marginal that shrinks as data is added, the truth still within 3 sigma."""
     short, _ = two_minutes
