@@ -310,7 +310,11 @@ def test_cli_track_finds_the_config_beside_a_calibrate_run(drive_40s: Path, tmp_
               "--lag", "3"])
     assert r.exit_code == 0, r.output
     assert "latency p50" in r.output and "departure from the batch track" in r.output
-    assert (out / "trajectory_causal.tum").is_file()
+    # the causal track: one pose per keyframe, the TUM file holding trajectory_causal.csv's
+    causal = pd.read_csv(out / "trajectory_causal.csv")
+    tum = pd.read_csv(out / "trajectory_causal.tum", sep=r"\s+", comment="#", header=None)
+    assert len(causal) == len(tum) == len(pd.read_csv(out / "trajectory.csv"))
+    assert np.allclose(tum[[1, 2, 3]].to_numpy(), causal[["x", "y", "z"]].to_numpy(), atol=1e-6)
     report = json.loads((out / "track.json").read_text())
     assert report["fixed_lag"]["lag_s"] == 3.0
     page = (out / "report.html").read_text(encoding="utf-8")
