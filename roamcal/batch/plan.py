@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import unicodedata
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -55,12 +56,26 @@ def is_url(log: str) -> bool:
     return "://" in log and not log.startswith("file://")
 
 
+def safe_name(name: str) -> str:
+    """Return ``name`` as a folder name that stays where it is put.
+
+    Separators, control characters and undecodable bytes (surrogate escapes) become ``_``; a
+    name that is empty or only dots (``.``, ``..``, ``...``) becomes ``log`` plus the dots as
+    underscores, so ``...bag`` can never name the parent of ``--out``.
+    """
+    out = "".join("_" if ch in "/\\" or unicodedata.category(ch) in ("Cc", "Cs") else ch
+                  for ch in name)
+    if not out.strip("."):
+        out = "log" + "_" * len(out)
+    return out
+
+
 def log_stem(log: str) -> str:
-    """Return a log's folder name: its file stem (a ROS 2 bag folder's name)."""
+    """Return a log's folder name: its file stem (a ROS 2 bag folder's name), made safe."""
     path = log.removeprefix("file://")
     pure = PurePosixPath(path.split("://", 1)[-1].rstrip("/")) if is_url(log) else Path(path)
     stem = pure.stem if pure.suffix.lower() in (".mcap", ".bag", ".db3", ".csv") else pure.name
-    return stem or "log"
+    return safe_name(stem)
 
 
 def _parent_name(log: str) -> str:
@@ -68,12 +83,12 @@ def _parent_name(log: str) -> str:
     path = log.removeprefix("file://").rstrip("/")
     parent = PurePosixPath(path.split("://", 1)[-1]).parent if is_url(log) else \
         Path(path).resolve().parent
-    return parent.name or "root"
+    return safe_name(parent.name) if parent.name else "root"
 
 
 def _suffix(log: str) -> str:
     """Return a log's file type for names (``mcap``, ``bag``; empty for folders)."""
-    return PurePosixPath(log.rstrip("/")).suffix.lstrip(".").lower()
+    return safe_name(PurePosixPath(log.rstrip("/")).suffix.lstrip(".").lower())
 
 
 def unique_stems(logs: Sequence[str]) -> list[str]:
@@ -154,10 +169,23 @@ def expand_logs(logs: Sequence[str]) -> list[str]:
     return out
 
 
+def log_folder(out_dir: Path, stem: str) -> Path:
+    """Return ``out_dir/stem``, refusing one that resolves outside ``out_dir`` (a symlink)."""
+    root = out_dir.resolve()
+    target = out_dir / stem
+    if target.resolve() == root or root not in target.resolve().parents:
+        raise BatchError(f"{target}: resolves to {target.resolve()}, outside --out {out_dir}; "
+                         f"remove that link, or pass another --out")
+    return target
+
+
 def plan(opts: BatchOptions) -> list[LogJob]:
     """Return one job per log of ``opts.logs`` (already expanded), in input order."""
     ship = opts.scheduler is not None
+    stems = unique_stems(opts.logs)
+    for stem in stems:
+        log_folder(opts.out_dir, stem)
     return [LogJob(log, log if is_url(log) else str(Path(log.removeprefix("file://")).absolute()),
                    stem, str(opts.out_dir / stem), opts.config, ship=ship, runner=opts.runner,
                    track=opts.track)
-            for log, stem in zip(opts.logs, unique_stems(opts.logs), strict=True)]
+            for log, stem in zip(opts.logs, stems, strict=True)]
