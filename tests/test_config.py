@@ -187,7 +187,7 @@ def test_bad_yaml_syntax_gives_line_number(tmp_path: Path) -> None:
 
 def test_missing_config_file(tmp_path: Path) -> None:
     path = tmp_path / "nope.yaml"
-    with pytest.raises(ConfigError, match=r"nope\.yaml: cannot read the config"):
+    with pytest.raises(ConfigError, match=r"nope\.yaml: no such config file"):
         load_config(path)
 
 

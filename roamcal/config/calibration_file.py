@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from roamcal.config.schema import Config, Datum
-from roamcal.config.validate import parse_yaml
+from roamcal.config.validate import parse_yaml, read_limited
 from roamcal.errors import ConfigError
 from roamcal.models import SPECS
 
@@ -27,13 +27,7 @@ def load_calibration(path: str | Path, *, what: str = "calibration") -> dict[str
     ``what`` names the file's role in the messages, e.g. ``"reference calibration"``.
     """
     p = Path(path)
-    try:
-        text = p.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(str(p), "", f"no such {what} file") from None
-    except OSError as err:
-        raise ConfigError(str(p), "", f"cannot read the {what} ({err.strerror})") from None
-    doc = parse_yaml(text, str(p))
+    doc = parse_yaml(read_limited(p, what), str(p))
     if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict):
         raise ConfigError(str(p), "sensors", "not a calibration file: expected a top-level "
                                              "'sensors:' mapping (the calibration.yaml schema)")

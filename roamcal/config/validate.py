@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import reprlib
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -60,32 +61,32 @@ class _Checker:
         if value is None:
             return {}
         if not isinstance(value, dict):
-            raise self.fail(key, f"expected a mapping, got {type(value).__name__} {value!r}")
+            raise self.fail(key, f"expected a mapping, got {type(value).__name__} {quote(value)}")
         for k in value:
             if not isinstance(k, str):
-                raise self.fail(key, f"keys must be strings, got {k!r}")
+                raise self.fail(key, f"keys must be strings, got {quote(k)}")
         return value
 
     def number(self, value: Any, key: str, positive: bool = False) -> float:
         """Return a finite number (a bool is not one), positive if asked."""
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {value!r}")
+            raise self.fail(key, f"expected a number, got {quote(value)}")
         if not np.isfinite(value) or (positive and value <= 0):
             raise self.fail(key, f"expected a {'positive ' if positive else ''}finite number, "
-                                 f"got {value!r}")
+                                 f"got {quote(value)}")
         return float(value)
 
     def vector3(self, value: Any, key: str) -> tuple[float, float, float]:
         """Return a list of three numbers as a tuple."""
         if not isinstance(value, list | tuple) or len(value) != 3:
-            raise self.fail(key, f"expected a list of 3 numbers [x, y, z], got {value!r}")
+            raise self.fail(key, f"expected a list of 3 numbers [x, y, z], got {quote(value)}")
         x, y, z = (self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
         return (x, y, z)
 
     def string(self, value: Any, key: str) -> str:
         """Return a non-empty string."""
         if not isinstance(value, str) or not value:
-            raise self.fail(key, f"expected a non-empty string, got {value!r}")
+            raise self.fail(key, f"expected a non-empty string, got {quote(value)}")
         return value
 
     def strings(self, value: Any, key: str) -> dict[str, str]:
@@ -123,7 +124,7 @@ def _datum(c: _Checker, raw: Any) -> Datum | None:
         return None
     d = c.mapping(raw, "datum")
     if set(d) != {"lat", "lon", "alt"}:
-        raise c.fail("datum", f"expected 'auto' or {{lat, lon, alt}}, got {raw!r}")
+        raise c.fail("datum", f"expected 'auto' or {{lat, lon, alt}}, got {quote(raw)}")
     datum = Datum(*(c.number(d[k], f"datum.{k}") for k in ("lat", "lon", "alt")))
     if not -90 <= datum.lat <= 90 or not -180 <= datum.lon <= 360:
         raise c.fail("datum", f"lat must be in [-90, 90] and lon in [-180, 360] degrees, "
@@ -136,9 +137,9 @@ def _solver(c: _Checker, raw: dict[str, Any]) -> SolverConfig:
     c.unknown_keys(raw, SOLVER_KEYS, "solver")
     max_it = raw.get("max_iterations", 100)
     if isinstance(max_it, float) and not max_it.is_integer():
-        raise c.fail("solver.max_iterations", f"expected a whole number, got {max_it!r}")
+        raise c.fail("solver.max_iterations", f"expected a whole number, got {quote(max_it)}")
     if not isinstance(raw.get("verbose", False), bool):
-        raise c.fail("solver.verbose", f"expected true or false, got {raw['verbose']!r}")
+        raise c.fail("solver.verbose", f"expected true or false, got {quote(raw['verbose'])}")
     return SolverConfig(
         max_iterations=int(c.number(max_it, "solver.max_iterations", positive=True)),
         relative_tolerance=c.number(raw.get("relative_tolerance", 1e-6),
@@ -179,15 +180,15 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
 
     stamp = s.get("stamp", "header")
     if stamp not in ("header", "log"):
-        raise c.fail(f"{key}.stamp", f"expected 'header' or 'log', got {stamp!r}")
+        raise c.fail(f"{key}.stamp", f"expected 'header' or 'log', got {quote(stamp)}")
     robust = s.get("robust", "huber" if kind == SensorKind.GNSS else "none")
     if robust not in ROBUST_KERNELS:
         raise c.fail(f"{key}.robust",
-                     f"expected one of {', '.join(ROBUST_KERNELS)}, got {robust!r}")
+                     f"expected one of {', '.join(ROBUST_KERNELS)}, got {quote(robust)}")
     delimiter = s.get("delimiter")
     if delimiter is not None and delimiter not in (",", ";", "\t", "whitespace"):
         raise c.fail(f"{key}.delimiter",
-                     f"expected ',', ';', a tab or 'whitespace', got {delimiter!r}")
+                     f"expected ',', ';', a tab or 'whitespace', got {quote(delimiter)}")
     msgtype = c.string(s["msgtype"], f"{key}.msgtype") if "msgtype" in s else None
 
     return SensorConfig(
@@ -206,7 +207,7 @@ def _kind(c: _Checker, s: dict[str, Any], key: str) -> SensorKind:
         return SensorKind(s["kind"])
     except ValueError:
         hint = did_you_mean(str(s["kind"]), kinds)
-        raise c.fail(f"{key}.kind", f"unknown kind {s['kind']!r}{hint}; "
+        raise c.fail(f"{key}.kind", f"unknown kind {quote(s['kind'])}{hint}; "
                                     f"expected one of {', '.join(kinds)}") from None
 
 
@@ -232,7 +233,7 @@ def _units(c: _Checker, raw: Any, key: str, allowed: tuple[str, ...]) -> dict[st
     for k, v in units.items():
         table = UNIT_TABLES[k]
         if v not in table:
-            raise c.fail(f"{key}.units.{k}", f"unknown unit {v!r}{did_you_mean(v, table)}; "
+            raise c.fail(f"{key}.units.{k}", f"unknown unit {quote(v)}{did_you_mean(v, table)}; "
                                              f"expected one of {', '.join(table)}")
     return units
 
@@ -255,10 +256,11 @@ def _params(c: _Checker, raw: Any, key: str, kind: SensorKind) -> dict[str, Any]
             shape = spec.param(pname).shape
             want = ("a number" if shape == () else "a 3x3 matrix as nested rows"
                     if shape == (3, 3) else f"a list of {shape[0]} numbers")
-            msg = str(err) if str(err).startswith("expected") else f"expected {want}, got {value!r}"
+            msg = (str(err) if str(err).startswith("expected")
+                   else f"expected {want}, got {quote(value)}")
             raise c.fail(pkey, msg) from None
         if not np.all(np.isfinite(arr)):
-            raise c.fail(pkey, f"expected finite numbers, got {value!r}")
+            raise c.fail(pkey, f"expected finite numbers, got {quote(value)}")
         out[pname] = arr.tolist()
     return out
 
@@ -267,37 +269,114 @@ def _estimate(c: _Checker, raw: Any, key: str, kind: SensorKind) -> tuple[str, .
     """Validate ``estimate:``: the kind's parameter names, each once."""
     names = SPECS[kind].param_names
     if not isinstance(raw, list):
-        raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {raw!r}")
+        raise c.fail(f"{key}.estimate", f"expected a list of parameter names, got {quote(raw)}")
     for i, p in enumerate(raw):
         if p in raw[:i]:
-            raise c.fail(f"{key}.estimate[{i}]", f"{p!r} is listed twice; list each parameter once")
+            raise c.fail(f"{key}.estimate[{i}]",
+                         f"{quote(p)} is listed twice; list each parameter once")
         if p not in names:
             expected = ", ".join(names) or "(none: this kind has no parameters)"
-            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {p!r}"
+            raise c.fail(f"{key}.estimate[{i}]", f"unknown parameter {quote(p)}"
                                                  f"{did_you_mean(str(p), names)} for kind "
                                                  f"{kind.value}; expected one of {expected}")
     return tuple(raw)
 
 
+#: Largest config or calibration file read (a config is a few kB, a calibration.yaml tens).
+MAX_FILE_BYTES = 4 << 20
+#: Most YAML nodes a document may hold once its aliases are expanded (a 30-sensor config has
+#: a few thousand): a "billion laughs" alias bomb is refused before anything walks it.
+MAX_EXPANDED_NODES = 200_000
+
+_SHORT = reprlib.Repr()
+_SHORT.maxstring, _SHORT.maxother, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxlevel = (
+    60, 60, 8, 6, 3)
+
+
+def quote(value: Any) -> str:
+    """Return a short repr of a config value for a message (bounded, whatever its size)."""
+    return _SHORT.repr(value)
+
+
+def read_limited(path: Path, what: str) -> bytes:
+    """Read at most :data:`MAX_FILE_BYTES` of a file (ConfigError if larger or unreadable)."""
+    try:
+        with path.open("rb") as fh:
+            text = fh.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError(str(path), "", f"no such {what} file") from None
+    except OSError as err:
+        raise ConfigError(str(path), "", f"cannot read the {what} ({err.strerror})") from None
+    if len(text) > MAX_FILE_BYTES:
+        raise ConfigError(str(path), "", f"larger than {MAX_FILE_BYTES >> 20} MiB: not a "
+                                         f"{what} (a {what} is a few kB of YAML)")
+    return text
+
+
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config file."""
     p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as err:
-        raise ConfigError(str(p), "", f"cannot read the config ({err.strerror})") from None
+    if p.exists() and not p.is_file():
+        raise ConfigError(str(p), "", "not a regular file; pass the config's YAML file")
+    text = read_limited(p, "config")
     return parse_config(parse_yaml(text, str(p)), str(p), hashlib.sha256(text).hexdigest())
 
 
+def _expanded_size(node: yaml.Node, path: str, limit: int) -> int:
+    """Return how many nodes a YAML node stands for with aliases expanded (ConfigError > limit).
+
+    Each distinct node is counted once and its size reused, so the walk is linear in the
+    document even when the expansion is exponential; a node that contains itself is refused.
+    """
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(n: yaml.Node) -> int:
+        key = id(n)
+        if key in sizes:
+            return sizes[key]
+        if key in active:
+            raise ConfigError(path, "", "a YAML alias refers to itself; remove the recursion")
+        active.add(key)
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            total += sum(size(c) for c in n.value)
+        elif isinstance(n, yaml.MappingNode):
+            total += sum(size(k) + size(v) for k, v in n.value)
+        active.discard(key)
+        if total > limit:
+            raise ConfigError(path, "", f"expands to more than {limit} YAML nodes (aliases "
+                                        f"repeated inside aliases?); write the values out")
+        sizes[key] = total
+        return total
+
+    return size(node)
+
+
 def parse_yaml(text: bytes, path: str) -> Any:
-    """Parse a YAML file's bytes (ConfigError naming the file, line and column if malformed)."""
+    """Parse a YAML file's bytes (ConfigError naming the file, line and column if malformed).
+
+    The document is composed first and its expanded size bounded (:data:`MAX_EXPANDED_NODES`)
+    before any Python object is built from it.
+    """
+    loader = None
     try:
-        return yaml.safe_load(text)
+        loader = yaml.SafeLoader(text)  # decodes the bytes: may raise a ReaderError
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _expanded_size(node, path, MAX_EXPANDED_NODES)
+        return loader.construct_document(node)
+    except RecursionError:
+        raise ConfigError(path, "", "nested too deeply to read; flatten the YAML") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(err, "problem", None) or str(err).splitlines()[0]
         raise ConfigError(path, "", f"not valid YAML{where}: {problem}") from None
+    finally:
+        if loader is not None:
+            loader.dispose()
 
 
 def dump_config(config: Config) -> str:

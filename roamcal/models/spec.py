@@ -7,6 +7,7 @@ the calibration writer read these specs, so names live in one place.
 
 from __future__ import annotations
 
+import reprlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +32,8 @@ class ParamSpec:
             if arr.size == int(np.prod(self.shape)) and arr.ndim == 1 and len(self.shape) == 2:
                 return arr.reshape(self.shape)
             want = "a number" if self.shape == () else f"shape {list(self.shape)}"
-            raise ValueError(f"expected {want}, got {np.asarray(value).tolist()!r}")
+            shown = reprlib.repr(value)  # bounded: the value may be huge
+            raise ValueError(f"expected {want}, got {shown}")
         return arr
 
     @property
