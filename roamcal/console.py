@@ -5,13 +5,19 @@ rich lays tables out to the console's width and folds cells that do not fit, whi
 when the stream is not a terminal (piped, redirected, CI) the console is made wide and every
 table is printed at its natural width, one row per line; in a terminal too narrow for a table
 its rows are printed as records, one ``column: value`` per line, instead of folding.
+
+Names and text from logs (topics, file names, error messages) can hold control characters; an
+escape sequence in a topic name must not drive the user's terminal. :class:`SafeConsole` shows
+every control character and undecodable byte as a visible escape (``\\x1b``), in text and in
+table cells alike, while rich's own styling still reaches a terminal.
 """
 
 from __future__ import annotations
 
 import io
 import sys
-from typing import IO
+import unicodedata
+from typing import IO, Any
 
 from rich.cells import cell_len
 from rich.console import Console, RenderableType
@@ -22,12 +28,46 @@ from rich.text import Text
 WIDE = 10_000
 
 
+def printable(text: str) -> str:
+    """Return text with control characters (but newline and tab) and surrogates escaped."""
+    if text.isprintable():
+        return text
+    return "".join(ch if ch in "\n\t" or unicodedata.category(ch) not in ("Cc", "Cs")
+                   else ch.encode("unicode_escape", "backslashreplace").decode("ascii")
+                   for ch in text)
+
+
+def _safe(obj: Any) -> Any:
+    """Return a renderable with its user-supplied text made printable (str, Text, Table)."""
+    if isinstance(obj, str):
+        return printable(obj)
+    if isinstance(obj, Text):
+        clean = printable(obj.plain)
+        return obj if clean == obj.plain else Text(clean, style=obj.style)
+    if isinstance(obj, Table):
+        for attr in ("title", "caption"):
+            value = getattr(obj, attr)
+            if value is not None:
+                setattr(obj, attr, _safe(value))
+        for column in obj.columns:
+            column._cells = [_safe(c) for c in column._cells]  # rich keeps cells there
+    return obj
+
+
+class SafeConsole(Console):
+    """A rich Console whose ``print`` escapes control characters in what it is given."""
+
+    def print(self, *objects: Any, **kwargs: Any) -> None:
+        """Print like rich, after :func:`printable` on every text and table cell."""
+        super().print(*(_safe(o) for o in objects), **kwargs)
+
+
 def make_console(stderr: bool = False) -> Console:
     """Return a console for stdout (or stderr): terminal width in a terminal, else wide."""
     stream: IO[str] = sys.stderr if stderr else sys.stdout
     tty = stream.isatty()
-    return Console(stderr=stderr, highlight=False, width=None if tty else WIDE,
-                   soft_wrap=not tty)
+    return SafeConsole(stderr=stderr, highlight=False, width=None if tty else WIDE,
+                       soft_wrap=not tty)
 
 
 def _plain(cell: RenderableType) -> str:

@@ -40,8 +40,13 @@ def atomic_open(path: str | Path, mode: str = "w", **kwargs: object) -> Iterator
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write text to ``path`` atomically."""
-    with atomic_open(path, "w", encoding="utf-8") as fh:
+    """Write text to ``path`` atomically, as UTF-8.
+
+    A file name that is not valid UTF-8 reaches the text as surrogate escapes (Python's
+    ``os.fsdecode``); those are written back as the original bytes, so a log called
+    ``drive\xff.mcap`` never costs the report or the batch summary.
+    """
+    with atomic_open(path, "w", encoding="utf-8", errors="surrogateescape") as fh:
         fh.write(text)
 
 

@@ -16,12 +16,16 @@ from roamcal.batch.outcome import BatchOutcome, LogRecord
 from roamcal.fsutil import atomic_write_bytes
 
 SUITE_PREFIX = "roamcal.batch"
-_XML_BAD = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ufffe\uffff]")
+_XML_BAD = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f\ud800-\udfff\ufffe\uffff]")
 
 
 def _text(value: str) -> str:
-    """Drop characters XML 1.0 cannot hold (control bytes in an error message)."""
-    return _XML_BAD.sub("?", value)
+    """Escape characters XML 1.0 cannot hold (control bytes, undecodable file-name bytes).
+
+    They are shown as ``\\x01`` / ``\\udcff``, so the name stays recognisable.
+    """
+    return _XML_BAD.sub(lambda m: m.group().encode("unicode_escape", "backslashreplace")
+                        .decode("ascii"), value)
 
 
 def _seconds(value: float) -> str:
@@ -39,7 +43,7 @@ def _suite(record: LogRecord, timestamp: str, gate_names: list[str],
            mode: str = "calibrate") -> ET.Element:
     """Return one log's test suite: the run, then each gate."""
     r = record.result
-    classname = f"{SUITE_PREFIX}.{r.stem}"
+    classname = _text(f"{SUITE_PREFIX}.{r.stem}")
     suite = ET.Element("testsuite", {"name": classname, "timestamp": timestamp,
                                      "hostname": _text(r.host or "localhost")})
     props = ET.SubElement(suite, "properties")

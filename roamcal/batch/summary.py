@@ -151,13 +151,24 @@ def csv_row(entry: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+#: First characters that make a spreadsheet read a cell as a formula (OWASP's list).
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
 def _cell(value: Any) -> str:
-    """Format a CSV cell (floats with 10 significant digits, missing as empty)."""
+    """Format a CSV cell (floats with 10 significant digits, missing as empty).
+
+    A text cell that a spreadsheet would run as a formula (a log called ``=HYPERLINK(...)``)
+    gets a leading apostrophe; numbers are written as they are.
+    """
     if value is None:
         return ""
     if isinstance(value, float):
         return f"{value:.10g}"
-    return str(value)
+    if isinstance(value, bool | int):
+        return str(value)
+    text = str(value)
+    return "'" + text if text.startswith(FORMULA_START) else text
 
 
 def summary_csv(entries: list[dict[str, Any]]) -> str:
