@@ -12,7 +12,8 @@ IMU's rotation_rpy (the config then starts it 1-2° off the truth; the pipeline 
 
 Geometries (base frame FLU at the rear-axle midpoint):
 
-* A, ATV: wheelbase 1.25 m, IMU (0.96, -0.03, 0.90) m rpy (180°, 0, 90°), antenna (0.70, -0.46, 0.88).
+* A, ATV: wheelbase 1.25 m, IMU (0.96, -0.03, 0.90) m rpy (180°, 0, 90°),
+  antenna (0.70, -0.46, 0.88).
 * B, car: wheelbase 2.70 m, IMU (1.50, 0.30, 0.50) m rpy (0, 0, 30°), antenna (0.50, 0.00, 1.50),
   axle height 0.35 m.
 
@@ -89,7 +90,8 @@ def run_one(geometry: str, seed: int, duration_s: float, mounting: bool) -> dict
     cfg = sim.config
     if mounting:
         imu = cfg["sensors"]["imu"]
-        imu["rotation_rpy"] = [a + d for a, d in zip(imu["rotation_rpy"], MOUNT_START_OFF)]
+        imu["rotation_rpy"] = [a + d for a, d in zip(imu["rotation_rpy"], MOUNT_START_OFF,
+                                                         strict=True)]
         imu["estimate"] = [*imu["estimate"], "rotation_rpy"]
     t0 = time.perf_counter()
     sol = calibrate(sim.stream, parse_config(cfg, "<bench_consistency>"))
@@ -132,7 +134,7 @@ def _components(key: str, n: int) -> list[str]:
 def _scale(key: str, run: dict) -> np.ndarray:
     """Per-scalar factor from SI error to the table's unit for one run."""
     p = run["params"][key]
-    unit, s, _ = TARGETS.get(key, ("SI", 1.0, None))
+    _unit, s, _ = TARGETS.get(key, ("SI", 1.0, None))
     if key == "mag.hard_iron":
         return np.full(len(p["err"]), 100.0 / run["field_t"])
     if s is None:  # percent of the true value
