@@ -195,3 +195,16 @@ def test_without_estimating_the_lag_drags_the_lever_and_the_note_says_so() -> No
     note = next(n for n in sol.notes if "stamp lag" in n)
     assert "estimate: [time_offset] to estimate it" in note
     assert params["gnss.time_offset"].estimated is False
+
+
+def test_linear_variance_derivative_matches_numerical() -> None:
+    t_key = np.arange(0.0, 2.0001, 0.1)
+    t_read = np.arange(0.005, 2.0, 0.02)
+    sig = np.array([0.02, 0.1, 0.1, 0.01])
+    dt, h = 0.0123, 1e-7
+    var, dvar = fx.linear_variance(fx.linear_pieces(t_read - dt, t_key), sig)
+    vp, _ = fx.linear_variance(fx.linear_pieces(t_read - dt - h, t_key), sig)
+    vm, _ = fx.linear_variance(fx.linear_pieces(t_read - dt + h, t_key), sig)
+    inner = slice(2, -2)
+    np.testing.assert_allclose(dvar[inner], ((vp - vm) / (2 * h))[inner], rtol=1e-4, atol=1e-12)
+    assert np.ptp(var[inner, 0]) > 0  # the cut's position changes the noise: why it is tracked

@@ -224,6 +224,37 @@ def twist_variance(pieces: TwistPieces, sigma: np.ndarray) -> np.ndarray:
     return wgt[:, None] * np.asarray(sigma, dtype=float)[None, :] ** 2
 
 
+def linear_variance(pieces: TwistPieces, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-interval variances of the integrated readings and their d/d(dt), exactly.
+
+    An interval's integral is Σ_i c_i·z_i with c_i the reading's weight in it (Σ τ·(1 − u) and
+    Σ τ·u over its pieces), so its variance is Σ_i c_i²·σ². For moved readings this depends on
+    where the keyframes cut the segments (unlike :func:`twist_variance`, which stays put inside a
+    covered interval): whitening at a fixed variance then lets the cost fall by moving the cut
+    to where the noise averages more, which biased the time offset by ~1 ms at 10 Hz
+    keyframes. Returns (var (n_int, len(sigma)), dvar/d(dt) likewise).
+    """
+    n, nr = pieces.n_intervals, int(max(pieces.reading.max(initial=0),
+                                        (pieces.reading2 if pieces.reading2 is not None
+                                         else pieces.reading).max(initial=0))) + 1
+    tau = pieces.tau
+    u = pieces.u if pieces.u is not None else np.zeros(len(tau))
+    du = pieces.du if pieces.du is not None else np.zeros(len(tau))
+    dtau = pieces.dtau if pieces.dtau is not None else np.zeros(len(tau))
+    r2 = pieces.reading2 if pieces.reading2 is not None else pieces.reading
+    key = np.concatenate([pieces.interval * nr + pieces.reading, pieces.interval * nr + r2])
+    wgt = np.concatenate([tau * (1.0 - u), tau * u])
+    dwgt = np.concatenate([dtau * (1.0 - u) - tau * du, dtau * u + tau * du])
+    uk, inv = np.unique(key, return_inverse=True)
+    c = np.bincount(inv, weights=wgt, minlength=len(uk))
+    dc = np.bincount(inv, weights=dwgt, minlength=len(uk))
+    k = uk // nr
+    s2 = np.asarray(sigma, dtype=float)[None, :] ** 2
+    var = np.bincount(k, weights=c * c, minlength=n)[:, None] * s2
+    dvar = np.bincount(k, weights=2.0 * c * dc, minlength=n)[:, None] * s2
+    return var, dvar
+
+
 def relative_sensor_motion(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray,
                            t_bs: np.ndarray) -> tuple[np.ndarray, ...]:
     """Return the sensor frame's motion over each interval and its Jacobians on the two poses.
@@ -259,14 +290,19 @@ def relative_sensor_motion(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray,
 
 def twist_rows(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray, t_bs: np.ndarray,
                pieces: TwistPieces, delta: np.ndarray, jdelta: np.ndarray,
-               sigma: np.ndarray) -> IntervalRows:
+               sigma: np.ndarray, var: np.ndarray | None = None,
+               dvar: np.ndarray | None = None, dcol: int | None = None) -> IntervalRows:
     """Whitened rows [x, y, z, yaw] of the pose-derived minus the odometry-integrated motion.
 
     ``sigma`` is the per-reading [speed, lateral, vertical, yaw_rate] sigma; the Jacobian on the
-    calibration is minus that of the integrated odometry.
+    calibration is minus that of the integrated odometry. ``var`` replaces the pieces' variances
+    (:func:`twist_variance`); with ``dvar``, its derivative in calibration column ``dcol`` (the
+    time offset), that column also gets the whitening's change.
     """
     t, phi, jt0, jt1, jp0, jp1 = relative_sensor_motion(rot, pos, r_bs, t_bs)
-    sd = np.sqrt(twist_variance(pieces, sigma))
+    if var is None:
+        var = twist_variance(pieces, sigma)
+    sd = np.sqrt(var)
     m = pieces.covered & np.all(sd > 0, axis=1)
     idx = np.flatnonzero(m)
     err = np.stack([t[:, 0] - delta[:, 0], t[:, 1] - delta[:, 1], t[:, 2],
@@ -279,6 +315,9 @@ def twist_rows(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray, t_bs: np.ndar
     jc[:, 1] = -jdelta[idx, 1]
     jc[:, 3] = -jdelta[idx, 2]
     w = 1.0 / sd[idx]
+    if dvar is not None and dcol is not None:  # d(err·w)/d(dt) gains err·dw/d(dt)
+        dw = -0.5 * w * dvar[idx] / var[idx]
+        jc[:, :, dcol] += err * dw / w
     return IntervalRows(idx, err * w, j0 * w[:, :, None], j1 * w[:, :, None], jc * w[:, :, None])
 
 

@@ -194,10 +194,16 @@ class TwistSensor(SensorBase):
         for i, s in enumerate(self.slots):
             if s is not None:
                 jfull[:, :, s.start] = jd[:, :, i]
-        noise = self.pieces  # the noise model stays that of the configured offset
+        noise = self.pieces  # coverage: that of the configured offset and of the moved pieces
         if pieces is not noise:
-            noise = replace(noise, covered=noise.covered & pieces.covered)
-        return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull, self.sigma)
+            noise = replace(pieces, covered=noise.covered & pieces.covered)
+        if pieces.reading2 is None:  # held readings (no offset): as before
+            return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull,
+                                 self.sigma)
+        var, dvar = fx.linear_variance(pieces, self.sigma)
+        s = self.slots[self.n_model()]
+        return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull, self.sigma,
+                             var, dvar, None if s is None else s.start)
 
     def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
                    ) -> Callable[[int, int], fx.IntervalRows]:
