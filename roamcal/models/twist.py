@@ -181,11 +181,12 @@ class TwistSensor(SensorBase):
         """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``).
 
         The calibration Jacobian's columns follow the SPEC; the last, the time offset's,
-        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``). The whitening
-        stays that of the pieces at the configured offset (inside a fully covered interval
-        it does not depend on the offset; at the log's ends and gaps it would, and the cost
-        would then fall by spreading the noise instead of fitting the motion); an interval the
-        moved readings no longer cover is left out.
+        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``). With an offset
+        (linear pieces) the whitening follows it: each interval's variance Σcᵢ²σ² depends on
+        where the keyframes cut the moved readings (``fx.linear_variance``), and a whitening
+        held at the configured offset let the solver lower the cost by moving the cuts to
+        noisier places (a +1–2 ms bias at 10 Hz keyframes). An interval the moved readings
+        no longer cover, or the configured offset's did not, is left out.
         """
         v, w, dv, dw = self.twist(cvec)
         pieces = self.pieces_at(self.time_offset(cvec))
