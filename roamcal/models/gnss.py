@@ -39,6 +39,7 @@ from roamcal.models.sensor import (
     Marginals,
     SensorBase,
     key_index,
+    reading_sigmas,
     slice_rows,
 )
 from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
@@ -85,13 +86,8 @@ def gnss_enu(data: SensorData, datum: Datum) -> np.ndarray:
 def gnss_sigma(data: SensorData, cfg: SensorConfig) -> np.ndarray:
     """Return per-fix ENU sigmas: the message covariance, or the config's noise."""
     noise = {**SPEC.noise_defaults, **cfg.noise}
-    n = len(data)
-    sig = np.tile([noise["position"], noise["position"], noise["vertical"]], (n, 1))
-    if data.has("var_e", "var_n", "var_u"):
-        var = data.values("var_e", "var_n", "var_u")
-        ok = np.isfinite(var) & (var > 0)
-        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
-    return sig
+    return reading_sigmas(data, ("var_e", "var_n", "var_u"),
+                          [noise["position"], noise["position"], noise["vertical"]])
 
 
 def prepare_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray,

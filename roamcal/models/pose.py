@@ -9,7 +9,15 @@ import numpy as np
 
 from roamcal import geometry as geo
 from roamcal.kinds import SensorKind
-from roamcal.models.sensor import FactorSink, Frame, GraphState, LagFactors, SensorBase, key_index
+from roamcal.models.sensor import (
+    FactorSink,
+    Frame,
+    GraphState,
+    LagFactors,
+    SensorBase,
+    key_index,
+    reading_sigmas,
+)
 from roamcal.models.spec import ModelSpec, NoiseSpec
 
 if TYPE_CHECKING:
@@ -34,11 +42,8 @@ def prepare_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray) ->
     """Return one pose sensor's finite readings within the IMU's span, with sigmas."""
     noise = {**SPEC.noise_defaults, **c.noise}
     vals = d.values("x", "y", "z", "qw", "qx", "qy", "qz")
-    sig = np.tile([noise["rotation"]] * 3 + [noise["position"]] * 3, (len(d), 1))
-    if d.has("var_roll", "var_pitch", "var_yaw", "var_x", "var_y", "var_z"):
-        var = d.values("var_roll", "var_pitch", "var_yaw", "var_x", "var_y", "var_z")
-        ok = np.isfinite(var) & (var > 0)
-        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
+    sig = reading_sigmas(d, ("var_roll", "var_pitch", "var_yaw", "var_x", "var_y", "var_z"),
+                         [noise["rotation"]] * 3 + [noise["position"]] * 3)
     ts = (d.t_ns - t0).astype(np.float64) * 1e-9
     inside = (ts >= t_imu[0]) & (ts <= t_imu[-1]) & np.all(np.isfinite(vals), axis=1)
     return PoseInput(c.name, ts[inside], vals[inside], sig[inside], c)

@@ -100,6 +100,20 @@ class Frame:
         return k, (t_s - t_key[k]) / (t_key[k + 1] - t_key[k])
 
 
+def reading_sigmas(data: Any, var_columns: tuple[str, ...], default: list[float]) -> np.ndarray:
+    """Return per-reading sigmas: the message's variances where usable, else ``default``.
+
+    A variance counts when it is finite and positive; unknown covariance (0, NaN, -1) falls
+    back to the config's noise, column by column.
+    """
+    sig = np.tile(default, (len(data), 1))
+    if data.has(*var_columns):
+        var = data.values(*var_columns)
+        ok = np.isfinite(var) & (var > 0)
+        sig = np.where(ok, np.sqrt(np.where(ok, var, 1.0)), sig)
+    return sig
+
+
 def key_index(t_key: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Return the keyframe index of each time that is a keyframe time (within 2 ms)."""
     i = np.clip(np.searchsorted(t_key, t), 1, len(t_key) - 1)
