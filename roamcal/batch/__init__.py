@@ -40,12 +40,14 @@ from roamcal.batch.outcome import BatchOutcome, LogRecord, describe, record
 from roamcal.batch.plan import BatchOptions, LogJob, Runner, expand_logs, plan, unique_stems
 from roamcal.batch.summary import SUMMARY_FILE, write_summary
 from roamcal.batch.workers import LogResult, calibrate_runner, run_log, track_runner
+from roamcal.fsutil import writable_folder_problem
 
 
 def _check_out_dir(out_dir: Path, force: bool) -> None:
     """Make the output folder (BatchError if a file, unmakeable, or an earlier batch's)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise BatchError(f"{out_dir}: exists and is not a folder; give --out a folder")
+    problem = writable_folder_problem(out_dir)
+    if problem is not None:
+        raise BatchError(f"--out {out_dir}: {problem}; give --out a folder you can write to")
     if (out_dir / SUMMARY_FILE).exists() and not force:
         raise BatchError(f"{out_dir} already holds an earlier batch ({SUMMARY_FILE}); pass "
                          f"--force to replace its logs' outputs, or --out a new folder")
