@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from posediff import numeric_pose_jac, random_poses
 
 from roamcal import geometry as geo
 from roamcal.models import ackermann, diff_drive, odometry
@@ -12,34 +13,8 @@ from roamcal.models import factors as fx
 RNG = np.random.default_rng(3)
 
 
-def _poses(n: int) -> tuple[np.ndarray, np.ndarray]:
-    rot = geo.so3_exp(RNG.normal(0, 0.3, (n, 3)))
-    for k in range(1, n):  # small relative motion, like consecutive keyframes
-        rot[k] = rot[k - 1] @ geo.so3_exp(RNG.normal(0, 0.05, 3))
-    pos = np.cumsum(RNG.normal(0, 0.5, (n, 3)), axis=0)
-    return rot, pos
-
-
-def _perturb(rot: np.ndarray, pos: np.ndarray, k: int, i: int, h: float):
-    r, p = rot.copy(), pos.copy()
-    d = np.zeros(6)
-    d[i] = h
-    p[k] = p[k] + r[k] @ d[3:]
-    r[k] = r[k] @ geo.so3_exp(d[:3])
-    return r, p
-
-
-def _numeric_pose_jac(f, rot, pos, k, h=1e-6):
-    cols = []
-    for i in range(6):
-        rp, pp = _perturb(rot, pos, k, i, h)
-        rm, pm = _perturb(rot, pos, k, i, -h)
-        cols.append((f(rp, pp) - f(rm, pm)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 def test_relative_sensor_motion_jacobians_match_numerical() -> None:
-    rot, pos = _poses(4)
+    rot, pos = random_poses(RNG, 4)
     r_bs = geo.rpy_to_matrix(np.array([0.1, -0.2, 0.3]))
     t_bs = np.array([0.4, -0.2, 0.7])
 
@@ -49,7 +24,7 @@ def test_relative_sensor_motion_jacobians_match_numerical() -> None:
 
     _, _, jt0, jt1, jp0, jp1 = fx.relative_sensor_motion(rot, pos, r_bs, t_bs)
     for k in range(1, 3):
-        num = _numeric_pose_jac(f, rot, pos, k)
+        num = numeric_pose_jac(f, rot, pos, k)
         assert np.allclose(jt0[k], num[k, :3], atol=1e-6)
         assert np.allclose(jp0[k], num[k, 3:], atol=1e-6)
         assert np.allclose(jt1[k - 1], num[k - 1, :3], atol=1e-6)
@@ -57,7 +32,7 @@ def test_relative_sensor_motion_jacobians_match_numerical() -> None:
 
 
 def test_interpolated_rotation_jacobians_match_numerical() -> None:
-    rot, pos = _poses(3)
+    rot, pos = random_poses(RNG, 3)
     k = np.array([0, 0, 1, 1])
     s = np.array([0.0, 0.3, 0.6, 1.0])
     v = RNG.normal(size=3)
@@ -69,7 +44,7 @@ def test_interpolated_rotation_jacobians_match_numerical() -> None:
     # analytic: d(R(t)ᵀv)/dε = [R(t)ᵀv]×
     base = geo.hat(np.einsum("nji,j->ni", rt, v))
     for key in range(3):
-        num = _numeric_pose_jac(f, rot, pos, key)[:, :, :3]
+        num = numeric_pose_jac(f, rot, pos, key)[:, :, :3]
         ana = np.where((k == key)[:, None, None], base @ d0, 0.0) + \
             np.where((k + 1 == key)[:, None, None], base @ d1, 0.0)
         assert np.allclose(ana, num, atol=1e-6)
@@ -120,7 +95,7 @@ def test_twist_pieces_leave_gaps_uncovered() -> None:
 
 
 def test_twist_rows_jacobians_match_numerical() -> None:
-    rot, pos = _poses(5)
+    rot, pos = random_poses(RNG, 5)
     t_key = np.array([0.0, 0.1, 0.2, 0.3, 0.4])
     t_read = np.arange(-0.01, 0.45, 0.02)
     pieces = fx.twist_pieces(t_read, t_key)
@@ -135,7 +110,7 @@ def test_twist_rows_jacobians_match_numerical() -> None:
         return fx.twist_rows(r, p, r_bs, t_bs, pieces, delta, jd, sig).e
 
     for key in (1, 2):
-        num = _numeric_pose_jac(f, rot, pos, key)
+        num = numeric_pose_jac(f, rot, pos, key)
         sel = rows.interval == key
         assert np.allclose(rows.jx0[sel], num[sel], atol=1e-5)
         sel1 = rows.interval == key - 1

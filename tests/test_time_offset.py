@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from posediff import numeric_pose_jac, random_poses
 
-from roamcal import geometry as geo
 from roamcal import sim
 from roamcal.config import parse_config
 from roamcal.kinds import SensorKind
@@ -23,26 +23,9 @@ RNG = np.random.default_rng(7)
 LAGS = {"gnss": 0.15, "wheels": 0.05}
 
 
-def _poses(n: int) -> tuple[np.ndarray, np.ndarray]:
-    rot = np.empty((n, 3, 3))
-    rot[0] = geo.so3_exp(RNG.normal(0, 0.3, 3))
-    for k in range(1, n):
-        rot[k] = rot[k - 1] @ geo.so3_exp(RNG.normal(0, 0.05, 3))
-    return rot, np.cumsum(RNG.normal(0, 0.5, (n, 3)), axis=0)
-
-
-def _perturb(rot: np.ndarray, pos: np.ndarray, k: int, i: int, h: float):
-    r, p = rot.copy(), pos.copy()
-    d = np.zeros(6)
-    d[i] = h
-    p[k] = p[k] + r[k] @ d[3:]
-    r[k] = r[k] @ geo.so3_exp(d[:3])
-    return r, p
-
-
 def test_gnss_antenna_at_offset_jacobians_match_numerical() -> None:
     n = 8
-    rot, pos = _poses(n)
+    rot, pos = random_poses(RNG, n)
     frame = Frame(0, np.cumsum(np.r_[0.0, RNG.uniform(0.08, 0.12, n - 1)]), rot)
     t_s = RNG.uniform(0.3, frame.t_key[-1] - 0.05, 12)
     lever = np.array([0.7, -0.4, 1.2])
@@ -57,13 +40,10 @@ def test_gnss_antenna_at_offset_jacobians_match_numerical() -> None:
         num = (f(rot, pos, lv=lever + e) - f(rot, pos, lv=lever - e)) / (2 * h)
         np.testing.assert_allclose(at.jl[:, :, i], num, atol=1e-7)
     for k in range(n):
-        for i in range(6):
-            rp, pp = _perturb(rot, pos, k, i, h)
-            rm, pm = _perturb(rot, pos, k, i, -h)
-            num = (f(rp, pp) - f(rm, pm)) / (2 * h)
-            ana = (np.where((at.interval == k)[:, None], at.jp0[:, :, i], 0.0)
-                   + np.where((at.interval + 1 == k)[:, None], at.jp1[:, :, i], 0.0))
-            np.testing.assert_allclose(ana, num, atol=1e-6)
+        num = numeric_pose_jac(f, rot, pos, k, h)
+        ana = (np.where((at.interval == k)[:, None, None], at.jp0, 0.0)
+               + np.where((at.interval + 1 == k)[:, None, None], at.jp1, 0.0))
+        np.testing.assert_allclose(ana, num, atol=1e-6)
 
 
 def test_gnss_prediction_is_the_pose_at_the_earlier_time() -> None:
