@@ -65,24 +65,25 @@ def summary_doc(result: RunResult) -> dict[str, Any]:
     note), keyed ``sensor.param``; ``checks`` lists what a reviewer should look at: the
     notes, strong correlations, noise hints from the residuals and the magnetometer spread.
     """
-    from roamcal.report.calibration import param_entry, plain
+    from roamcal.report.calibration import (
+        correlation_entries,
+        param_entry,
+        plain,
+        solver_entry,
+    )
     from roamcal.report.residuals import residuals_doc, stat_rows
 
     sol = result.solution
     res = residuals_doc(sol)
-    s = sol.solver
     return {
         "pipeline": result.pipeline,
-        "converged": bool(s.converged),
-        "solver": {"method": s.method, "iterations": int(s.iterations),
-                   "initial_error": plain(s.initial_error), "final_error": plain(s.final_error),
-                   "keyframes": int(s.n_keyframes), "factors": int(s.n_factors)},
+        "converged": bool(sol.solver.converged),
+        "solver": solver_entry(sol),
         "parameters": {p.key: param_entry(p) for p in sol.params},
         "residuals": res["sensors"],
         "checks": {
             "notes": list(sol.notes),
-            "correlations": [{"a": a, "b": b, "rho": round(float(r), 4)}
-                             for a, b, r in sol.correlations],
+            "correlations": correlation_entries(sol),
             "noise_hints": [{"sensor": r["sensor"], "component": r["component"],
                              "hint": r["hint"]} for r in stat_rows(res) if r["hint"]],
             "field_norm_spread": plain(sol.extras.get("field_norm_spread")),

@@ -96,6 +96,20 @@ def _log_section(logs: Sequence[str | Path], stream: MeasurementStream | None) -
     return out
 
 
+def solver_entry(solution: Solution) -> dict[str, Any]:
+    """Return how the solve went, as calibration.yaml's ``solver`` section holds it."""
+    s = solution.solver
+    return {"method": s.method, "iterations": int(s.iterations),
+            "initial_error": plain(s.initial_error), "final_error": plain(s.final_error),
+            "seconds": round(float(s.seconds), 3), "converged": bool(s.converged),
+            "keyframes": int(s.n_keyframes), "factors": int(s.n_factors)}
+
+
+def correlation_entries(solution: Solution) -> list[dict[str, Any]]:
+    """Return the strongly correlated pairs, as calibration.yaml's ``correlations`` holds them."""
+    return [{"a": a, "b": b, "rho": round(float(r), 4)} for a, b, r in solution.correlations]
+
+
 def calibration_doc(solution: Solution, *, config: Config | None = None,
                     logs: Sequence[str | Path] = (),
                     stream: MeasurementStream | None = None) -> dict[str, Any]:
@@ -112,7 +126,6 @@ def calibration_doc(solution: Solution, *, config: Config | None = None,
             if kind:
                 entry["kind"] = kind
         entry[p.name] = param_entry(p)
-    s = solution.solver
     doc: dict[str, Any] = {
         "roamcal_version": __version__,
         "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -122,14 +135,10 @@ def calibration_doc(solution: Solution, *, config: Config | None = None,
         "datum": (None if solution.datum is None else
                   {"lat": solution.datum.lat, "lon": solution.datum.lon,
                    "alt": solution.datum.alt}),
-        "solver": {"method": s.method, "iterations": int(s.iterations),
-                   "initial_error": plain(s.initial_error), "final_error": plain(s.final_error),
-                   "seconds": round(float(s.seconds), 3), "converged": bool(s.converged),
-                   "keyframes": int(s.n_keyframes), "factors": int(s.n_factors)},
+        "solver": solver_entry(solution),
         "sensors": sensors,
         "notes": list(solution.notes),
-        "correlations": [{"a": a, "b": b, "rho": round(float(r), 4)}
-                         for a, b, r in solution.correlations],
+        "correlations": correlation_entries(solution),
         "extras": plain(solution.extras),
     }
     return doc
