@@ -7,7 +7,9 @@ errors (:class:`~roamcal.errors.RoamcalError`) become one line on stderr and exi
 
 from __future__ import annotations
 
+import contextlib
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -67,17 +69,19 @@ def _load_config(config_path: Path | None):
               help="Start config.yaml's parameters at the truth instead of 10 % off.")
 @click.option("--truth-rate", type=float, default=100.0, show_default=True,
               help="Rows per second of truth.csv (must divide the IMU's 100 Hz).")
-@click.option("--gnss-lag", type=float, default=0.0, show_default=True, metavar="S",
+@click.option("--gnss-lag", type=float, default=0.1, show_default=True, metavar="S",
               help="Seconds the GNSS stamps are late against the IMU clock (the truth's "
                    "time_offset; non-zero lists it under estimate: in config.yaml).")
-@click.option("--wheel-lag", type=float, default=0.0, show_default=True, metavar="S",
+@click.option("--wheel-lag", type=float, default=0.03, show_default=True, metavar="S",
               help="Seconds the wheel-odometry stamps are late against the IMU clock.")
 def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...],
              diff_drive: bool, gnss_outage: str | None, gnss_sigma: float, name: str,
              truth_init: bool, truth_rate: float, gnss_lag: float, wheel_lag: float) -> None:
     """Write a simulated drive with known ground truth and calibration."""
     from roamcal import sim
+    from roamcal.fsutil import require_writable_folder
 
+    require_writable_folder(out_dir)
     outage = sim.parse_window(gnss_outage) if gnss_outage else None
     opts = sim.SimOptions(duration_s=duration, seed=seed, diff_drive=diff_drive,
                           gnss_outage_s=outage, gnss_sigma_m=gnss_sigma,
@@ -104,7 +108,9 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None, 
     and run every check calibrate makes before solving (exit 2 if it would refuse).
     """
     from roamcal import inspect as insp
+    from roamcal.fsutil import check_log_paths
 
+    check_log_paths(logs)
     config = _load_config(config_path)
 
     warnings: list[str] = []
@@ -163,11 +169,15 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
     from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from roamcal import pipeline
+    from roamcal.fsutil import check_log_paths
+    from roamcal.report import OUTPUT_FILES
     from roamcal.report.calibration import terminal_table
     from roamcal.stream import MeasurementStream
 
+    check_log_paths(logs)
     config = _load_config(config_path)
     out = out_dir if out_dir is not None else pipeline.default_out_dir(logs)
+    _hold_out(out, OUTPUT_FILES)
     pipeline.check_out_dir(out, force)
 
     def show_stream(stream: MeasurementStream) -> None:
@@ -309,10 +319,15 @@ class _BatchProgress:
               help="Run `roamcal track` on each log with --calibration instead of calibrate.")
 @click.option("--force", is_flag=True,
               help="Replace the outputs of an earlier batch in --out.")
+@click.option("--timeout-per-log", "timeout_s", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="SECONDS",
+              help="Stop a log that runs longer (its process is killed) and record it as "
+                   "timed out; local processes only [default: no limit].")
 def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: int | None,
               scheduler: str | None, fail_on: tuple[str, ...], reference: Path | None,
               max_drift: tuple[str, ...], junit_path: Path | None,
-              calibration_path: Path | None, track_mode: bool, force: bool) -> None:
+              calibration_path: Path | None, track_mode: bool, force: bool,
+              timeout_s: float | None) -> None:
     """Calibrate many logs in parallel, check quality gates, write summaries (and JUnit).
 
     Exit code 0 when every log ran and every gate passed, 1 when a gate failed, 2 when a log
@@ -335,7 +350,7 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     rules = bt.parse_gates(fail_on, max_drift, reference, config, track=track_mode)
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
                            jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
-                           force=force, track=track_mode)
+                           force=force, track=track_mode, timeout_s=timeout_s)
     with _BatchProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:
@@ -436,12 +451,13 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
 
     options = tk.TrackOptions(mode=tk.TrackMode(mode), refine=refine, lag_s=lag_s,
                               smoother=smoother, drop_gnss=tk.parse_windows(drop))
-    from roamcal.pipeline import check_out_folder
+    from roamcal.fsutil import check_log_paths
 
+    check_log_paths(logs)
     first = logs[0]
     out = out_dir if out_dir is not None else (
         Path("roamcal_out") / f"{first.name if first.is_dir() else first.stem}-track")
-    check_out_folder(out)
+    _hold_out(out, tk.TRACK_FILES)
     config = tk.load_tracking_config(calibration_path, config_path)
     if (out / "calibration.yaml").exists() and not force:
         raise tk.TrackError(f"{out} holds a calibrate run (calibration.yaml): its "
@@ -458,6 +474,20 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
                   soft_wrap=True)
 
 
+def _hold_out(out: Path, names: Sequence[str]) -> None:
+    """Refuse an unusable --out, hold its lock until the command ends, check the file names.
+
+    FolderInUse when another run holds it; WriteError when a folder stands where one of
+    ``names`` (the files the run writes) goes.
+    """
+    from roamcal.fsutil import folder_lock, require_writable_folder
+    from roamcal.report import check_targets
+
+    require_writable_folder(out)
+    click.get_current_context().with_resource(folder_lock(out))
+    check_targets(out, names)
+
+
 def _nullcontext():
     """Return a do-nothing context manager."""
     import contextlib
@@ -470,6 +500,7 @@ def main() -> None:
     debug = "--debug" in sys.argv[1:]
     try:
         cli.main(standalone_mode=False)
+        sys.stdout.flush()  # a full disk under a redirected stdout fails here, not at exit
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.Abort:
@@ -491,3 +522,24 @@ def main() -> None:
     except KeyboardInterrupt:
         err_console.print("roamcal: interrupted")
         sys.exit(130)
+    except OSError as exc:  # the system refused a read or write the library did not expect
+        if debug:
+            raise
+        _quiet_stdout()
+        from roamcal.fsutil import write_problem
+
+        line = (f"{exc.filename}: {write_problem(exc)}" if exc.filename else
+                f"the system refused a read or write ({exc.strerror or type(exc).__name__}); "
+                f"is stdout redirected to a full or read-only disk?")
+        err_console.print(f"roamcal: error: {line}", soft_wrap=True, markup=False)
+        sys.exit(2)
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that a stdout the disk refused fails no second time."""
+    import os
+
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)

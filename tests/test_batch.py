@@ -70,7 +70,9 @@ def test_parallel_run_with_a_corrupt_log(fleet: dict[str, Any], tmp_path: Path,
 
     doc = json.loads((out / "summary.json").read_text())
     assert doc["exit_code"] == 2
-    assert doc["counts"] == {"logs": 4, "ok": 3, "gate_failed": 0, "failed": 1}
+    assert doc["counts"] == {"logs": 4, "ok": 3, "gate_failed": 0, "failed": 1, "timed_out": 0,
+                             "pending": 0}
+    assert doc["complete"] is True
     by = entries(out)
     assert set(by) == {"car1_drive", "car2_drive", "car3_drive", "corrupt"}  # same-named logs
     bad = by["corrupt"]

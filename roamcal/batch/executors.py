@@ -1,24 +1,28 @@
-"""Run a batch's jobs on a local process pool or a Dask cluster, reporting progress to a hook.
+"""Run a batch's jobs on local processes or a Dask cluster, reporting progress to a hook.
 
 Both survive a dying worker: only the log that kills its process (or its Dask worker) fails,
-the others run on.
+the others run on. Locally each log runs in its own process, which ``--timeout-per-log`` can
+stop; a Dask task cannot be stopped once it runs, so the timeout is local only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import re
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.connection import wait as mp_wait
+from multiprocessing.process import BaseProcess
 from typing import Any, Protocol
 
 from roamcal.batch.errors import BatchError, one_line
 from roamcal.batch.plan import LogJob
-from roamcal.batch.workers import LogResult, died, run_log
+from roamcal.batch.workers import LogResult, died, run_log, timed_out
 
 #: Seconds to wait for a Dask scheduler to answer.
 SCHEDULER_TIMEOUT_S = 15.0
@@ -30,6 +34,9 @@ PRELOAD = ("roamcal.batch.workers", "roamcal.pipeline", "roamcal.vehicle.calibra
            "roamcal.report.calibration", "roamcal.report.residuals",
            "roamcal.report.trajectory", "roamcal.report.html", "roamcal.report.plots",
            "matplotlib.figure", "matplotlib.backends.backend_agg")
+
+#: prctl option: the signal a process gets when its parent exits (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
 
 #: Thread-count variables of the BLAS/OpenMP libraries numpy, scipy and GTSAM load.
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -95,67 +102,110 @@ def _context() -> mp.context.BaseContext:
     return ctx
 
 
-def _run_solo(job: LogJob, fn: Callable[[LogJob], LogResult]) -> LogResult:
-    """Run one suspect job alone in a fresh process: a crash now is its own."""
-    tic = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=1, mp_context=_context()) as pool:
+@dataclass
+class _Slot:
+    """One log running in its own process: the process, its result pipe, when it started."""
+
+    job: LogJob
+    process: BaseProcess
+    conn: Connection
+    started: float
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to SIGKILL this worker when the forkserver that forked it exits.
+
+    The forkserver exits when the batch process does (SIGKILL included), so a killed batch
+    leaves no worker writing into its folders behind it.
+    """
+    import ctypes
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _child(fn: Callable[[LogJob], LogResult], job: LogJob, conn: Connection) -> None:
+    """Run one job in the worker process and send its result back through the pipe."""
+    _die_with_parent()
+    conn.send(fn(job))
+    conn.close()
+
+
+def _start(ctx: mp.context.BaseContext, fn: Callable[[LogJob], LogResult], job: LogJob
+           ) -> _Slot:
+    """Start one job in a fresh worker process (forked from the preloaded forkserver)."""
+    recv, send = ctx.Pipe(duplex=False)
+    process = ctx.Process(target=_child, args=(fn, job, send), daemon=True,  # type: ignore[attr-defined]
+                          name=f"roamcal-batch-{job.stem}")
+    process.start()
+    send.close()  # the child holds the other end: EOF on recv means it died
+    return _Slot(job, process, recv, time.perf_counter())
+
+
+def _stop(process: BaseProcess) -> None:
+    """Stop a worker process: SIGTERM, then SIGKILL if it is still there after a second."""
+    process.terminate()
+    process.join(1.0)
+    if process.is_alive():
+        process.kill()
+        process.join()
+
+
+def _collect(slot: _Slot, timeout_s: float | None, now: float) -> LogResult | None:
+    """Return the slot's result if it finished, died or ran out of time; None while it runs."""
+    seconds = now - slot.started
+    if slot.conn.poll():
         try:
-            return pool.submit(fn, job).result()
-        except BrokenProcessPool:
-            return died(job, time.perf_counter() - tic, _DIED)
-
-
-def _salvage(inflight: dict[Future[LogResult], LogJob],
-             done: Callable[[LogResult], None]) -> list[LogJob]:
-    """Keep the results that finished before the pool broke; return the other jobs."""
-    suspects = []
-    for fut, job in inflight.items():
-        if fut.done() and fut.exception() is None:
-            done(fut.result())
-        else:
-            suspects.append(job)
-    return suspects
+            result: LogResult = slot.conn.recv()
+        except (EOFError, OSError):
+            result = died(slot.job, seconds, _DIED)
+        slot.process.join()
+        return result
+    if not slot.process.is_alive():
+        return died(slot.job, seconds, _DIED)
+    if timeout_s is not None and seconds > timeout_s:
+        _stop(slot.process)
+        return timed_out(slot.job, seconds, timeout_s)
+    return None
 
 
 def run_local(jobs: Sequence[LogJob], n_jobs: int, observer: Observer,
-              fn: Callable[[LogJob], LogResult] = run_log) -> list[LogResult]:
-    """Run jobs in a process pool, at most ``n_jobs`` at once; survive dying workers.
+              fn: Callable[[LogJob], LogResult] = run_log,
+              timeout_s: float | None = None) -> list[LogResult]:
+    """Run each job in its own worker process, at most ``n_jobs`` at once.
 
-    When a worker dies the pool breaks and every log in flight fails with it; those are rerun
-    one by one in fresh processes, so only the log that kills its process is reported as such.
+    A process per log (forked from a forkserver that has roamcal imported, so starting one
+    costs milliseconds) is what lets one log be stopped: a log running longer than
+    ``timeout_s`` has its process terminated (SIGTERM, then SIGKILL: native GTSAM code is
+    stopped too) and is reported as timed out. A pool's workers could not be stopped one at a
+    time, and a thread cannot be stopped at all. A log whose process dies fails alone.
     """
+    ctx = _context()
     pending = deque(jobs)
+    running: list[_Slot] = []
     results: list[LogResult] = []
     limit_threads(n_jobs)
-
-    def done(result: LogResult) -> None:
-        results.append(result)
-        observer.finished(result)
-
-    while pending:
-        suspects: list[LogJob] = []
-        pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=_context())
-        inflight: dict[Future[LogResult], LogJob] = {}
-        try:
-            while (pending or inflight) and not suspects:
-                while pending and len(inflight) < n_jobs:
-                    job = pending.popleft()
-                    inflight[pool.submit(fn, job)] = job
-                observer.running(len(inflight))
-                finished, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
-                        suspects = _salvage(inflight, done)
-                        break
-                    del inflight[fut]
-                    done(result)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-        for job in suspects:
-            observer.running(1)
-            done(_run_solo(job, fn))
+    try:
+        while pending or running:
+            while pending and len(running) < n_jobs:
+                running.append(_start(ctx, fn, pending.popleft()))
+            observer.running(len(running))
+            now = time.perf_counter()
+            wait_s = None if timeout_s is None else max(
+                0.0, min(s.started + timeout_s - now for s in running)) + 0.01
+            mp_wait([w for s in running for w in (s.conn, s.process.sentinel)], wait_s)
+            now = time.perf_counter()
+            for slot in list(running):
+                result = _collect(slot, timeout_s, now)
+                if result is not None:
+                    running.remove(slot)
+                    slot.conn.close()
+                    results.append(result)
+                    observer.finished(result)
+    finally:
+        for slot in running:  # interrupted (Ctrl-C): stop what still runs
+            _stop(slot.process)
     observer.running(0)
     return results
 

@@ -21,7 +21,13 @@ from roamcal.batch.gates import Drift, GateResult, Rule, check
 from roamcal.batch.plan import LogJob
 from roamcal.batch.workers import LogResult
 from roamcal.fsutil import atomic_write_bytes
-from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, RESIDUALS_FILE, TRACK_ONLY_FILES
+from roamcal.report import (
+    CALIBRATION_FILE,
+    OUTPUT_FILES,
+    RESIDUALS_FILE,
+    TRACK_ONLY_FILES,
+    clear_debris,
+)
 
 
 @dataclass
@@ -49,6 +55,8 @@ class BatchOutcome:
     jobs: int | None  # local processes; None on a Dask cluster
     scheduler: str | None
     track: bool = False
+    pending: list[LogJob] = field(default_factory=list)  # not finished yet (a summary mid-run)
+    timeout_s: float | None = None  # --timeout-per-log
 
     @property
     def mode(self) -> str:
@@ -59,6 +67,11 @@ class BatchOutcome:
     def failed(self) -> list[LogRecord]:
         """Return the logs that did not run."""
         return [r for r in self.records if not r.result.ok]
+
+    @property
+    def complete(self) -> bool:
+        """Return True once every log has finished."""
+        return not self.pending
 
     @property
     def gate_failures(self) -> list[GateResult]:
@@ -103,8 +116,14 @@ def _store(result: LogResult, folder: Path) -> None:
 
 
 def _clear_outputs(folder: Path) -> None:
-    """Remove a failed log's output files (an earlier run's, or a half-finished write)."""
-    for name in (*OUTPUT_FILES, *TRACK_ONLY_FILES):
+    """Remove a failed log's output files (an earlier run's, or a half-finished write).
+
+    A stopped (timed-out) worker may also have left its staging folder and temporaries.
+    """
+    names = (*OUTPUT_FILES, *TRACK_ONLY_FILES)
+    if folder.is_dir():
+        clear_debris(folder, names)
+    for name in names:
         with contextlib.suppress(FileNotFoundError, IsADirectoryError):
             (folder / name).unlink()
 
@@ -130,9 +149,13 @@ def describe(outcome: BatchOutcome) -> str:
     n = len(outcome.records)
     ok = n - len(outcome.failed)
     parts = [f"{ok} of {n} log(s) ran"]
-    if outcome.failed:
-        names = ", ".join(r.result.stem for r in outcome.failed)
-        parts.append(f"{len(outcome.failed)} failed ({names})")
+    stopped = [r.result.stem for r in outcome.failed if r.result.timed_out]
+    failed = [r.result.stem for r in outcome.failed if not r.result.timed_out]
+    if failed:
+        parts.append(f"{len(failed)} failed ({', '.join(failed)})")
+    if stopped:
+        parts.append(f"{len(stopped)} timed out after {outcome.timeout_s:g} s "
+                     f"({', '.join(stopped)})")
     if outcome.gate_names:
         bad = outcome.gate_failures
         logs = sorted({g.log for g in bad})

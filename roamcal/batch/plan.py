@@ -35,6 +35,7 @@ class BatchOptions:
     force: bool = False  # replace an earlier batch's outputs in out_dir
     track: bool = False  # track with a known calibration (config from tracking_config)
     runner: Runner | None = None
+    timeout_s: float | None = None  # stop a log running longer (local processes only)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import numpy as np
 from roamcal import __version__
 from roamcal.batch.gates import residual_sensors
 from roamcal.batch.outcome import BatchOutcome, LogRecord
+from roamcal.batch.plan import LogJob
 from roamcal.fsutil import atomic_write_text
 
 SUMMARY_FILE = "summary.json"
@@ -54,15 +55,15 @@ def _nested(value: Any) -> Any:
 
 
 def status(record: LogRecord) -> str:
-    """Return ``ok``, ``gate_failed`` or ``failed``."""
+    """Return ``ok``, ``gate_failed``, ``failed`` or ``timed_out`` (stopped by the timeout)."""
     if not record.result.ok:
-        return "failed"
+        return "timed_out" if record.result.timed_out else "failed"
     return "gate_failed" if record.gates_failed else "ok"
 
 
 def exit_code(record: LogRecord) -> int:
-    """Return the log's own exit status (0 ok, 1 a gate failed, 2 the run failed)."""
-    return {"ok": 0, "gate_failed": 1, "failed": 2}[status(record)]
+    """Return the log's own exit status (0 ok, 1 a gate failed, 2 the run failed or stopped)."""
+    return {"ok": 0, "gate_failed": 1, "failed": 2, "timed_out": 2}[status(record)]
 
 
 def key_params(outputs: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -104,14 +105,26 @@ def log_entry(record: LogRecord) -> dict[str, Any]:
     }
 
 
+def pending_entry(job: LogJob) -> dict[str, Any]:
+    """Return the summary.json entry of a log that has not finished (yet)."""
+    return {"log": job.log, "stem": job.stem, "status": "pending", "exit_code": None,
+            "duration_s": None, "messages": None, "host": None, "error": None,
+            "error_type": None, "detail": None, "params": {}, "residuals": {}, "gates": []}
+
+
 def metadata() -> Mapping[str, Any]:
     """Return who made a batch: roamcal version and host."""
     return {"roamcal": __version__, "host": socket.gethostname()}
 
 
 def summary_doc(outcome: BatchOutcome) -> dict[str, Any]:
-    """Return the whole summary.json document."""
-    entries = [log_entry(r) for r in outcome.records]
+    """Return the whole summary.json document.
+
+    Written after every finished log: until the batch ends ``complete`` is false, the logs
+    still to run are listed as ``pending`` and ``exit_code`` is null.
+    """
+    entries = [log_entry(r) for r in outcome.records] + [pending_entry(j)
+                                                         for j in outcome.pending]
     counts = Counter(e["status"] for e in entries)
     return {
         **metadata(),
@@ -120,10 +133,14 @@ def summary_doc(outcome: BatchOutcome) -> dict[str, Any]:
         "mode": outcome.mode,
         "jobs": outcome.jobs,
         "scheduler": outcome.scheduler,
-        "exit_code": outcome.exit_code,
+        "exit_code": outcome.exit_code if outcome.complete else None,
+        "complete": outcome.complete,
+        "timeout_per_log_s": outcome.timeout_s,
         "counts": {"logs": len(entries), "ok": counts.get("ok", 0),
                    "gate_failed": counts.get("gate_failed", 0),
-                   "failed": counts.get("failed", 0)},
+                   "failed": counts.get("failed", 0),
+                   "timed_out": counts.get("timed_out", 0),
+                   "pending": counts.get("pending", 0)},
         "gates": list(outcome.gate_names),
         "logs": entries,
     }

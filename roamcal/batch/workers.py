@@ -20,6 +20,7 @@ from roamcal.batch.errors import layer_name, one_line
 from roamcal.batch.plan import LogJob, is_url
 from roamcal.config import Config
 from roamcal.errors import LogReadError, RoamcalError
+from roamcal.fsutil import check_log_paths
 from roamcal.io import load_stream
 
 
@@ -37,6 +38,7 @@ class LogResult:
     messages: int | None = None
     host: str = ""
     files: dict[str, bytes] | None = None
+    timed_out: bool = False  # stopped by --timeout-per-log
 
 
 def calibrate_runner(log: Path, config: Config, out: Path) -> int | None:
@@ -83,7 +85,9 @@ def run_log(job: LogJob) -> LogResult:
     with tempfile.TemporaryDirectory(prefix="roamcal-batch-") as tmp:
         out = Path(tmp) / "out" if job.ship else Path(job.out_dir)
         try:
-            messages = runner(_fetch(job.source, Path(tmp)), job.config, out)
+            local = _fetch(job.source, Path(tmp))
+            check_log_paths([local])
+            messages = runner(local, job.config, out)
             files = _collect(out) if job.ship else None
         except RoamcalError as err:
             return LogResult(job.log, job.stem, False, time.perf_counter() - tic,
@@ -99,3 +103,11 @@ def run_log(job: LogJob) -> LogResult:
 def died(job: LogJob, seconds: float, why: str) -> LogResult:
     """Return the result of a log whose worker process or Dask worker died."""
     return LogResult(job.log, job.stem, False, seconds, why, "crash")
+
+
+def timed_out(job: LogJob, seconds: float, limit_s: float) -> LogResult:
+    """Return the result of a log stopped for running longer than ``--timeout-per-log``."""
+    return LogResult(job.log, job.stem, False, seconds,
+                     f"stopped after {seconds:.1f} s: longer than --timeout-per-log "
+                     f"{limit_s:g} s; run `roamcal calibrate` on it alone, or raise the limit",
+                     "timeout", timed_out=True)
