@@ -25,7 +25,8 @@ Columns of every kind (required values, then optional values and variances ``var
 
 Quaternions are Hamilton, scalar first. Vectors are in the sensor's own frame unless named as
 world (ENU). Each sensor also carries :class:`DropCounts`: what its importer removed or
-fixed, and why.
+fixed, and why. Every importer passes its tables through :func:`screen`, so a value beyond
+its column's physical range and an unusable variance are handled the same in every format.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from roamcal.kinds import KIND_COLUMNS, SensorKind
+from roamcal.errors import LogReadError
+from roamcal.kinds import KIND_COLUMNS, PLAUSIBLE, QUATERNION_NORM_TOLERANCE, SensorKind
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,7 @@ class DropCounts:
 
     read: int = 0
     nonfinite: int = 0
+    implausible: int = 0  # a value outside its column's physical range (kinds.PLAUSIBLE)
     no_fix: int = 0
     duplicate_stamps: int = 0
     out_of_order: int = 0
@@ -214,3 +217,112 @@ class MeasurementStream(Mapping[str, SensorData]):
     def memory_bytes(self) -> int:
         """Memory held by all tables (deep), bytes."""
         return int(sum(s.table.memory_usage(deep=True).sum() for s in self.sensors.values()))
+
+
+# --- screening: the same rules for every importer ------------------------------------------
+
+def usable_variances(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (rows whose variance group is usable, elements usable) of an (n, k) array.
+
+    A group (one covariance diagonal) is usable when every element is finite and not negative
+    and one is positive; then a zero element alone is unknown. NaN, inf, negative or all-zero
+    groups are unknown as a whole: the config's or the kind's default noise stands in.
+    """
+    finite = np.isfinite(values)
+    with np.errstate(invalid="ignore"):
+        rows = finite.all(axis=1) & (values >= 0).all(axis=1) & (values > 0).any(axis=1)
+        return rows, rows[:, None] & (values > 0)
+
+
+def clean_variances(kind: SensorKind, table: dict[str, np.ndarray]) -> int:
+    """Set unusable variances to NaN in place (:func:`usable_variances`); return the rows hit.
+
+    Variance columns no row can use are removed, as if the source carried none.
+    """
+    n = len(table["t_ns"])
+    hit = np.zeros(n, dtype=bool)
+    for group in KIND_COLUMNS[kind].groups:
+        cols = [c for c in group if c in table]
+        if not cols:
+            continue
+        arr = np.column_stack([np.asarray(table[c], dtype=np.float64) for c in cols])
+        elems = usable_variances(arr)[1]
+        hit |= ~elems.all(axis=1)
+        for j, c in enumerate(cols):
+            if elems[:, j].any():
+                table[c] = np.where(elems[:, j], arr[:, j], np.nan)
+            else:
+                del table[c]
+    return int(hit.sum())
+
+
+def variance_note(label: str, hit: int, n: int) -> str:
+    """Say how many readings fell back to the default noise, and why."""
+    return (f"{label}: {hit} of {n} readings carry no usable variance (NaN, inf, zero or "
+            f"negative, or unknown); the config's or the kind's default noise is used for them")
+
+
+def implausible_rows(kind: SensorKind, table: pd.DataFrame, where: str) -> tuple[np.ndarray, str]:
+    """Return the rows holding a value beyond its column's range, and a note naming them.
+
+    Raises LogReadError (``where`` names the file and topic) for a column whose range is
+    refused as a whole (latitude, longitude): such a value means a wrong column or unit.
+    """
+    bad = np.zeros(len(table), dtype=bool)
+    first = ""
+    for col in KIND_COLUMNS[kind].all_values:
+        rng = PLAUSIBLE.get(col)
+        if rng is None or col not in table.columns:
+            continue
+        v = table[col].to_numpy(dtype=np.float64)
+        out = np.isfinite(v) & ((v < rng.lo) | (v > rng.hi))
+        if not out.any():
+            continue
+        i = int(np.flatnonzero(out)[0])
+        if rng.refuse:
+            raise LogReadError(where, f"column {col} holds {v[i]:.6g} {rng.unit} in "
+                                      f"{int(out.sum())} of {len(v)} readings (the first is "
+                                      f"reading {i + 1}), outside [{rng.lo:g}, {rng.hi:g}]: "
+                                      f"a wrong column or unit; check the mapping of {col}")
+        bad |= out
+        first = first or f"{col} = {v[i]:.3g}, outside [{rng.lo:g}, {rng.hi:g}] {rng.unit}"
+    return bad, first
+
+
+def _check_quaternions(data: SensorData) -> None:
+    """Refuse a pose source whose orientation quaternions are not unit quaternions."""
+    if data.kind != SensorKind.POSE or not len(data):
+        return
+    norm = np.linalg.norm(data.values("qw", "qx", "qy", "qz"), axis=1)
+    bad = ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        what = "all zero" if norm[i] == 0 else f"of norm {norm[i]:.6g}"
+        raise LogReadError(data.source.file, f"pose sensor {data.name!r}: {int(bad.sum())} of "
+                                             f"{len(data)} orientations are not unit quaternions "
+                                             f"(the first, reading {i + 1}, is {what}); a pose "
+                                             f"source must publish normalised quaternions",
+                           data.source.topic)
+
+
+def screen(data: SensorData) -> SensorData:
+    """Apply the plausibility rules to a freshly imported sensor (in place; returns it).
+
+    Rows with an absurd value are dropped and counted (``drops.implausible``); a latitude or
+    longitude out of range, a non-unit pose quaternion, or a ROS log time at or past 2^63 ns
+    (read as negative) is refused with a LogReadError naming the file and topic.
+    """
+    where = str(data.source.file)
+    if data.source.topic is not None and len(data) and int(data.t_ns[0]) < 0:
+        raise LogReadError(where, f"sensor {data.name!r}: a time stamp lies before 1970 or at or "
+                                  f"past 2^63 ns (the year 2262); the log's clock or bytes are "
+                                  f"corrupt", data.source.topic)
+    bad, first = implausible_rows(data.kind, data.table, str(data.source))
+    if bad.any():
+        n = len(data)
+        data.table = data.table.loc[~bad].reset_index(drop=True)
+        data.drops.implausible += int(bad.sum())
+        data.warnings.append(f"{data.name} ({data.source}): dropped {int(bad.sum())} of {n} "
+                             f"readings with a physically impossible value (first: {first})")
+    _check_quaternions(data)
+    return data

@@ -374,7 +374,8 @@ def test_csv_written_by_roamcal_reads_back_exactly(tmp_path: Path) -> None:
     stream = MeasurementStream()
     imu_cols = ["gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z", "var_gyro_x"]
     stream.add(SensorData("imu", SensorKind.IMU, pd.DataFrame(
-        {"t_ns": t, **{c: rng.standard_normal(n) for c in imu_cols}}), Source("x.mcap", "/imu")))
+        {"t_ns": t, **{c: np.abs(rng.standard_normal(n)) if c.startswith("var_")  # variances > 0
+                       else rng.standard_normal(n) for c in imu_cols}}), Source("x.mcap", "/imu")))
     stream.add(SensorData("mag", SensorKind.MAGNETOMETER, pd.DataFrame(
         {"t_ns": t[::2], **{c: rng.standard_normal(n // 2) * 4e-5
                            for c in ("mag_x", "mag_y", "mag_z")}}),

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from roamcal.config import bounds
 from roamcal.config.schema import Config, Datum
 from roamcal.config.validate import parse_yaml, read_limited
 from roamcal.errors import ConfigError
@@ -80,6 +81,10 @@ def merge_calibration(config: Config, calibration: dict[str, Any] | str | Path,
             if not np.all(np.isfinite(arr)):
                 raise ConfigError(where, f"sensors.{name}.{pname}.value",
                                   "expected finite numbers")
+            bound = bounds.PARAMS.get(pname)
+            why = bound.problem(arr) if bound is not None else None
+            if why is not None:
+                raise ConfigError(where, f"sensors.{name}.{pname}.value", why)
             new[pname] = arr.tolist()
         sensors[name] = replace(sc, params=new)
     return replace(config, sensors=sensors), skipped

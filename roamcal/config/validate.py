@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from roamcal.config import bounds
 from roamcal.config.schema import Config, Datum, SensorConfig, SolverConfig
 from roamcal.errors import ConfigError
 from roamcal.kinds import KIND_COLUMNS, SensorKind
@@ -76,12 +77,21 @@ class _Checker:
                                  f"got {quote(value)}")
         return float(value)
 
-    def vector3(self, value: Any, key: str) -> tuple[float, float, float]:
-        """Return a list of three numbers as a tuple."""
+    def vector3(self, value: Any, key: str, bound: bounds.Bound | None = None
+                ) -> tuple[float, float, float]:
+        """Return a list of three numbers as a tuple (each within ``bound`` if given)."""
         if not isinstance(value, list | tuple) or len(value) != 3:
             raise self.fail(key, f"expected a list of 3 numbers [x, y, z], got {quote(value)}")
         x, y, z = (self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
+        for i, v in enumerate((x, y, z)):
+            self.within(v, f"{key}[{i}]", bound)
         return (x, y, z)
+
+    def within(self, value: Any, key: str, bound: bounds.Bound | None) -> None:
+        """Refuse a value outside its physical range (:mod:`roamcal.config.bounds`)."""
+        why = bound.problem(value) if bound is not None else None
+        if why is not None:
+            raise self.fail(key, why)
 
     def string(self, value: Any, key: str) -> str:
         """Return a non-empty string."""
@@ -109,13 +119,30 @@ def parse_config(doc: Any, path: str = "<config>", sha256: str = "") -> Config:
     c.unknown_keys(top, TOP_KEYS, "")
     datum = _datum(c, top.get("datum", "auto"))
     rate = c.number(top.get("keyframe_rate", 10.0), "keyframe_rate", positive=True)
+    c.within(rate, "keyframe_rate", bounds.KEYFRAME_RATE)
     solver = _solver(c, c.mapping(top.get("solver"), "solver"))
     sensors_raw = c.mapping(top.get("sensors"), "sensors")
     if not sensors_raw:
         raise c.fail("sensors", "expected at least one sensor (a mapping of name: {kind: ...})")
+    for name in sensors_raw:
+        _sensor_name(c, name)
     sensors = {name: _sensor(c, name, raw) for name, raw in sensors_raw.items()}
     return Config(sensors=sensors, datum=datum, keyframe_rate=rate, solver=solver,
                   path=path, sha256=sha256)
+
+
+#: Characters a sensor name may not hold: names become CSV headers, file names and key paths.
+_NAME_FORBIDDEN = frozenset(',"')
+
+
+def _sensor_name(c: _Checker, name: str) -> None:
+    """Refuse a sensor name that cannot stand in a CSV header or a one-line message."""
+    bad = next((ch for ch in name if ch in _NAME_FORBIDDEN or not ch.isprintable()), None)
+    if not name.strip() or bad is not None:
+        what = "is blank" if bad is None else f"contains {bad!r}"
+        raise c.fail(f"sensors.{quote(name)}", f"the sensor name {what}; sensor names become CSV "
+                                              f"columns and file names: use letters, digits, "
+                                              f"'_' and '-'")
 
 
 def _datum(c: _Checker, raw: Any) -> Datum | None:
@@ -129,6 +156,7 @@ def _datum(c: _Checker, raw: Any) -> Datum | None:
     if not -90 <= datum.lat <= 90 or not -180 <= datum.lon <= 360:
         raise c.fail("datum", f"lat must be in [-90, 90] and lon in [-180, 360] degrees, "
                               f"got {datum.lat}, {datum.lon}")
+    c.within(datum.alt, "datum.alt", bounds.ALTITUDE)
     return datum
 
 
@@ -140,12 +168,13 @@ def _solver(c: _Checker, raw: dict[str, Any]) -> SolverConfig:
         raise c.fail("solver.max_iterations", f"expected a whole number, got {quote(max_it)}")
     if not isinstance(raw.get("verbose", False), bool):
         raise c.fail("solver.verbose", f"expected true or false, got {quote(raw['verbose'])}")
-    return SolverConfig(
-        max_iterations=int(c.number(max_it, "solver.max_iterations", positive=True)),
-        relative_tolerance=c.number(raw.get("relative_tolerance", 1e-6),
-                                    "solver.relative_tolerance", positive=True),
-        verbose=bool(raw.get("verbose", False)),
-    )
+    iterations = c.number(max_it, "solver.max_iterations", positive=True)
+    c.within(iterations, "solver.max_iterations", bounds.MAX_ITERATIONS)
+    tolerance = c.number(raw.get("relative_tolerance", 1e-6), "solver.relative_tolerance",
+                         positive=True)
+    c.within(tolerance, "solver.relative_tolerance", bounds.RELATIVE_TOLERANCE)
+    return SolverConfig(max_iterations=int(iterations), relative_tolerance=tolerance,
+                        verbose=bool(raw.get("verbose", False)))
 
 
 def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
@@ -167,11 +196,14 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     noise = c.mapping(s.get("noise"), f"{key}.noise")
     c.unknown_keys(noise, tuple(n.name for n in spec.noise), f"{key}.noise")
     noise_f = {k: c.number(v, f"{key}.noise.{k}", positive=True) for k, v in noise.items()}
+    for k, v in noise_f.items():
+        c.within(v, f"{key}.noise.{k}", bounds.noise_bound(k))
     params = _params(c, s.get("params"), key, kind)
     estimate = _estimate(c, s.get("estimate", []), key, kind)
 
-    position = c.vector3(s["position"], f"{key}.position") if "position" in s else (0.0, 0.0, 0.0)
-    rotation = (c.vector3(s["rotation_rpy"], f"{key}.rotation_rpy")
+    position = (c.vector3(s["position"], f"{key}.position", bounds.POSITION)
+                if "position" in s else (0.0, 0.0, 0.0))
+    rotation = (c.vector3(s["rotation_rpy"], f"{key}.rotation_rpy", bounds.ROTATION)
                 if "rotation_rpy" in s else (0.0, 0.0, 0.0))
     if kind == SensorKind.IMU and "rotation_rpy" not in params:
         params["rotation_rpy"] = list(rotation)
@@ -261,6 +293,7 @@ def _params(c: _Checker, raw: Any, key: str, kind: SensorKind) -> dict[str, Any]
             raise c.fail(pkey, msg) from None
         if not np.all(np.isfinite(arr)):
             raise c.fail(pkey, f"expected finite numbers, got {quote(value)}")
+        c.within(arr, pkey, bounds.PARAMS.get(pname))
         out[pname] = arr.tolist()
     return out
 
@@ -342,6 +375,7 @@ def _expanded_size(node: yaml.Node, path: str, limit: int) -> int:
         if isinstance(n, yaml.SequenceNode):
             total += sum(size(c) for c in n.value)
         elif isinstance(n, yaml.MappingNode):
+            _unique_keys(n, path)
             total += sum(size(k) + size(v) for k, v in n.value)
         active.discard(key)
         if total > limit:
@@ -351,6 +385,22 @@ def _expanded_size(node: yaml.Node, path: str, limit: int) -> int:
         return total
 
     return size(node)
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+def _unique_keys(node: yaml.MappingNode, path: str) -> None:
+    """Refuse a mapping that gives one key twice (YAML would silently keep the last)."""
+    seen: set[str] = set()
+    for k, _ in node.value:
+        if not isinstance(k, yaml.ScalarNode) or k.tag == _MERGE_TAG:
+            continue
+        if k.value in seen:
+            raise ConfigError(path, "", f"key {quote(k.value)} is given twice in one mapping "
+                                        f"(line {k.start_mark.line + 1}); YAML would silently "
+                                        f"keep the last: give each key once")
+        seen.add(k.value)
 
 
 def parse_yaml(text: bytes, path: str) -> Any:

@@ -36,7 +36,10 @@ from roamcal.stream import (
     SensorData,
     SensorKind,
     Source,
+    clean_variances,
     count_order_problems,
+    screen,
+    variance_note,
 )
 
 _SEPS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "whitespace": r"\s+"}
@@ -458,24 +461,30 @@ def _build(path: Path, layout: Layout, frame: pd.DataFrame, plan: Plan) -> Senso
         if col == "t":
             continue
         v = pd.to_numeric(frame[h], errors="coerce").to_numpy(dtype=np.float64)
-        keep &= np.isfinite(v)
-        values[col] = v * factors[col] if factors[col] != 1.0 else v
+        if not col.startswith("var_"):  # an unusable variance falls back to the default noise
+            keep &= np.isfinite(v)
+        with np.errstate(over="ignore", invalid="ignore"):
+            values[col] = v * factors[col] if factors[col] != 1.0 else v
     n = len(frame)
     n_keep = int(keep.sum())
     unit = plan.units.get("t", "s")
     _check_time_range(path, plan, t_raw[keep], unit)
     t_ns = U.to_ns(t_raw[keep], unit)
-    table = pd.DataFrame({"t_ns": t_ns, **{c: v[keep] for c, v in values.items()}})
+    columns = {"t_ns": t_ns, **{c: v[keep] for c, v in values.items()}}
+    no_var = clean_variances(plan.kind, columns)
     ooo, dup = count_order_problems(t_ns)
-    drops = DropCounts(read=n, nonfinite=n - n_keep, out_of_order=ooo, duplicate_stamps=dup)
+    drops = DropCounts(read=n, nonfinite=n - n_keep, out_of_order=ooo, duplicate_stamps=dup,
+                       default_covariance=no_var)
     notes = list(plan.warnings)
     if n_keep < n:
         notes.append(f"dropped {n - n_keep} of {n} rows with a missing, NaN or inf value")
+    if no_var:
+        notes.append(variance_note(f"{plan.name} ({path.name})", no_var, n_keep))
     if ooo or dup:
         notes.append(f"{ooo} out-of-order and {dup} repeated time stamps; table sorted by time")
-    return SensorData(name=plan.name, kind=plan.kind, table=table,
-                      source=Source(file=str(path), topic=None, msgtype="csv"), drops=drops,
-                      warnings=notes, units=dict(plan.record_units))
+    return screen(SensorData(name=plan.name, kind=plan.kind, table=pd.DataFrame(columns),
+                             source=Source(file=str(path), topic=None, msgtype="csv"),
+                             drops=drops, warnings=notes, units=dict(plan.record_units)))
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,16 @@ from roamcal.io.ros.mapping import (
     topic_paths,
 )
 from roamcal.io.ros.types import Block, Part, RawTopic, TopicInfo, topic_typestore
-from roamcal.stream import DropCounts, SensorData, SensorKind, Source, count_order_problems
+from roamcal.stream import (
+    DropCounts,
+    SensorData,
+    SensorKind,
+    Source,
+    count_order_problems,
+    screen,
+    usable_variances,
+    variance_note,
+)
 from roamcal.units import factor, field_factor
 
 K = SensorKind
@@ -114,11 +123,12 @@ def decode(path: str, raw: RawTopic, paths: list[str], plan: cdr.Plan
 def _group_valid(cols: dict[str, np.ndarray], group: Group, variance: bool) -> np.ndarray:
     """Rows where a group's values are usable."""
     arr = np.column_stack([cols[p] for p in group.columns.values()])
-    ok = np.isfinite(arr).all(axis=1)
     if variance:
-        ok &= (arr >= 0).all(axis=1) & (arr > 0).any(axis=1)
-    elif len(group.columns) > 1:
-        ok &= (arr != 0).any(axis=1)
+        ok = usable_variances(arr)[0]
+    else:
+        ok = np.isfinite(arr).all(axis=1)
+        if len(group.columns) > 1:
+            ok &= (arr != 0).any(axis=1)
     if group.flag is not None:
         ok &= cols[group.flag] != group.unknown
     return ok
@@ -182,9 +192,7 @@ def _columns(ext: Extractor, cols: dict[str, np.ndarray], keep: np.ndarray, drop
     if ext.covariances:
         drops.default_covariance = int(default_cov.sum())
         if drops.default_covariance:
-            warnings.append(f"{label}: {drops.default_covariance} of {len(default_cov)} messages "
-                            f"carry no usable covariance (zero or unknown); the config's or the "
-                            f"kind's default noise is used for them")
+            warnings.append(variance_note(label, drops.default_covariance, len(default_cov)))
     return table
 
 
@@ -203,9 +211,9 @@ def build_sensor(path: str, info: TopicInfo, prep: Prepared, cols: dict[str, np.
     drops.out_of_order, drops.duplicate_stamps = count_order_problems(t)
     if drops.out_of_order:
         warnings.append(f"{label}: {drops.out_of_order} stamps go back in time; sorted")
-    return SensorData(name=want.name, kind=want.kind, table=pd.DataFrame(table),
-                      source=Source(path, info.topic, info.msgtype), drops=drops,
-                      warnings=warnings, units=units)
+    return screen(SensorData(name=want.name, kind=want.kind, table=pd.DataFrame(table),
+                             source=Source(path, info.topic, info.msgtype), drops=drops,
+                             warnings=warnings, units=units))
 
 
 def _apply_units(table: dict[str, np.ndarray], info: TopicInfo, want: Wanted,
