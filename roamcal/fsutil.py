@@ -273,7 +273,7 @@ def folder_lock(folder: str | Path) -> Iterator[Path]:
         fd = _take_lock(lock, target)
     except BaseException as err:
         _remove_empty(made)
-        if isinstance(err, OSError):
+        if isinstance(err, OSError) and not isinstance(err, RoamcalError):
             raise WriteError(f"{target}: cannot make it or its lock file "
                              f"({write_problem(err)})") from None
         raise
