@@ -79,7 +79,7 @@ def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...]
              truth_init: bool, truth_rate: float, gnss_lag: float, wheel_lag: float) -> None:
     """Write a simulated drive with known ground truth and calibration."""
     from roamcal import sim
-    from roamcal.fsutil import require_writable_folder
+    from roamcal.fsutil import require_writable_folder, write_error
 
     require_writable_folder(out_dir)
     outage = sim.parse_window(gnss_outage) if gnss_outage else None
@@ -87,7 +87,12 @@ def simulate(out_dir: Path, duration: float, seed: int, formats: tuple[str, ...]
                           gnss_outage_s=outage, gnss_sigma_m=gnss_sigma,
                           truth_init=truth_init, truth_rate_hz=truth_rate,
                           gnss_lag_s=gnss_lag, wheel_lag_s=wheel_lag)
-    written = sim.simulate_to_dir(out_dir, opts, formats=formats, name=name)
+    try:
+        written = sim.simulate_to_dir(out_dir, opts, formats=formats, name=name)
+    except OSError as err:  # a log writer's refused write (full disk) names no file itself
+        if isinstance(err, RoamcalError):
+            raise
+        raise write_error(out_dir, err) from None
     for path in written:
         console.print(f"wrote {path}")
 

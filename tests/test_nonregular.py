@@ -83,7 +83,7 @@ def test_out_as_a_dangling_symlink_is_one_line(command: str, sim_run: SimRun, tm
     args = {"calibrate": ["calibrate", sim_run.log, "--config", config],
             "track": ["track", sim_run.log, "--calibration", sim_run.out / "calibration.yaml"],
             "batch": ["batch", sim_run.log, "--config", config],
-            "simulate": ["simulate", "--duration", "5"]}[command]
+            "simulate": ["simulate", "--duration", "12"]}[command]
     code, _, err = run_cli(monkeypatch, capsys, *args, "--out", out)
     assert code == 2
     assert f"--out {out}: {out} is a link to {tmp_path / 'gone'}, which does not exist" in \
