@@ -37,10 +37,18 @@ def calibrate_attitude(stream: MeasurementStream, config: Config | None = None,
                        options: AttitudeOptions | None = None) -> Solution:
     """Calibrate gyro bias and magnetometer hard/soft iron from IMU + magnetometer alone."""
     inputs = prepare.prepare(stream, config, options or AttitudeOptions())
-    solved = solve.solve(inputs, progress)
-    if progress is not None:
-        progress("covariances", None)
-    return extract.extract(inputs, solved)
+    try:
+        solved = solve.solve(inputs, progress)
+        if progress is not None:
+            progress("covariances", None)
+        return extract.extract(inputs, solved)
+    except RuntimeError as err:  # GTSAM's IndeterminateSystemException and kin
+        sensors = ", ".join(repr(s) for s in (inputs.imu.name, *(m.name for m in inputs.mags)))
+        why = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        raise AttitudeError(f"attitude-only graph of {sensors}: GTSAM cannot solve it ({why}); "
+                            f"the readings do not determine every estimated parameter: record "
+                            f"longer while turning the sensor through many orientations, or "
+                            f"estimate fewer magnetometer parameters (estimate:)") from None
 
 
 def check_inputs(stream: MeasurementStream, config: Config | None = None) -> list[str]:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from roamcal.config import Config, did_you_mean, load_calibration
+from roamcal.config.validate import quote
 from roamcal.errors import ConfigError, RoamcalError
 from roamcal.models import SPECS
 
@@ -48,6 +49,10 @@ _DRIFT = re.compile(r"^\s*(?P<path>[^=]+?)\s*=\s*(?P<num>[^=\s%]+?)\s*(?P<unit>%
 _SEGMENT = re.compile(r"\.?(?P<name>[A-Za-z_][\w-]*)(?P<idx>(?:\[\s*\d+\s*(?:,\s*\d+\s*)?\])*)")
 _INDEX = re.compile(r"\d+")
 _COMMA = re.compile(r",(?![^\[]*\])")
+
+
+#: Longest rule read (a real rule is a few dozen characters); longer text is refused unparsed.
+MAX_RULE_CHARS = 500
 
 
 class GateError(RoamcalError):
@@ -216,8 +221,21 @@ def _param_target(rule: str, sensor: str, shape: tuple[int, ...], field: str,
     return Target(sensor, field, idx if idx else None, attr)
 
 
+def _bounded(text: str) -> str:
+    """Return a rule without its outer blanks (GateError if longer than MAX_RULE_CHARS).
+
+    The rule patterns then run in time linear in the rule's length.
+    """
+    text = text.strip()
+    if len(text) > MAX_RULE_CHARS:
+        raise GateError(f"gate {text[:40]!r}...: {len(text)} characters, longer than any rule "
+                        f"({MAX_RULE_CHARS} at most); write e.g. gnss.whitened_rms>2")
+    return text
+
+
 def parse_rule(text: str, config: Config) -> Rule:
     """Parse one ``--fail-on`` rule, e.g. ``gnss.whitened_rms>2`` (GateError if malformed)."""
+    text = _bounded(text)
     m = _RULE.match(text)
     if m is None:
         raise _fail(text, "expected <sensor>.<field> <op> <number> with op one of > >= < <=, "
@@ -246,6 +264,7 @@ def _ref_entry(ref: Mapping[str, Any], ref_path: str, t: Target, rule: str) -> A
 def parse_drift(text: str, config: Config, reference: Mapping[str, Any],
                 ref_path: str = "<reference>") -> Drift:
     """Parse one ``--max-drift`` rule, e.g. ``wheels.k_speed=0.5%``, against a reference."""
+    text = _bounded(text)
     m = _DRIFT.match(text)
     if m is None:
         raise _fail(text, "expected <sensor>.<param>=<limit> with limit a number, N% or "
@@ -258,6 +277,9 @@ def parse_drift(text: str, config: Config, reference: Mapping[str, Any],
     entry = _ref_entry(reference, ref_path, target, text)
     value = entry.get("value") if isinstance(entry, dict) else entry
     sigma = entry.get("sigma") if isinstance(entry, dict) else None
+    shape = SPECS[config.sensors[target.sensor].kind].param(target.field).shape
+    _check_reference(text, f"{ref_path}: sensors.{target.sensor}.{target.field}", value, sigma,
+                     shape)
     try:
         ref = _elements(value, target.index)
         ref_sigma = None if sigma is None else _elements(
@@ -269,6 +291,32 @@ def parse_drift(text: str, config: Config, reference: Mapping[str, Any],
         raise _fail(text, f"the reference value of {target.label} is 0, so a % limit means "
                           f"nothing; give an absolute limit")
     return Drift(text, target, limit, unit, ref, ref_sigma)
+
+
+def _check_reference(rule: str, where: str, value: Any, sigma: Any,
+                     shape: tuple[int, ...]) -> None:
+    """Refuse a reference entry whose value is not finite numbers of the parameter's shape, or
+    whose sigma is not null or non-negative finite numbers of that shape (or one number)."""
+    want = "a number" if not shape else f"shape {list(shape)}"
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(rule, f"{where}.value is {quote(value)}, not {want}") from None
+    if arr.shape != shape and not (len(shape) == 2 and arr.shape == (shape[0] * shape[1],)):
+        raise _fail(rule, f"{where}.value is {quote(value)}, not {want}")
+    if not np.isfinite(arr).all():
+        raise _fail(rule, f"{where}.value holds {quote(value)}: expected finite numbers")
+    if sigma is None:
+        return
+    try:
+        sig = np.asarray(sigma, dtype=np.float64)
+        np.broadcast_to(sig, arr.shape)
+    except (TypeError, ValueError):
+        raise _fail(rule, f"{where}.sigma is {quote(sigma)}, not null or {want} of sigmas"
+                    ) from None
+    if not (np.isfinite(sig) & (sig >= 0)).all():
+        raise _fail(rule, f"{where}.sigma holds {quote(sigma)}: expected sigmas >= 0 "
+                          f"(or null)")
 
 
 def parse_gates(fail_on: Sequence[str], max_drift: Sequence[str], reference: str | Path | None,
@@ -283,6 +331,12 @@ def parse_gates(fail_on: Sequence[str], max_drift: Sequence[str], reference: str
                         "estimates none; gate residual statistics instead")
     if max_drift and reference is None:
         raise GateError("--max-drift needs --reference REF.yaml (the calibration to compare with)")
+    for option, items in (("--fail-on", fail_on), ("--max-drift", max_drift)):
+        for item in items:
+            if not item.strip(" \t\n,"):
+                raise GateError(f"{option} {quote(item)}: an empty rule (an unset variable in a CI "
+                                f"script?); give a rule such as gnss.whitened_rms>2, or leave "
+                                f"{option} out")
     if reference is not None and not max_drift:
         raise GateError("--reference needs at least one --max-drift rule, e.g. "
                         "--max-drift wheels.k_speed=0.5%")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv as _csv
 import re
+import reprlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +43,10 @@ from roamcal.stream import (
     variance_note,
 )
 
+#: Longest column name read; a longer header field is not a header (a corrupt or binary file).
+MAX_HEADER_CHARS = 1000
+_SHORT = reprlib.Repr()
+_SHORT.maxstring = 60
 _SEPS = {",": ",", ";": ";", "\t": "\t", "tab": "\t", "whitespace": r"\s+"}
 _HEAD_BYTES = 1 << 20
 _INT_TIME_UNITS = ("ns", "us", "ms")
@@ -151,14 +156,14 @@ def sniff(path: Path, delimiter: str | None = None) -> Layout:
     header_line = lines[idx]
     data = next((ln for ln in lines[idx + 1:] if ln.strip()), None)
     sep = _SEPS[delimiter] if delimiter else _guess_sep(header_line, data)
-    names = _split(header_line, sep)
+    names = _split(header_line, sep, path)
     if names and all(_NUM.match(n) for n in names if n):
         comment = lines[idx - 1].lstrip() if idx > 0 else ""
         if not comment.startswith("#"):
             raise CsvReadError(str(path), "the first line holds numbers, not column names; add a "
                                           "header line naming the columns (e.g. t,gyro_x,...)")
         data, header_line = header_line, comment.lstrip("#")
-        names = _split(header_line, sep)
+        names = _split(header_line, sep, path)
     if data is None:
         raise CsvReadError(str(path), "has a header line but no data rows")
     if sep == r"\s+" and len(data.split()) != len(names):
@@ -178,11 +183,24 @@ def _guess_sep(header: str, data: str | None) -> str:
     return cands[0] if cands else r"\s+"
 
 
-def _split(line: str, sep: str) -> list[str]:
-    """Split a header line into stripped names."""
+def _split(line: str, sep: str, path: Path | None = None) -> list[str]:
+    """Split a header line into stripped names (CsvReadError for a field over the limit)."""
     if sep == r"\s+":
-        return line.split()
-    return [n.strip().strip('"').strip() for n in next(_csv.reader([line], delimiter=sep))]
+        names = line.split()
+    else:
+        try:
+            names = [n.strip().strip('"').strip()
+                     for n in next(_csv.reader([line], delimiter=sep))]
+        except _csv.Error as err:
+            raise CsvReadError(str(path or "<csv>"), f"cannot read the header line ({err}); a "
+                                                     f"header names columns, each a short "
+                                                     f"field") from None
+    long = next((n for n in names if len(n) > MAX_HEADER_CHARS), None)
+    if long is not None:
+        raise CsvReadError(str(path or "<csv>"), f"a header field is {len(long)} characters long "
+                                                 f"({_SHORT.repr(long)}); a column name has at "
+                                                 f"most {MAX_HEADER_CHARS}: is this a CSV log?")
+    return names
 
 
 def _unique(names: Sequence[str]) -> tuple[str, ...]:
@@ -422,10 +440,11 @@ def _check_numeric(path: Path, layout: Layout, col: pd.Series, is_time: bool) ->
         return
     i = int(bad[0])
     hint = ("; time must be numbers (seconds, or ns/us/ms with units.t)" if is_time else
-            "; a decimal comma needs ';' or tab separators" if "," in str(col.iloc[i]) else "")
+            "; a decimal comma needs ';' or tab separators" if "," in str(col.iloc[i])[:100]
+            else "")
     raise CsvReadError(str(path), f"column {col.name!r}, data row {i + 1} (line "
-                                  f"{layout.data_line + i + 1}): {col.iloc[i]!r} is not a number"
-                                  f" ({len(bad)} such value(s) in that column){hint}")
+                                  f"{layout.data_line + i + 1}): {_SHORT.repr(col.iloc[i])} is "
+                                  f"not a number ({len(bad)} such value(s) in that column){hint}")
 
 
 def _time_values(col: pd.Series) -> tuple[np.ndarray, np.ndarray]:

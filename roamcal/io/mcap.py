@@ -218,19 +218,33 @@ def _walk_chunk(path: str, data: bytes, offset: int, got: _Gathered,
             raise McapReadError(path, f"chunk at byte {offset} has messages of unknown "
                                       f"channel {cid}; the file is corrupt")
         positions, lens = offs.arrays()
-        _add_blocks(ch, data, positions, lens - 22, _gather_u8(data, positions + 15), keep_data)
+        try:
+            t = _gather_u8(data, positions + 15)
+        except ValueError as err:
+            raise McapReadError(path, f"chunk at byte {offset}: {err}", ch.topic) from None
+        _add_blocks(ch, data, positions, lens - 22, t, keep_data)
+
+
+#: Log times are uint64 in MCAP but int64 ns in roamcal's tables.
+_MAX_LOG_NS = 2**63
 
 
 def _gather_u8(data: bytes, at: np.ndarray) -> np.ndarray:
-    """Read little-endian uint64 values at byte offsets (the log times of message records)."""
+    """Read little-endian uint64 values at byte offsets (the log times of message records).
+
+    Raises ValueError for a time at or past 2^63 ns (the year 2262), which int64 cannot hold.
+    """
     if len(at) > 1 and (np.diff(at) == at[1] - at[0]).all() and at[1] > at[0]:
-        return np.ndarray((len(at),), "<u8", data, int(at[0]), (int(at[1] - at[0]),)).astype(
-            np.int64)
-    if len(at) == 1:
-        return np.ndarray((1,), "<u8", data, int(at[0])).astype(np.int64)
-    buf = np.frombuffer(data, np.uint8)
-    raw = buf[at[:, None] + np.arange(8)]
-    return raw.view("<u8")[:, 0].astype(np.int64)
+        raw = np.ndarray((len(at),), "<u8", data, int(at[0]), (int(at[1] - at[0]),))
+    elif len(at) == 1:
+        raw = np.ndarray((1,), "<u8", data, int(at[0]))
+    else:
+        buf = np.frombuffer(data, np.uint8)
+        raw = buf[at[:, None] + np.arange(8)].view("<u8")[:, 0]
+    if len(raw) and int(raw.max()) >= _MAX_LOG_NS:
+        raise ValueError(f"a message's log time is {int(raw.max())} ns, at or past 2^63 ns "
+                         f"(the year 2262): the clock or the bytes are corrupt")
+    return raw.astype(np.int64)
 
 
 def _add_blocks(ch: _Channel, data: bytes, pos: np.ndarray, lengths: np.ndarray,
@@ -359,6 +373,10 @@ def _gather_linear(path: str, fh: Any, select: Any, keep_data: bool) -> _Gathere
                 _walk_chunk(path, data, offset, got, None, keep_data)
                 last_t = record.message_end_time
             elif isinstance(record, Message):
+                if not 0 <= record.log_time < _MAX_LOG_NS:
+                    raise McapReadError(path, f"message at byte {fh.tell()}: log time "
+                                              f"{record.log_time} ns is at or past 2^63 ns (the "
+                                              f"year 2262); the clock or the bytes are corrupt")
                 lists = loose.setdefault(record.channel_id, ([], []))
                 lists[0].append(record.data)
                 lists[1].append(record.log_time)

@@ -98,7 +98,7 @@ def _recover(path: Path, keep: bool = True) -> _Recovered:
                 if src.tell() > size:
                     raise EOFError("the last record is cut off")
         except (rec.ReaderError, struct.error, KeyError, OSError, ValueError, EOFError,
-                RuntimeError) as err:
+                RuntimeError, AssertionError, IndexError, OverflowError, MemoryError) as err:
             got.stopped_at = pos
             got.reason = " ".join(str(err).split()) or type(err).__name__
     return got

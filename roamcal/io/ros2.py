@@ -15,6 +15,7 @@ import yaml
 
 from roamcal.config import Config
 from roamcal.io import mcap
+from roamcal.io.errors import Ros2ReadError
 from roamcal.io.ros.reader import read_bag, scan_bag
 from roamcal.io.ros.types import TopicScan
 from roamcal.stream import SensorData
@@ -23,6 +24,22 @@ from roamcal.stream import SensorData
 def bag_folder(path: Path) -> Path:
     """Return the bag folder for a folder, its metadata.yaml or one of its storage files."""
     return path if path.is_dir() else path.parent
+
+
+def check_folder(folder: Path) -> None:
+    """Refuse a bag folder whose metadata.yaml is unreadable or not UTF-8 text."""
+    meta = folder / "metadata.yaml"
+    try:
+        raw = meta.read_bytes()
+    except OSError as err:
+        raise Ros2ReadError(str(folder), f"cannot read metadata.yaml ({err.strerror})") from None
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise Ros2ReadError(str(folder), f"metadata.yaml is not UTF-8 text (byte {err.start} of "
+                                         f"{len(raw)}); the bag folder is damaged: restore "
+                                         f"metadata.yaml (`ros2 bag reindex` rebuilds it)"
+                            ) from None
 
 
 def mcap_files(folder: Path) -> list[Path] | None:
@@ -34,7 +51,7 @@ def mcap_files(folder: Path) -> list[Path] | None:
                 None, "", "none", "NONE"):
             return None
         files = [folder / name for name in info["relative_file_paths"]]
-    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+    except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError, AttributeError):
         return None
     return files if files and all(f.is_file() for f in files) else None
 
@@ -42,6 +59,7 @@ def mcap_files(folder: Path) -> list[Path] | None:
 def read(path: Path, config: Config | None) -> list[SensorData]:
     """Read the configured (or all recognised) topics of a ROS 2 bag folder."""
     folder = bag_folder(path)
+    check_folder(folder)
     files = mcap_files(folder)
     if files is None:
         return read_bag(str(folder), config, ros1=False)
@@ -56,6 +74,7 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
 def scan(path: Path, warnings: list[str] | None = None) -> list[TopicScan]:
     """List a ROS 2 bag's topics with their log times."""
     folder = bag_folder(path)
+    check_folder(folder)
     files = mcap_files(folder)
     if files is None:
         return scan_bag(str(folder), ros1=False)

@@ -16,9 +16,15 @@ from typing import Any
 import numpy as np
 
 from roamcal.config.calibration_file import load_calibration, sensor_entries
+from roamcal.config.validate import quote
+from roamcal.errors import ConfigError, GateFailed, RoamcalError
 
 #: |Δ/σ| above this is flagged as a real difference.
 FLAG_SIGMAS = 3.0
+
+
+class DiffError(RoamcalError):
+    """The comparison cannot give a verdict: a NaN threshold, or nothing to compare."""
 
 
 @dataclass(frozen=True)
@@ -116,9 +122,57 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> list[ParamDiff]:
     return out
 
 
+def check_numbers(doc: dict[str, Any], path: str | Path) -> None:
+    """Refuse a calibration whose values or sigmas are not numbers (ConfigError naming the key).
+
+    A value is a number or nested lists of numbers; a sigma is also allowed to be null (fixed);
+    sigmas must not be negative. A tampered file so fails before any comparison.
+    """
+    for key, entry in _params(doc).items():
+        for attr in ("value", "sigma"):
+            raw = entry.get(attr)
+            if raw is None and attr == "sigma":
+                continue
+            where = f"sensors.{key}.{attr}"
+            try:
+                arr = np.asarray(raw, dtype=float)
+            except (TypeError, ValueError):
+                raise ConfigError(str(path), where, f"expected a number or a list of numbers, "
+                                                    f"got {quote(raw)}") from None
+            if attr == "sigma" and bool(np.any(arr < 0)):
+                raise ConfigError(str(path), where, f"a sigma must not be negative, got "
+                                                    f"{quote(raw)}")
+
+
 def compare_files(path_a: str | Path, path_b: str | Path) -> list[ParamDiff]:
     """Compare two calibration.yaml files (ConfigError naming a file that is not one)."""
-    return compare(load_calibration(path_a), load_calibration(path_b))
+    docs = []
+    for path in (path_a, path_b):
+        doc = load_calibration(path)
+        check_numbers(doc, path)
+        docs.append(doc)
+    return compare(*docs)
+
+
+def gate(diffs: list[ParamDiff], fail_above: float | None) -> None:
+    """Apply ``diff --fail-above``: GateFailed when a parameter differs by more sigmas.
+
+    DiffError (exit 2, bad input) for a threshold that is not a number >= 0, and when no
+    parameter could be compared in sigmas: a gate with nothing to check must not pass.
+    """
+    if fail_above is None:
+        return
+    if not math.isfinite(fail_above) or fail_above < 0:
+        raise DiffError(f"--fail-above {fail_above:g}: expected a number of sigmas >= 0")
+    worst = max((d.max_sigmas for d in diffs if d.max_sigmas is not None), default=None)
+    if worst is None:
+        counts = ", ".join(sorted({d.status for d in diffs})) or "no parameters"
+        raise DiffError(f"--fail-above {fail_above:g}: no parameter is compared in sigmas "
+                        f"({counts}); the two files share no estimated parameter")
+    if worst > fail_above:
+        over = [d.key for d in diffs if (d.max_sigmas or 0) > fail_above]
+        raise GateFailed(f"{', '.join(over)} differ by more than {fail_above:g} sigma "
+                         f"(largest {worst:.2f})")
 
 
 def _list(x: np.ndarray | None) -> list[float | None] | None:

@@ -138,9 +138,12 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
     ``start`` when given. ``batch`` (a trajectory table at the same keyframes) yields the
     departure; ``sigmas`` adds per-keyframe position sigmas (not counted in the latency).
     """
-    if lag_s <= 0:
-        raise RoamcalError(f"--lag {lag_s:g}: expected a positive number of seconds")
     t_key = vg.inputs.t_key
+    spacing = float(np.max(np.diff(t_key))) if len(t_key) > 1 else 0.0
+    if not lag_s > 0 or lag_s < spacing * (1 - 1e-6):
+        raise RoamcalError(f"--lag {lag_s:g}: the window must span at least the keyframe "
+                           f"spacing ({spacing:.3g} s here), or keyframes leave it before they "
+                           f"are estimated; give --lag {spacing:.3g} or more")
     n = vg.n_keyframes
     factors = update_factors(vg)
     init = start if start is not None else vg.values

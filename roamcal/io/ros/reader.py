@@ -3,7 +3,8 @@
 rosbags' AnyReader opens the container and lists its connections; every chunk is decompressed
 once, in one pass over the selected topics. The raw messages then go through the mapping
 (:mod:`roamcal.io.ros.mapping`) and the column-wise builder (:mod:`roamcal.io.ros.build`).
-rosbags' own errors are translated here, at the boundary, into :class:`Ros1ReadError` (or its
+rosbags' own errors (and the assertions, sqlite and decompressor errors a damaged bag raises
+inside it) are translated here, at the boundary, into :class:`Ros1ReadError` (or its
 :class:`BagIndexDamaged`, which :mod:`roamcal.io.ros1` recovers from) and :class:`Ros2ReadError`.
 """
 
@@ -32,6 +33,7 @@ from roamcal.stream import SensorData
 
 def _rosbags_errors() -> tuple[type[BaseException], ...]:
     """Exceptions rosbags and its decompressors raise on bad input."""
+    import sqlite3
     import struct
     import zlib
 
@@ -42,7 +44,8 @@ def _rosbags_errors() -> tuple[type[BaseException], ...]:
     from rosbags.typesys import TypesysError
 
     return (AnyReaderError, Reader1Error, Reader2Error, SerdeError, TypesysError, OSError,
-            ValueError, EOFError, KeyError, IndexError, struct.error, zlib.error, RuntimeError)
+            ValueError, EOFError, KeyError, IndexError, struct.error, zlib.error, RuntimeError,
+            AssertionError, sqlite3.Error, OverflowError, MemoryError)
 
 
 def open_bag(path: str, *, ros1: bool) -> Any:
