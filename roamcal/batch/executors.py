@@ -229,9 +229,19 @@ def _dask_client(address: str) -> Any:
     except ImportError:
         raise BatchError("--scheduler needs dask.distributed: pip install 'roamcal[cluster]'"
                          ) from None
+    if not address.startswith(("tcp://", "tls://")):
+        raise BatchError(f"--scheduler {address}: roamcal connects to a scheduler over tcp:// "
+                         f"(or tls:// with Dask's TLS settings), not {address.split(':')[0]}://")
+    if address.startswith("tls://"):
+        from distributed.security import Security
+
+        if Security().get_connection_args("client").get("ssl_context") is None:
+            raise BatchError(f"--scheduler {address}: tls:// needs Dask's TLS settings "
+                             f"(distributed.comm.tls.ca-file, .client.cert, .client.key); set "
+                             f"them, or use tcp://")
     try:
         return Client(address, timeout=f"{SCHEDULER_TIMEOUT_S:g}s", set_as_default=False)
-    except (OSError, TimeoutError, ValueError) as err:
+    except (OSError, TimeoutError, ValueError, TypeError) as err:
         raise BatchError(f"cannot reach the Dask scheduler at {address} ({one_line(err)}); "
                          f"start one with `dask scheduler` and workers with `dask worker "
                          f"{address}`") from None
