@@ -50,33 +50,34 @@ def error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.startswith("roamcal: error:")]
 
 
-@pytest.mark.parametrize("second", ["calibrate", "track", "batch"])
 def test_a_second_run_into_a_busy_folder_exits_2_at_once_naming_the_pid(
-        sim_run: SimRun, tmp_path: Path, second: str) -> None:
+        sim_run: SimRun, tmp_path: Path) -> None:
     out = tmp_path / "out"
     first = start_calibrate(sim_run, out)
+    config = str(sim_run.log.parent / "config.yaml")
+    seconds = {}
     try:
         wait_for_lock(out, first)
-        first.send_signal(signal.SIGSTOP)  # hold it there while the second run tries
-        config = str(sim_run.log.parent / "config.yaml")
-        args = {"calibrate": ["calibrate", str(sim_run.log), "--config", config],
+        first.send_signal(signal.SIGSTOP)  # hold it there while the other runs try
+        for second, args in {
+                "calibrate": ["calibrate", str(sim_run.log), "--config", config],
                 "track": ["track", str(sim_run.log), "--calibration",
                           str(sim_run.out / "calibration.yaml"), "--force"],
-                "batch": ["batch", str(sim_run.log), "--config", config]}[second]
-        tic = time.monotonic()
-        other = subprocess.run([*ROAMCAL, *args, "--out", str(out)], capture_output=True,
-                               text=True, timeout=60)
-        seconds = time.monotonic() - tic
-        assert other.returncode == 2, other.stderr
-        assert "Traceback" not in other.stderr
-        assert error_lines(other.stderr) == [
-            f"roamcal: error: {out} is in use by another roamcal run (pid {first.pid}); wait for "
-            f"it to finish, or pass another --out"]
-        assert seconds < 20  # refused before any import or solve (the solve alone takes ~3 s)
-        assert (out / LOCK_FILE).read_text().split() == [str(first.pid)]  # left to its owner
+                "batch": ["batch", str(sim_run.log), "--config", config]}.items():
+            tic = time.monotonic()
+            other = subprocess.run([*ROAMCAL, *args, "--out", str(out)], capture_output=True,
+                                   text=True, timeout=60)
+            seconds[second] = time.monotonic() - tic
+            assert other.returncode == 2, other.stderr
+            assert "Traceback" not in other.stderr
+            assert error_lines(other.stderr) == [
+                f"roamcal: error: {out} is in use by another roamcal run (pid {first.pid}); "
+                f"wait for it to finish, or pass another --out"], second
+            assert (out / LOCK_FILE).read_text().split() == [str(first.pid)]  # still its own
     finally:
         first.send_signal(signal.SIGCONT)
         first.wait(timeout=120)
+    assert max(seconds.values()) < 20, seconds  # refused before any import or solve
     assert first.returncode == 0, first.stderr.read() if first.stderr else ""
     assert (out / "calibration.yaml").is_file() and (out / "report.html").is_file()
     assert not (out / LOCK_FILE).exists()  # released on exit
