@@ -17,7 +17,7 @@ import numpy as np
 
 from roamcal.config import bounds
 from roamcal.config.schema import Config, Datum
-from roamcal.config.validate import parse_yaml, read_limited
+from roamcal.config.validate import parse_yaml, quote, read_limited
 from roamcal.errors import ConfigError
 from roamcal.models import SPECS
 
@@ -32,7 +32,33 @@ def load_calibration(path: str | Path, *, what: str = "calibration") -> dict[str
     if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict):
         raise ConfigError(str(p), "sensors", "not a calibration file: expected a top-level "
                                              "'sensors:' mapping (the calibration.yaml schema)")
+    check_numbers(doc, p)
     return doc
+
+
+def check_numbers(doc: dict[str, Any], path: str | Path) -> None:
+    """Refuse parameter entries whose value or sigma is not numbers (ConfigError naming the key).
+
+    A value or sigma is null, a number or nested lists of numbers; a sigma is not negative.
+    A tampered file so fails where it is read, not as a TypeError in whatever reads it next.
+    """
+    for name, entries in sensor_entries(doc).items():
+        for pname, entry in entries.items():
+            if not isinstance(entry, dict):
+                continue
+            for attr in ("value", "sigma"):
+                raw = entry.get(attr)
+                if raw is None:
+                    continue
+                key = f"sensors.{name}.{pname}.{attr}"
+                try:
+                    arr = np.asarray(raw, dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise ConfigError(str(path), key, f"expected a number or a list of numbers, "
+                                                      f"got {quote(raw)}") from None
+                if attr == "sigma" and bool(np.any(arr < 0)):
+                    raise ConfigError(str(path), key, f"a sigma must not be negative, got "
+                                                      f"{quote(raw)}")
 
 
 def sensor_entries(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:

@@ -65,9 +65,10 @@ def _chunk_records(rec: Any, data: bytes, got: _Recovered, keep: bool) -> None:
             _connection(rec, header, src, got)
         elif op == rec.RecordType.MSGDATA:
             body = rec.read_bytes(src, rec.read_uint32(src))
-            lists = got.data.setdefault(header.get_uint32("conn"), ([], []))
+            conn, stamp = header.get_uint32("conn"), header.get_time("time")
+            lists = got.data.setdefault(conn, ([], []))  # both lists grow together
             lists[0].append(body if keep else b"")
-            lists[1].append(header.get_time("time"))
+            lists[1].append(stamp)
         else:
             src.seek(rec.read_uint32(src), io.SEEK_CUR)
 

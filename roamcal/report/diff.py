@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from roamcal.config.calibration_file import load_calibration, sensor_entries
-from roamcal.config.validate import quote
-from roamcal.errors import ConfigError, GateFailed, RoamcalError
+from roamcal.errors import GateFailed, RoamcalError
 
 #: |Δ/σ| above this is flagged as a real difference.
 FLAG_SIGMAS = 3.0
@@ -122,36 +121,9 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> list[ParamDiff]:
     return out
 
 
-def check_numbers(doc: dict[str, Any], path: str | Path) -> None:
-    """Refuse a calibration whose values or sigmas are not numbers (ConfigError naming the key).
-
-    A value is a number or nested lists of numbers; a sigma is also allowed to be null (fixed);
-    sigmas must not be negative. A tampered file so fails before any comparison.
-    """
-    for key, entry in _params(doc).items():
-        for attr in ("value", "sigma"):
-            raw = entry.get(attr)
-            if raw is None and attr == "sigma":
-                continue
-            where = f"sensors.{key}.{attr}"
-            try:
-                arr = np.asarray(raw, dtype=float)
-            except (TypeError, ValueError):
-                raise ConfigError(str(path), where, f"expected a number or a list of numbers, "
-                                                    f"got {quote(raw)}") from None
-            if attr == "sigma" and bool(np.any(arr < 0)):
-                raise ConfigError(str(path), where, f"a sigma must not be negative, got "
-                                                    f"{quote(raw)}")
-
-
 def compare_files(path_a: str | Path, path_b: str | Path) -> list[ParamDiff]:
     """Compare two calibration.yaml files (ConfigError naming a file that is not one)."""
-    docs = []
-    for path in (path_a, path_b):
-        doc = load_calibration(path)
-        check_numbers(doc, path)
-        docs.append(doc)
-    return compare(*docs)
+    return compare(load_calibration(path_a), load_calibration(path_b))
 
 
 def gate(diffs: list[ParamDiff], fail_above: float | None) -> None:

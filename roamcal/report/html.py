@@ -322,7 +322,7 @@ def _load_yaml(path: Path) -> dict[str, Any]:
 def _load_json(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # ValueError: bad JSON, or bytes that are not UTF-8
         raise ReportError(f"{path}: not valid JSON ({err})") from None
     if not isinstance(doc, dict):
         raise ReportError(f"{path}: expected a JSON object; rerun the command that wrote it")
@@ -351,9 +351,14 @@ def build_report(run_dir: str | Path) -> str:
     except (OSError, ValueError, KeyError, pd.errors.ParserError) as err:
         raise ReportError(f"{d}: cannot read the run's tables ({err})") from None
     plot = read_plotdata(d / PLOTDATA_FILE)
-    if is_track:
-        return track_report_html(head, res, trajectory, table, plot)
-    return report_html(head, res, trajectory, table, plot)
+    try:
+        if is_track:
+            return track_report_html(head, res, trajectory, table, plot)
+        return report_html(head, res, trajectory, table, plot)
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError) as err:
+        raise ReportError(f"{d}: the run's files hold values of the wrong type or shape "
+                          f"({type(err).__name__}: {str(err)[:120]}); restore them, or rerun "
+                          f"the command that wrote them") from None
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:

@@ -184,11 +184,11 @@ def _columns(ext: Extractor, cols: dict[str, np.ndarray], keep: np.ndarray, drop
     default_cov = np.zeros(int(keep.sum()), dtype=bool)
     for group in ext.covariances:
         ok = _group_valid(cols, group, variance=True)[keep]
-        default_cov |= ~ok
+        used = [ok & (cols[p][keep] > 0) for p in group.columns.values()]
+        default_cov |= ~np.logical_and.reduce(used)  # any element unknown: default noise
         if ok.any():
-            for col, p in group.columns.items():
-                value = cols[p][keep]
-                table[col] = np.where(ok & (value > 0), value, np.nan)
+            for (col, p), good in zip(group.columns.items(), used, strict=True):
+                table[col] = np.where(good, cols[p][keep], np.nan)
     if ext.covariances:
         drops.default_covariance = int(default_cov.sum())
         if drops.default_covariance:

@@ -43,7 +43,14 @@ def _rosbags_errors() -> tuple[type[BaseException], ...]:
     from rosbags.serde import SerdeError
     from rosbags.typesys import TypesysError
 
-    return (AnyReaderError, Reader1Error, Reader2Error, SerdeError, TypesysError, OSError,
+    extra: tuple[type[BaseException], ...] = ()
+    try:  # rosbags reads sqlite3 bags through apsw when it is installed
+        import apsw
+
+        extra = (apsw.Error,)
+    except ImportError:
+        pass
+    return (*extra, AnyReaderError, Reader1Error, Reader2Error, SerdeError, TypesysError, OSError,
             ValueError, EOFError, KeyError, IndexError, struct.error, zlib.error, RuntimeError,
             AssertionError, sqlite3.Error, OverflowError, MemoryError)
 
