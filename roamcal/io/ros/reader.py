@@ -104,6 +104,8 @@ def read_bag(path: str, config: Config | None, *, ros1: bool) -> list[SensorData
             n = 0
             try:  # one pass: every chunk is decompressed once, whatever the topic count
                 for conn, t, data in reader.messages(conns) if conns else ():
+                    if data is None or not isinstance(t, int):  # a damaged sqlite3 row
+                        raise ValueError("a message without data or log time")
                     lists = got[conn.topic]
                     lists[0].append(data)
                     lists[1].append(t)
@@ -134,6 +136,8 @@ def scan_bag(path: str, *, ros1: bool) -> list[TopicScan]:
                     stamps[conn.topic].extend(e.time for e in conn.owner.indexes[conn.id])
             else:
                 for conn, t, _ in reader.messages():
+                    if not isinstance(t, int):  # a damaged sqlite3 row
+                        raise ValueError("a message without a log time")
                     stamps[conn.topic].append(t)
             return [TopicScan(info, np.asarray(stamps[topic], dtype=np.int64))
                     for topic, (info, _) in topics.items()]
