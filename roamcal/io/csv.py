@@ -370,6 +370,12 @@ def _resolve_units(name: str, kind: SensorKind, columns: dict[str, str], given: 
                 record_units=record)
 
 
+def stem_name(path: Path) -> str:
+    """Return a sensor name from a file's stem: characters a config refuses in names become _."""
+    name = "".join(ch if ch.isprintable() and ch not in ',"' else "_" for ch in path.stem)
+    return name if name.strip() else "sensor"
+
+
 def _infer_plans(path: Path, layout: Layout) -> list[Plan]:
     """Find the kinds a stream-named file holds (no config); CsvReadError if it holds none."""
     claims: list[tuple[int, SensorKind, dict[str, str]]] = []
@@ -392,7 +398,7 @@ def _infer_plans(path: Path, layout: Layout) -> list[Plan]:
                        " is not roamcal stream column names (t or t_ns, then e.g. gyro_x..accel_z, "
                        "lat/lon/alt, mag_x..mag_z); pass --config with a sensor whose file: names "
                        "this file and whose columns: maps its header (see docs/config.md)")
-    stem = path.stem
+    stem = stem_name(path)
     return [_resolve_units(stem if len(chosen) == 1 else f"{stem}_{kind.value}", kind, cols, {},
                            [])
             for kind, cols in chosen]
@@ -538,7 +544,8 @@ def guess_sensors(path: Path) -> list[Guess]:
             taken |= {v for k, v in free.items() if k != "t"}
     out = []
     for kind, cols, how in chosen:
-        name = path.stem if len(chosen) == 1 else f"{path.stem}_{kind.value}"
+        stem = stem_name(path)
+        name = stem if len(chosen) == 1 else f"{stem}_{kind.value}"
         plan = _resolve_units(name, kind, cols, {}, [])
         key_of = U.COLUMN_UNIT_KEYS[kind.value]
         sources = {}
