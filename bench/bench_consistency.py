@@ -4,22 +4,23 @@ Usage: python bench/bench_consistency.py [--seeds 10] [--duration 600] [--geomet
                                          [--mounting] [--jobs 2]
 
 Issue 12, item 5. Each (geometry, seed) drive is simulated and calibrated in its own process
-(``--jobs`` at a time). Drives: sloped terrain (the simulator's, ``terrain_scale`` 1), GNSS 5 Hz
-σ 0.3 m (1.5x vertical), GNSS stamps 0.1 s late, wheel stamps 0.03 s late; the config starts 10 %
-off the truth (the simulator's ``init_error``) and estimates gyro/accel bias, lever arm, k_speed,
-k_steer, steer_offset, hard/soft iron and both time offsets; ``--mounting`` also estimates the
-IMU's rotation_rpy (the config then starts it 1-2° off the truth; the pipeline pre-aligns it).
+(``--jobs`` at a time). Drives are the simulator's defaults: hills and short bumps, GNSS 5 Hz
+σ 0.3 m (1.5x vertical), GNSS stamps 0.1 s late, wheel stamps 0.03 s late, sensors starting and
+stopping apart; the config starts 10 % off the truth (the simulator's ``init_error``) and
+estimates gyro/accel bias, lever arm, k_speed, k_steer, steer_offset, hard/soft iron and both
+time offsets; ``--mounting`` also estimates the IMU's rotation_rpy (the config then starts it
+1-2° off the truth; the pipeline pre-aligns it).
 
 Geometries (base frame FLU at the rear-axle midpoint):
 
-* A, ATV: wheelbase 1.25 m, IMU (0.96, -0.03, 0.90) m rpy (180°, 0, 90°),
-  antenna (0.70, -0.46, 0.88).
+* A, ATV (the simulator's default vehicle, the seed's Quadrivio): wheelbase 1.25 m, IMU
+  (0.96, -0.03, 0.90) m rpy (180°, 0, 90°), antenna (0.70, -0.46, 0.88).
 * B, car: wheelbase 2.70 m, IMU (1.50, 0.30, 0.50) m rpy (0, 0, 30°), antenna (0.50, 0.00, 1.50),
   axle height 0.35 m.
 
 The magnetometer shares the IMU's position and mounting in both (the simulator models it at the
 IMU's position). Not settable in SimOptions, so the same in both geometries: the speed profile
-(2-8 m/s), the path shape, the terrain shape (only its scale), steering gains and ranges.
+(2-8 m/s), the path shape, the terrain shape, steering gains and ranges.
 
 Prints one JSON line per run (every estimated scalar: error, sigma, error/sigma; the ATE), then
 one Markdown table per geometry: per scalar the median |error| beside the issue's target,
@@ -84,8 +85,7 @@ def run_one(geometry: str, seed: int, duration_s: float, mounting: bool) -> dict
 
     g = {k: v for k, v in GEOMETRIES[geometry].items() if k != "label"}
     opts = SimOptions(duration_s=duration_s, seed=seed, gnss_rate_hz=5.0, gnss_sigma_m=0.3,
-                      gnss_lag_s=GNSS_LAG_S, wheel_lag_s=WHEEL_LAG_S, terrain_scale=1.0,
-                      mag_rotation_rpy=g["imu_rotation_rpy"], **g)
+                      gnss_lag_s=GNSS_LAG_S, wheel_lag_s=WHEEL_LAG_S, **g)
     sim = simulate(opts)
     cfg = sim.config
     if mounting:

@@ -17,7 +17,8 @@ Sensors (names, topics and message types match the generated config):
 
 * ``imu`` (/imu/data, sensor_msgs/msg/Imu) 100 Hz: gyro = R_BSᵀ·ω_B + b_g(t) + noise,
   accel = R_WSᵀ·(a_IMU − g_W) + b_a(t) + noise with g_W = [0, 0, −G0]; a_IMU includes
-  α×r + ω×(ω×r) for an IMU at r ≠ 0 (default: at the base origin, no mounting rotation);
+  α×r + ω×(ω×r) for an IMU at r ≠ 0 (default: the seed ATV's, 0.96 m ahead of the rear axle
+  and 0.90 m above it, mounted upside down and turned 90°);
   biases are constant plus a random walk; truth.yaml holds their time mean.
 * ``gnss`` (/gnss/fix, sensor_msgs/msg/NavSatFix) 5 Hz: antenna p + R·lever_arm to lat/lon/alt
   around the datum (pymap3d), white noise σ horizontal and 1.5σ vertical, covariance given;
@@ -31,8 +32,14 @@ Sensors (names, topics and message types match the generated config):
 
 ``gnss_lag_s`` and ``wheel_lag_s`` make the GNSS and wheel (Ackermann, diff-drive) stamps late:
 a reading stamped t is the truth at t − lag, so truth.yaml's ``time_offset`` of those sensors is
-the lag (0 by default); config.yaml lists ``time_offset`` under ``estimate:`` only for a
-non-zero lag, starting from 0.
+the lag (0.1 s and 0.03 s by default); config.yaml estimates ``time_offset`` (as every starter
+config does), starting from 0.
+
+The defaults look like a real vehicle, not like the model's assumptions: the IMU away from the
+axle and turned, late stamps, long hills plus short bumps that pitch and roll the vehicle, 5 Hz
+GNSS, and sensors that start and stop apart (``late_start_s``, ``early_stop_s``: the GNSS gets
+its first fix 1.2 s after the IMU starts and loses it 0.7 s before the IMU stops). Tests that need
+the ideal case say so (``imu_position=(0, 0, 0)``, lags 0, ``bump_scale=0`` …).
 
 All noise comes from numpy Generators seeded from ``seed`` (one child stream per sensor), so the
 same options give the same values to the bit.
@@ -73,6 +80,13 @@ _TERRAIN = (
     (1.3, 0.0, 2 * math.pi / 120.0, 1.3),
     (0.7, 2 * math.pi / 110.0, 2 * math.pi / 95.0, 2.1),
 )
+# Bumps: the same form, short wavelengths; they pitch and roll the vehicle by a few degrees at
+# 0.3-1 Hz, as rough ground does (without them a drive barely shows roll).
+_BUMPS = (
+    (0.12, 2 * math.pi / 19.0, 2 * math.pi / 31.0, 0.7),
+    (0.08, -2 * math.pi / 23.0, 2 * math.pi / 13.0, 2.3),
+    (0.05, 2 * math.pi / 11.0, -2 * math.pi / 17.0, 4.1),
+)
 # Heading as a function of horizontal arc length: ψ0 + ε·s − A1·cos(k1·s) − A2·sin(k2·s + φ2).
 _PSI0, _EPS = 0.6, 2 * math.pi / 4000.0
 _A1, _K1 = 2.4, 2 * math.pi / 300.0
@@ -95,13 +109,20 @@ class SimOptions:
     gnss_outliers: int = 0  # this many fixes (after the standing start) jump far away
     gnss_outlier_m: float = 1000.0  # size of each jump, metres, random horizontal direction
     # stamps late against the IMU clock by this much (s): a reading stamped t was taken at t − lag
-    gnss_lag_s: float = 0.0
-    wheel_lag_s: float = 0.0  # the Ackermann and diff-drive readings
+    gnss_lag_s: float = 0.1
+    wheel_lag_s: float = 0.03  # the Ackermann and diff-drive readings
+    # sensors start and stop apart: (sensor, seconds after the IMU's first sample) and
+    # (sensor, seconds before the IMU's last sample); the IMU spans the whole drive
+    late_start_s: tuple[tuple[str, float], ...] = (("gnss", 1.2), ("mag", 0.4), ("wheels", 0.25),
+                                                   ("diff", 0.25))
+    early_stop_s: tuple[tuple[str, float], ...] = (("gnss", 0.7), ("mag", 0.9), ("wheels", 0.15),
+                                                   ("diff", 0.15))
     # motion
     still_s: float = 5.0  # standing still at the start (gravity / bias initialisation)
     stop_every_s: float = 150.0  # a smooth stop this often (0: never)
     stop_s: float = 3.0  # standing time of each stop
     terrain_scale: float = 1.0  # 0 = flat ground
+    bump_scale: float = 1.0  # short bumps (10-25 m) that pitch and roll the vehicle; 0 = none
     axle_height_m: float = 0.3
     start_time_ns: int = 1_700_000_000 * 10**9
     # rates, Hz (periods must be whole milliseconds)
@@ -117,12 +138,14 @@ class SimOptions:
     noiseless: bool = False  # no sensor noise and no bias random walk (tests)
     # true placement and calibration
     datum: tuple[float, float, float] = (45.47, 9.23, 120.0)
-    imu_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    imu_rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    mag_rotation_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # the placements of the seed's ATV (ROAMFREE's Quadrivio): IMU ahead of and above the rear
+    # axle, mounted upside down and turned 90° (x to the left); antenna beside it
+    imu_position: tuple[float, float, float] = (0.96, -0.03, 0.90)
+    imu_rotation_rpy: tuple[float, float, float] = (math.pi, 0.0, math.pi / 2)
+    mag_rotation_rpy: tuple[float, float, float] | None = None  # None: the IMU's (one chip)
     gyro_bias: tuple[float, float, float] = (0.004, -0.003, 0.002)
     accel_bias: tuple[float, float, float] = (0.05, -0.08, 0.03)
-    lever_arm: tuple[float, float, float] = (0.7, -0.4, 1.2)
+    lever_arm: tuple[float, float, float] = (0.70, -0.46, 0.88)
     mag_field_t: tuple[float, float, float] = (0.0, 22e-6, -40e-6)
     hard_iron_t: tuple[float, float, float] = (3.0e-6, -2.0e-6, 1.5e-6)
     soft_iron: tuple[tuple[float, float, float], ...] = (
@@ -144,6 +167,12 @@ class SimOptions:
     steer_noise: float = 0.002  # rad per sample (of the steering angle)
     wheel_rate_noise: float = 0.02  # rad/s per sample
 
+    @property
+    def mag_rpy(self) -> tuple[float, float, float]:
+        """The magnetometer's mounting: its own, or the IMU's when it shares the chip."""
+        rpy = self.imu_rotation_rpy if self.mag_rotation_rpy is None else self.mag_rotation_rpy
+        return (float(rpy[0]), float(rpy[1]), float(rpy[2]))
+
     def __post_init__(self) -> None:
         if not self.duration_s > self.still_s + 1.0:
             raise SimError(f"--duration must exceed the {self.still_s:g} s standing start "
@@ -159,6 +188,13 @@ class SimOptions:
             if not abs(getattr(self, lag)) < 0.5 * self.duration_s:
                 raise SimError(f"--{lag[:-2].replace('_', '-')} must be a finite number of "
                                f"seconds well within the drive, got {getattr(self, lag)}")
+        for label, spans in (("late_start_s", self.late_start_s),
+                             ("early_stop_s", self.early_stop_s)):
+            for name, sec in spans:
+                bad_time = not 0 <= sec < 0.25 * self.duration_s
+                if name not in _OFFSETS_MS or name == "imu" or bad_time:
+                    raise SimError(f"{label}: ({name!r}, {sec}) must name a sensor other than the "
+                                   f"IMU and a time in [0, duration/4)")
         if self.gnss_outage_s is not None:
             t0, t1 = self.gnss_outage_s
             if not 0 <= t0 < t1:
@@ -206,15 +242,21 @@ def _smoothstep(u: np.ndarray) -> np.ndarray:
     return u * u * u * (u * (6.0 * u - 15.0) + 10.0)
 
 
-def terrain(x: np.ndarray, y: np.ndarray, scale: float = 1.0
+def terrain(x: np.ndarray, y: np.ndarray, scale: float = 1.0, bumps: float = 0.0
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return terrain height h and its gradient (h_x, h_y) at world (x, y), metres."""
+    """Return terrain height h and its gradient (h_x, h_y) at world (x, y), metres.
+
+    ``scale`` scales the long hills (slopes up to ~10°), ``bumps`` the short bumps.
+    """
     h = np.zeros_like(x)
     hx = np.zeros_like(x)
     hy = np.zeros_like(x)
-    for amp, kx, ky, phase in _TERRAIN:
+    waves = [(scale * amp, *rest) for amp, *rest in _TERRAIN] \
+        + [(bumps * amp, *rest) for amp, *rest in _BUMPS]
+    for a, kx, ky, phase in waves:
+        if a == 0.0:
+            continue
         arg = kx * x + ky * y + phase
-        a = scale * amp
         h += a * np.sin(arg)
         c = a * np.cos(arg)
         hx += c * kx
@@ -291,7 +333,7 @@ def _cumtrapz(f: np.ndarray) -> np.ndarray:
 def _frame(path: _Path, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return position (…, 3), body-to-world rotation (…, 3, 3) and world velocity at grid idx."""
     x, y, psi, vh = path.x[idx], path.y[idx], path.psi[idx], path.vh[idx]
-    h, hx, hy = terrain(x, y, path.opts.terrain_scale)
+    h, hx, hy = terrain(x, y, path.opts.terrain_scale, path.opts.bump_scale)
     c, s = np.cos(psi), np.sin(psi)
     slope = hx * c + hy * s
     tangent = np.stack([c, s, slope], axis=-1) / np.sqrt(1.0 + slope**2)[..., None]
@@ -340,10 +382,16 @@ def _kinematics(path: _Path, idx: np.ndarray, chunk: int = 100_000) -> _Kin:
 
 
 def _sample_idx(path: _Path, rate_hz: float, offset_ms: int, name: str) -> np.ndarray:
-    """Grid indices of a sensor's samples: every period from offset_ms, within the duration."""
+    """Grid indices of a sensor's samples: every period from offset_ms (after the sensor's
+    late start), up to its early stop, within the duration."""
     period = _period_ms(rate_hz, name)
-    last = path.n_grid - 1 - _PAD
-    return np.arange(_PAD + offset_ms, last, period, dtype=np.int64)
+    opts = path.opts
+    start = round(dict(opts.late_start_s).get(name, 0.0) / DT_S)
+    stop = round(dict(opts.early_stop_s).get(name, 0.0) / DT_S)
+    last = path.n_grid - 1 - _PAD - stop
+    first = _PAD + offset_ms + start
+    first += (-(first - _PAD - offset_ms)) % period  # stay on the sensor's own sample grid
+    return np.arange(first, last, period, dtype=np.int64)
 
 
 def _stamps(path: _Path, idx: np.ndarray, lag_s: float = 0.0) -> np.ndarray:
@@ -368,7 +416,7 @@ BASE_FRAME = "base_link"
 def frame_ids(opts: SimOptions) -> dict[str, str]:
     """Header frame ids: FRAME_IDS, with the magnetometer in its own frame if it is turned
     relative to the IMU."""
-    if tuple(opts.mag_rotation_rpy) == tuple(opts.imu_rotation_rpy):
+    if opts.mag_rpy == tuple(float(a) for a in opts.imu_rotation_rpy):
         return dict(FRAME_IDS)
     return {**FRAME_IDS, "mag": "mag_link"}
 
@@ -385,7 +433,7 @@ def static_transforms(opts: SimOptions) -> list[StaticTransform]:
     mag_frame = frame_ids(opts)["mag"]
     if mag_frame != FRAME_IDS["imu"]:
         out.append(StaticTransform(BASE_FRAME, mag_frame, tuple(opts.imu_position),
-                                   tuple(opts.mag_rotation_rpy)))
+                                   opts.mag_rpy))
     return out
 _SOURCE_FILE = "<simulated>"
 
@@ -474,7 +522,7 @@ def _mag(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData:
     """Simulate the magnetometer: M·R_WSᵀ·h + s + noise, in tesla."""
     idx = _sample_idx(path, opts.mag_rate_hz, _OFFSETS_MS["mag"], "mag")
     _, rot, _ = _frame(path, idx)
-    r_ws = rot @ geo.rpy_to_matrix(opts.mag_rotation_rpy)
+    r_ws = rot @ geo.rpy_to_matrix(opts.mag_rpy)
     h_s = np.einsum("nji,j->ni", r_ws, np.asarray(opts.mag_field_t))
     z = h_s @ np.asarray(opts.soft_iron).T + np.asarray(opts.hard_iron_t)
     sig = 0.0 if opts.noiseless else opts.mag_noise_t
@@ -581,6 +629,8 @@ def _calibration(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
     lat, lon, alt = opts.datum
     sim = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()
            if not isinstance(v, tuple | list) or k == "gnss_outage_s"}
+    sim["late_start_s"] = {k: float(v) for k, v in opts.late_start_s}
+    sim["early_stop_s"] = {k: float(v) for k, v in opts.early_stop_s}
     return {
         "sensors": {name: {p: _entry(v, u) for p, (v, u) in ps.items()}
                     for name, ps in params.items()},
@@ -648,17 +698,15 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
         init = {p: _offset(ps[p][0], rel, first=k) for k, p in enumerate(estimated)}
         fixed = {p: np.asarray(v, float).tolist() for p, (v, _) in ps.items()
                  if p not in estimate and p not in ("rotation_rpy", "time_offset")}
-        if name in _LAGS and getattr(opts, _LAGS[name]) != 0.0:
-            estimate = (*estimate, "time_offset")  # starts at 0 (the lag is what is unknown)
-            if opts.truth_init:
-                init["time_offset"] = float(getattr(opts, _LAGS[name]))
+        if "time_offset" in estimate:  # starts at 0: the lag is what is unknown
+            init["time_offset"] = float(getattr(opts, _LAGS[name])) if opts.truth_init else 0.0
         if name == "imu":
             entry["position"] = list(opts.imu_position)
             entry["rotation_rpy"] = list(opts.imu_rotation_rpy)
         elif name == "gnss":
             entry["position"] = init["lever_arm"]
         elif name == "mag":
-            entry["rotation_rpy"] = list(opts.mag_rotation_rpy)
+            entry["rotation_rpy"] = list(opts.mag_rpy)
         entry["noise"] = noise[name]
         entry["params"] = {**init, **fixed}
         entry["estimate"] = list(estimate)

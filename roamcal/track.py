@@ -495,12 +495,16 @@ def antenna_positions(traj: pd.DataFrame, lever: np.ndarray, t_s: np.ndarray) ->
     q = np.column_stack([np.interp(t_s, t, traj[a].to_numpy(float))
                          for a in ("qw", "qx", "qy", "qz")])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    rot = np.empty((len(q), 3, 3))
-    rot[:, 0] = np.column_stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)])
-    rot[:, 1] = np.column_stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)])
-    rot[:, 2] = np.column_stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
-    return pos + rot @ np.asarray(lever, float)
+    return pos + geo.quat_to_matrix(q) @ np.asarray(lever, float)
+
+
+def taken_at(solution: Solution, sensor: str, stamps_s: np.ndarray) -> np.ndarray:
+    """Return when readings stamped ``stamps_s`` were taken, on the IMU clock (stamp − offset)."""
+    try:
+        offset = float(np.asarray(solution.param(sensor, "time_offset").value).ravel()[0])
+    except KeyError:
+        offset = 0.0
+    return stamps_s - offset
 
 
 def fix_noise(solution: Solution, sensor: str) -> tuple[float | None, float | None]:
@@ -574,7 +578,7 @@ def drift_report(solution: Solution, stream: MeasurementStream,
                 if sel.any():
                     enu = gnss_enu(SensorData(data.name, h.kind, h.table[sel], h.source),
                                       solution.datum)
-                    ts = h.t_s[sel]
+                    ts = taken_at(solution, data.name, h.t_s[sel])
                     err = np.hypot(*(antenna_positions(traj, lever, ts)[:, :2]
                                      - enu[:, :2]).T)
                     rep.held_out = int(sel.sum())

@@ -21,7 +21,12 @@ from roamcal.vehicle.inputs import keyframe_times, prepare
 
 @pytest.fixture(scope="module")
 def short():
-    return simulate(SimOptions(duration_s=40.0, seed=2))
+    """A 40 s drive with stamps on time and time_offset not estimated: each fix is then one
+    GPSFactorArmCalib at its own keyframe (time offsets have their own tests)."""
+    res = simulate(SimOptions(duration_s=40.0, seed=2, gnss_lag_s=0.0, wheel_lag_s=0.0))
+    for entry in res.config["sensors"].values():
+        entry["estimate"] = [p for p in entry["estimate"] if p != "time_offset"]
+    return res
 
 
 def test_keyframes_include_every_fix_and_respect_the_rate() -> None:

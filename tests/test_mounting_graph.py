@@ -175,10 +175,14 @@ def test_configs_not_estimating_the_mounting_build_no_node() -> None:
 
 
 def test_fixed_lag_factors_hold_the_solved_mounting() -> None:
-    """The replay gets GTSAM factors preintegrated at the graph's mounting value."""
+    """The replay gets GTSAM factors preintegrated at the graph's mounting value.
+
+    The IMU sits at the base origin here: with a lever arm the replay's compensation is renewed
+    at the new mounting, while the graph's factor holds the compensation of its start value.
+    """
     from roamcal.vehicle.calibrate import initial_graph
 
-    sim = simulate(SimOptions(duration_s=30.0, seed=1))
+    sim = simulate(SimOptions(duration_s=30.0, seed=1, imu_position=(0.0, 0.0, 0.0)))
     cfg = copy.deepcopy(sim.config)
     cfg["sensors"]["imu"]["estimate"] = [*cfg["sensors"]["imu"]["estimate"], "rotation_rpy"]
     vg, _ = initial_graph(sim.stream, parse_config(cfg), lambda stage, frac: None)

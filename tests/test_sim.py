@@ -51,10 +51,12 @@ def exp_so3(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) / th * k + (1 - np.cos(th)) / th**2 * k @ k
 
 
-def truth_at(result: sim.SimResult, t_ns: np.ndarray, cols: list[str]) -> np.ndarray:
-    """Linearly interpolate truth columns at other stamps (sensors are offset by a few ms)."""
+def truth_at(result: sim.SimResult, t_ns: np.ndarray, cols: list[str],
+             lag_s: float = 0.0) -> np.ndarray:
+    """Linearly interpolate truth columns at other stamps (sensors are offset by a few ms), for
+    readings stamped ``lag_s`` late (the truth at stamp − lag)."""
     tt = (result.truth["t_ns"].to_numpy() - result.truth["t_ns"].iloc[0]) * 1e-9
-    ts = (t_ns - result.truth["t_ns"].iloc[0]) * 1e-9
+    ts = (t_ns - result.truth["t_ns"].iloc[0]) * 1e-9 - lag_s
     return np.stack([np.interp(ts, tt, result.truth[c].to_numpy()) for c in cols], axis=1)
 
 
@@ -97,7 +99,8 @@ def test_simulate_to_dir_is_byte_identical_for_the_same_seed(tmp_path: Path) -> 
 
 def test_rates_counts_and_outage() -> None:
     res = sim.simulate(sim.SimOptions(duration_s=30.0, seed=0, diff_drive=True,
-                                      gnss_outage_s=(10.0, 15.0)))
+                                      gnss_outage_s=(10.0, 15.0), late_start_s=(),
+                                      early_stop_s=(), gnss_lag_s=0.0, wheel_lag_s=0.0))
     s = res.stream
     assert {n: len(d) for n, d in s.items()} == {"imu": 3000, "gnss": 150 - 25, "mag": 1500,
                                                   "wheels": 1500, "diff": 1500}
@@ -108,6 +111,23 @@ def test_rates_counts_and_outage() -> None:
     assert np.diff(tau[tau < 10]).max() == pytest.approx(0.2)
     assert len(res.truth) == 3000
     assert res.stream["mag"].units == {"mag": "T"}
+
+
+def test_sensors_start_and_stop_apart_by_default() -> None:
+    """By default the GNSS gets its first fix 1.2 s after the IMU starts and loses it 0.7 s
+    before the IMU stops; each sensor stays on its own sample grid."""
+    o = sim.SimOptions(duration_s=30.0, seed=0, diff_drive=True)
+    s = sim.simulate(o).stream
+    imu = (s["imu"].t_ns - s.t0_ns) * 1e-9
+    assert imu[0] == 0.0 and imu[-1] == pytest.approx(30.0 - 0.01)
+    lags = {"gnss": o.gnss_lag_s, "wheels": o.wheel_lag_s, "diff": o.wheel_lag_s, "mag": 0.0}
+    late, early = dict(o.late_start_s), dict(o.early_stop_s)
+    assert late["gnss"] >= 1.0 and early["gnss"] >= 0.5
+    for name, lag in lags.items():
+        tau = (s[name].t_ns - s.t0_ns) * 1e-9 - lag  # when each reading was taken
+        period = 1.0 / s[name].rate_hz
+        assert late[name] <= tau[0] < late[name] + period, name
+        assert 30.0 - early[name] - period <= tau[-1] < 30.0 - early[name], name
 
 
 def test_stands_still_at_the_start_then_drives_2_to_8_ms_with_turns_both_ways(
@@ -205,7 +225,8 @@ def test_ackermann_readings_give_the_true_speed_and_yaw_rate(clean: sim.SimResul
     wh = clean.stream["wheels"]
     v = o.k_speed * wh.values("speed")[:, 0]
     omega = v * np.tan(o.k_steer * wh.values("steer")[:, 0] + o.steer_offset) / o.wheelbase
-    truth = truth_at(clean, wh.t_ns, ["vx", "vy", "vz", "wz"])
+    assert o.wheel_lag_s > 0.0
+    truth = truth_at(clean, wh.t_ns, ["vx", "vy", "vz", "wz"], lag_s=o.wheel_lag_s)
     np.testing.assert_allclose(v, np.linalg.norm(truth[:, :3], axis=1), atol=2e-4)
     np.testing.assert_allclose(omega, truth[:, 3], atol=2e-4)
     assert np.abs(wh.values("steer")).max() > 0.15, "steering exercised"
@@ -216,7 +237,7 @@ def test_diff_drive_readings_give_the_true_speed_and_yaw_rate(clean: sim.SimResu
     d = clean.stream["diff"]
     rl, rr = o.wheel_radius_left * d.values("wheel_left")[:, 0], \
         o.wheel_radius_right * d.values("wheel_right")[:, 0]
-    truth = truth_at(clean, d.t_ns, ["vx", "vy", "vz", "wz"])
+    truth = truth_at(clean, d.t_ns, ["vx", "vy", "vz", "wz"], lag_s=o.wheel_lag_s)
     np.testing.assert_allclose((rl + rr) / 2, np.linalg.norm(truth[:, :3], axis=1), atol=2e-4)
     np.testing.assert_allclose((rr - rl) / o.track_width, truth[:, 3], atol=2e-4)
 
@@ -229,7 +250,10 @@ def test_magnetometer_follows_the_vector_field_model(clean: sim.SimResult) -> No
                           (m.values("mag_x", "mag_y", "mag_z") - np.array(o.hard_iron_t)).T).T
     np.testing.assert_allclose(np.linalg.norm(h_s, axis=1), np.linalg.norm(h), rtol=1e-12)
     q = truth_at(clean, m.t_ns, ["qw", "qx", "qy", "qz"])
-    rot = quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+    # the magnetometer shares the IMU's chip, so its mounting by default
+    assert o.mag_rpy == pytest.approx(o.imu_rotation_rpy)
+    rot = quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True)) \
+        @ geo.rpy_to_matrix(o.mag_rpy)
     np.testing.assert_allclose(np.einsum("nij,nj->ni", rot, h_s), np.tile(h, (len(q), 1)),
                                atol=1e-3 * np.linalg.norm(h))
     raw_norm = np.linalg.norm(m.values("mag_x", "mag_y", "mag_z"), axis=1)
@@ -243,7 +267,7 @@ def test_gnss_fixes_are_the_antenna_position_around_the_datum(clean: sim.SimResu
         g = res.stream["gnss"]
         e, n, u = pymap3d.geodetic2enu(*g.values("lat", "lon", "alt").T, *o.datum)
         meas = np.stack([e, n, u], axis=1)
-        tr = truth_at(res, g.t_ns, ["x", "y", "z", "qw", "qx", "qy", "qz"])
+        tr = truth_at(res, g.t_ns, ["x", "y", "z", "qw", "qx", "qy", "qz"], lag_s=o.gnss_lag_s)
         rot = quat_to_matrix(tr[:, 3:] / np.linalg.norm(tr[:, 3:], axis=1, keepdims=True))
         antenna = tr[:, :3] + rot @ np.array(o.lever_arm)
         err = meas - antenna
@@ -280,7 +304,9 @@ def test_config_validates_and_starts_ten_percent_off(noisy: sim.SimResult) -> No
     for name, s in cfg.sensors.items():
         assert s.topic == sim._TOPICS[name]
         assert s.estimate
-        for p in s.estimate:
+        if name in ("gnss", "wheels", "diff"):  # the stamp lag is what is unknown: starts at 0
+            assert "time_offset" in s.estimate and s.param("time_offset") == 0.0
+        for p in (p for p in s.estimate if p != "time_offset"):
             init = np.asarray(s.param(p), dtype=float)
             true = np.asarray(truth[name][p]["value"], dtype=float)
             np.testing.assert_allclose(np.abs(init - true), 0.1 * np.abs(true), rtol=1e-6,
@@ -303,7 +329,8 @@ def test_truth_yaml_is_the_calibration_schema(tmp_path: Path) -> None:
     assert doc["datum"] == {"lat": 45.47, "lon": 9.23, "alt": 120.0}
     s = doc["sensors"]
     assert s["wheels"]["k_speed"] == {"value": 0.0584, "sigma": 0.0, "unit": "m/s per raw unit"}
-    assert s["gnss"]["lever_arm"]["value"] == [0.7, -0.4, 1.2]
+    assert s["gnss"]["lever_arm"]["value"] == [0.7, -0.46, 0.88]
+    assert s["gnss"]["time_offset"]["value"] == 0.1 and s["imu"]["rotation_rpy"]["value"][0] > 3
     assert np.asarray(s["mag"]["soft_iron"]["value"]).shape == (3, 3)
     truth = pd.read_csv(tmp_path / "truth.csv")
     assert list(truth.columns[:8]) == ["t_ns", "x", "y", "z", "qw", "qx", "qy", "qz"]

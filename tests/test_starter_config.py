@@ -101,7 +101,9 @@ def test_custom_topic_is_a_commented_stub_listing_its_fields(
     doc["sensors"]["wheels"] = {"kind": "ackermann", "topic": "/quadrivio/odometry",
                                 "fields": {"speed": "speed", "steer": "steer"}}
     stream = load_stream([log], parse_config(doc))
-    assert len(stream["wheels"]) == 40 * 50
+    o = sim.SimOptions()  # the wheels start late and stop early by the simulator's default spans
+    span = 40.0 - dict(o.late_start_s)["wheels"] - dict(o.early_stop_s)["wheels"]
+    assert len(stream["wheels"]) == round(span * o.wheels_rate_hz)
 
 
 def test_write_config_refuses_an_existing_file_without_force(

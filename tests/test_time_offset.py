@@ -7,6 +7,8 @@ late GNSS and wheel stamps whose offsets, lever arm and k_speed come out within 
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from posediff import numeric_pose_jac, random_poses
@@ -114,7 +116,7 @@ def test_config_accepts_time_offset(kind: str) -> None:
 
 
 def test_simulator_lags_the_stamps_and_lists_time_offset() -> None:
-    base = sim.simulate(sim.SimOptions(duration_s=20.0, seed=3))
+    base = sim.simulate(sim.SimOptions(duration_s=20.0, seed=3, gnss_lag_s=0.0, wheel_lag_s=0.0))
     late = sim.simulate(sim.SimOptions(duration_s=20.0, seed=3, gnss_lag_s=0.15,
                                        wheel_lag_s=0.05))
     for name, lag in LAGS.items():
@@ -123,10 +125,12 @@ def test_simulator_lags_the_stamps_and_lists_time_offset() -> None:
         np.testing.assert_array_equal(late.stream[name].table.iloc[:, 1:],
                                       base.stream[name].table.iloc[:, 1:])
         assert late.calibration["sensors"][name]["time_offset"]["value"] == lag
-        assert "time_offset" in late.config["sensors"][name]["estimate"]
-        assert "time_offset" not in base.config["sensors"][name]["estimate"]
-        assert "time_offset" not in base.config["sensors"][name]["params"]
+        for res in (late, base):  # estimated (as in every starter config), starting at 0
+            assert "time_offset" in res.config["sensors"][name]["estimate"]
+            assert res.config["sensors"][name]["params"]["time_offset"] == 0.0
         assert base.calibration["sensors"][name]["time_offset"]["value"] == 0.0
+    default = sim.SimOptions()
+    assert (default.gnss_lag_s, default.wheel_lag_s) == (0.1, 0.03)  # late stamps by default
 
 
 def _drive(estimate: bool, duration: float = 150.0):
@@ -188,3 +192,90 @@ def test_linear_variance_derivative_matches_numerical() -> None:
     inner = slice(2, -2)
     np.testing.assert_allclose(dvar[inner], ((vp - vm) / (2 * h))[inner], rtol=1e-4, atol=1e-12)
     assert np.ptp(var[inner, 0]) > 0  # the cut's position changes the noise: why it is tracked
+
+
+@pytest.mark.parametrize("kind", ["wheels", "diff"])
+def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(kind: str
+                                                                               ) -> None:
+    """The whitened rows' time-offset column is d(e)/d(offset) including the whitening's share.
+
+    The interval variance Σcᵢ²σ² moves with the offset (the keyframes cut the moved readings
+    elsewhere); its derivative is part of the column. Checked on a built graph, at a state off
+    the truth so the errors (and so the whitening's share) are not zero.
+    """
+    from roamcal.models.twist import TwistSensor
+    from roamcal.vehicle.graph import build, poses_of
+    from roamcal.vehicle.initial import start
+    from roamcal.vehicle.inputs import prepare
+
+    res = sim.simulate(sim.SimOptions(duration_s=25.0, seed=5, diff_drive=True))
+    cfg = copy.deepcopy(res.config)
+    cfg["sensors"]["wheels" if kind == "diff" else "diff"]["estimate"] = []
+    guess = start(prepare(res.stream, parse_config(cfg)))
+    vg = build(guess.inputs, guess.rot, guess.pos, guess.vel, gyro_bias=guess.gyro_bias,
+               accel_bias=guess.accel_bias)
+    [odo] = [s for s in vg.sensors if isinstance(s, TwistSensor) and s.name == kind]
+    rot, pos = poses_of(vg.values)
+    c = vg.cvec(vg.values).copy()
+    col = next(e.start for e in vg.layout.entries if (e.sensor, e.param) == (kind, "time_offset"))
+    c[col] = 0.021  # a little off the 0.03 s truth, between two readings' cuts
+    rows = odo.rows(rot, pos, c)
+    h = 1e-6
+    cp, cm = c.copy(), c.copy()
+    cp[col] += h
+    cm[col] -= h
+    rp, rm = odo.rows(rot, pos, cp), odo.rows(rot, pos, cm)
+    same = np.intersect1d(np.intersect1d(rows.interval, rp.interval), rm.interval)
+    assert len(same) > 0.9 * len(rows.interval)
+    pick = [np.searchsorted(r.interval, same) for r in (rows, rp, rm)]
+    num = (rp.e[pick[1]] - rm.e[pick[2]]) / (2 * h)
+    jac = rows.jc[pick[0], :, col]
+    np.testing.assert_allclose(jac, num, rtol=1e-4, atol=1e-4 * np.abs(num).max())
+    assert np.abs(jac).max() > 1.0  # not vacuous
+    # the whitening's share, −½·e·(dσ²/dt)/σ², is far above the tolerance: a column that left
+    # it out would fail the check above
+    var, dvar = fx.linear_variance(odo.pieces_at(c[col]), odo.sigma)
+    share = 0.5 * rows.e[pick[0]] * dvar[same] / var[same]
+    assert np.abs(share).max() > 100 * 1e-4 * np.abs(num).max()
+
+
+@pytest.mark.parametrize("lag", [-0.12, 0.0, 0.03, 0.4])
+def test_odometry_time_offset_starts_at_the_yaw_rate_lag_behind_the_gyro(lag: float) -> None:
+    """prepare() starts an estimated wheel offset at the yaw-rate cross-correlation's lag,
+    for Ackermann and diff-drive, with the config's gains 10 % off (unequal radii included)."""
+    from roamcal.vehicle.inputs import prepare
+
+    r = sim.simulate(sim.SimOptions(duration_s=60.0, seed=3, wheel_lag_s=lag, diff_drive=True))
+    inp = prepare(r.stream, parse_config(r.config))
+    starts = {s.config.name: s.config.param("time_offset") for s in inp.readings
+              if s.config.name in ("wheels", "diff")}
+    assert starts.keys() == {"wheels", "diff"}
+    for name, start in starts.items():
+        assert start == pytest.approx(lag, abs=0.025), name  # a start: LM refines it
+        assert any(n.startswith(f"{name}: time_offset starts at") for n in inp.notes)
+
+
+def test_a_time_offset_the_config_gives_is_kept_as_the_start() -> None:
+    from roamcal.vehicle.inputs import prepare
+
+    r = sim.simulate(sim.SimOptions(duration_s=30.0, seed=3, wheel_lag_s=0.03))
+    r.config["sensors"]["wheels"]["params"]["time_offset"] = 0.05
+    inp = prepare(r.stream, parse_config(r.config))
+    [w] = [s for s in inp.readings if s.config.name == "wheels"]
+    assert w.config.param("time_offset") == 0.05
+    assert not any("time_offset starts" in n for n in inp.notes)
+
+
+@pytest.mark.slow
+def test_wheel_offset_started_at_zero_no_longer_sticks_on_a_ten_minute_drive() -> None:
+    """Seed 0, 600 s, wheel lag 0.03 s: LM stopped at 2.5 ms (137σ off, final cost 56380
+    against 54067) because the last keyframe interval, 90 % covered by the readings, counted
+    as covered and its missing 9 ms of motion cost 556 (an edge LM would not cross). Intervals
+    now count only when covered in full."""
+    from roamcal.vehicle.calibrate import calibrate
+
+    r = sim.simulate(sim.SimOptions(duration_s=600.0, seed=0))
+    sol = calibrate(r.stream, parse_config(r.config))
+    for name, lag in (("wheels", 0.03), ("gnss", 0.1)):
+        p = sol.param(name, "time_offset")
+        assert abs(float(np.ravel(p.value)[0]) - lag) < 3 * float(np.ravel(p.sigma)[0]), name

@@ -127,7 +127,7 @@ def test_csv_folder_holds_the_stream_and_a_valid_config(result: sim.SimResult,
     assert imu.file == "imu.csv" and imu.topic is None
     assert imu.columns["t"] == "t_ns" and imu.units["t"] == "ns"
     assert cfg.sensors["mag"].units["mag"] == "T"
-    assert cfg.sensors["wheels"].estimate == ("k_speed", "k_steer", "steer_offset")
+    assert cfg.sensors["wheels"].estimate == ("k_speed", "k_steer", "steer_offset", "time_offset")
 
 
 def test_writing_again_replaces_the_log_and_leaves_no_temporaries(result: sim.SimResult,

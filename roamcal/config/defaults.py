@@ -11,14 +11,17 @@ from collections.abc import Collection
 
 from roamcal.kinds import SensorKind
 
-#: The usual parameters of each kind (wheelbase stays fixed: it trades with k_steer).
+#: The usual parameters of each kind (wheelbase stays fixed: it trades with k_steer). In real logs
+#: GNSS and wheel stamps are routinely late against the IMU clock (the Husky's GNSS by 0.6-1 s),
+#: and an unmodelled lag shows up as a lever arm along the travel, so time_offset is estimated.
 DEFAULT_ESTIMATE: dict[SensorKind, tuple[str, ...]] = {
     SensorKind.IMU: ("gyro_bias", "accel_bias"),
-    SensorKind.GNSS: ("lever_arm",),
+    SensorKind.GNSS: ("lever_arm", "time_offset"),
     SensorKind.MAGNETOMETER: ("hard_iron", "soft_iron", "field"),
-    SensorKind.ACKERMANN: ("k_speed", "k_steer", "steer_offset"),
-    SensorKind.DIFF_DRIVE: ("wheel_radius_left", "wheel_radius_right", "track_width"),
-    SensorKind.ODOMETRY: ("speed_scale", "yaw_rate_scale"),
+    SensorKind.ACKERMANN: ("k_speed", "k_steer", "steer_offset", "time_offset"),
+    SensorKind.DIFF_DRIVE: ("wheel_radius_left", "wheel_radius_right", "track_width",
+                            "time_offset"),
+    SensorKind.ODOMETRY: ("speed_scale", "yaw_rate_scale", "time_offset"),
     SensorKind.POSE: (),
 }
 

@@ -76,17 +76,37 @@ class TwistPieces:
         return self.du * (x[self.reading2] - x[self.reading])
 
 
+#: A reading's hold at the log's ends and beside a gap, in median periods; gaps up to
+#: BRIDGE median periods between readings are bridged (a dropped message or two, jitter).
+END_HOLD = 0.75
+BRIDGE = 2.5
+
+
+def _covered(k: np.ndarray, tau: np.ndarray, t_key: np.ndarray) -> np.ndarray:
+    """Intervals the pieces cover in full (a 10 % hole at 5 m/s was 4 cm of motion missed,
+    hundreds of sigmas: an interval cut by the end of the readings or a gap is left out)."""
+    cover = np.bincount(k, weights=tau, minlength=len(t_key) - 1)
+    return cover >= (1.0 - 1e-9) * np.diff(t_key)
+
+
 def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
-    """Cut the readings' hold periods at the keyframe times (all in float seconds)."""
+    """Cut the readings' hold periods at the keyframe times (all in float seconds).
+
+    Each reading holds half-way to its neighbours (at most BRIDGE/2 median periods) and
+    END_HOLD median periods beyond the first and last reading and beside a longer gap.
+    """
     n_int = len(t_key) - 1
     if len(t_read) == 0 or n_int < 1:
         empty = np.zeros(0, dtype=np.int64)
         return TwistPieces(empty, empty, np.zeros(0), np.zeros(0), np.zeros(n_int, bool), n_int,
                            np.zeros(0))
     dt = np.diff(t_read)
-    cap = 0.75 * float(np.median(dt)) if len(dt) else 0.05
-    half_prev = np.minimum(np.concatenate([[cap], dt / 2]), cap)
-    half_next = np.minimum(np.concatenate([dt / 2, [cap]]), cap)
+    med = float(np.median(dt)) if len(dt) else 0.0667
+    cap = END_HOLD * med
+    bridged = dt <= BRIDGE * med
+    half = np.where(bridged, dt / 2, cap)
+    half_prev = np.concatenate([[cap], half])
+    half_next = np.concatenate([half, [cap]])
     lo, hi = t_read - half_prev, t_read + half_next
     edges = np.unique(np.concatenate([lo, hi, t_key]))
     mid = 0.5 * (edges[:-1] + edges[1:])
@@ -101,17 +121,16 @@ def twist_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
             - (edges[:-1] == t_key[kc]).astype(float))[keep]
     k, r, tau = k[keep], r[keep], tau[keep]
     period = (hi - lo)[r]
-    cover = np.bincount(k, weights=tau, minlength=n_int)
-    covered = cover >= 0.9 * np.diff(t_key)
-    return TwistPieces(k, r, tau, period, covered, n_int, dtau)
+    return TwistPieces(k, r, tau, period, _covered(k, tau, t_key), n_int, dtau)
 
 
 def linear_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
     """Cut the readings' linear interpolant at keyframe times (for a time offset).
 
-    Between two readings less than 1.5 median periods apart the twist is linear in time (a
+    Between two readings at most BRIDGE median periods apart the twist is linear in time (a
     piece's value is the interpolant at its midpoint, exact for the midpoint rule); beside a
-    gap and at the ends a reading holds for 0.75 median periods, as in :func:`twist_pieces`.
+    longer gap and at the ends a reading holds for END_HOLD median periods, as in
+    :func:`twist_pieces`.
     Unlike held readings, the integral over an interval then barely depends on where the
     readings fall against the keyframes, so the cost is smooth in the offset (held readings
     trapped the offset at the offsets where hold edges meet keyframes). ``dtau`` and ``du``
@@ -122,8 +141,8 @@ def linear_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
     if len(t_read) < 2 or n_int < 1:
         return twist_pieces(t_read, t_key)
     dt = np.diff(t_read)
-    cap = 0.75 * float(np.median(dt))
-    seg = dt <= 2.0 * cap  # segment r..r+1 is interpolated
+    cap = END_HOLD * float(np.median(dt))
+    seg = dt <= BRIDGE * float(np.median(dt))  # segment r..r+1 is interpolated
     alone_before = np.r_[True, ~seg]  # reading r holds for cap before itself
     alone_after = np.r_[~seg, True]  # ... and after
     edges = np.unique(np.concatenate([t_read, t_read[alone_before] - cap,
@@ -153,10 +172,8 @@ def linear_pieces(t_read: np.ndarray, t_key: np.ndarray) -> TwistPieces:
     du = np.where(in_seg, (0.5 * (d_a + d_b) + 1.0) / span, 0.0)
     period = np.where(in_seg, span, 2.0 * cap)
     k, r1, r2, tau = k[keep], r1[keep], r2[keep], tau[keep]
-    cover = np.bincount(k, weights=tau, minlength=n_int)
-    covered = cover >= 0.9 * np.diff(t_key)
-    return TwistPieces(k, r1, tau, period[keep], covered, n_int, (d_b - d_a)[keep], r2,
-                       u[keep], du[keep])
+    return TwistPieces(k, r1, tau, period[keep], _covered(k, tau, t_key), n_int,
+                       (d_b - d_a)[keep], r2, u[keep], du[keep])
 
 
 def _segment_cumsum(values: np.ndarray, groups: np.ndarray) -> np.ndarray:

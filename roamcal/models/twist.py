@@ -40,6 +40,10 @@ if TYPE_CHECKING:
     from roamcal.solution import ParamEstimate, SensorResiduals
     from roamcal.stream import SensorData
 
+#: The largest odometry lag :meth:`TwistSensor.yaw_rate_lag` looks for (s), and the weakest
+#: yaw-rate correlation it trusts.
+MAX_LAG_S = 1.0
+MIN_LAG_CORRELATION = 0.7
 #: Sigma on the odometer's relative roll/pitch in the fixed-lag factor (the model says nothing).
 LOOSE_TILT_RAD = 0.1
 COMPONENTS = ("speed", "yaw_rate", "lateral", "vertical")
@@ -93,6 +97,58 @@ class TwistSensor(SensorBase):
         names = cls.SPEC.param_names
         assert names[-1] == TIME_OFFSET.name, f"{cls.SPEC.kind}: time_offset must come last"
         return len(names) - 1
+
+    @classmethod
+    def yaw_rate_lag(cls, data: SensorData, cfg: SensorConfig, t_s: np.ndarray,
+                     t_imu: np.ndarray, gyro_yaw: np.ndarray) -> tuple[float, float] | None:
+        """Return (lag s, correlation) of the odometry's yaw rate behind the gyro's, or None.
+
+        The start of an estimated ``time_offset``: a reading stamped t shows the motion at
+        t − lag. Both yaw rates are put on a 100 Hz grid and cross-correlated (FFT) over
+        ±:data:`MAX_LAG_S` as a partial correlation given the odometry's speed (unequal start
+        radii put speed into its yaw rate); the peak is refined by a parabola. None when the
+        drive barely turns or the peak is weak (correlation under
+        :data:`MIN_LAG_CORRELATION`): the offset then starts at its configured value. On the
+        simulator's smooth paths the start is within about 20 ms (LM refines it); it matters
+        for lags of tenths of a second and more, as CAN and phone logs have.
+        """
+        from scipy.signal import correlate
+
+        z = cls.readings(data)
+        ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        th = [float(cfg.param(p)) for p in cls.SPEC.param_names[:cls.n_model()]]
+        v_odo, w_odo = cls.MODEL(*(a[ok] for a in z), *th)[:2]
+        t_odo = t_s[ok]
+        lo, hi = max(t_odo[0], t_imu[0]) + MAX_LAG_S, min(t_odo[-1], t_imu[-1]) - MAX_LAG_S
+        if hi - lo < 10.0 or len(t_odo) < 50:
+            return None
+        step = 0.01
+        grid = np.arange(lo, hi, step)
+        a = np.interp(grid, t_imu, gyro_yaw)
+        b = np.interp(grid, t_odo, w_odo)
+        v = np.interp(grid, t_odo, v_odo)
+        a, b, v = a - a.mean(), b - b.mean(), v - v.mean()
+        if a.std() < 0.02 or b.std() < 0.02:  # rad/s: hardly any turning to align
+            return None
+        na, nb, nv = (max(float(np.linalg.norm(x)), 1e-12) for x in (a, b, v))
+        k = np.arange(-len(a) + 1, len(a))
+        near = np.abs(k) <= round(MAX_LAG_S / step)
+        # index n-1+k: the odometry shifted by k steps against the gyro
+        r_ab = correlate(b, a, mode="full", method="fft")[near] / (na * nb)
+        r_av = correlate(v, a, mode="full", method="fft")[near] / (na * nv)
+        r_bv = float(b @ v) / (nb * nv)
+        # partial correlation given the speed: unequal start radii put speed into the
+        # odometry's yaw rate, which would otherwise pull the peak
+        cc = (r_ab - r_av * r_bv) / np.sqrt(np.clip((1 - r_av ** 2) * (1 - r_bv ** 2), 1e-12,
+                                                     None))
+        kk = k[near]
+        i = int(np.argmax(cc))
+        corr = float(cc[i])
+        if corr < MIN_LAG_CORRELATION or i == 0 or i == len(cc) - 1:
+            return None
+        y0, y1, y2 = cc[i - 1], cc[i], cc[i + 1]
+        frac = 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2) if y0 - 2 * y1 + y2 != 0 else 0.0
+        return float((kk[i] + frac) * step), corr
 
     @classmethod
     def predicted_speed(cls, table: pd.DataFrame, value: Callable[[str], float]

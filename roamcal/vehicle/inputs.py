@@ -18,6 +18,7 @@ from roamcal.models import SENSORS, gnss, imu, pose
 from roamcal.models.gnss import GnssInput
 from roamcal.models.imu import ImuInput
 from roamcal.models.pose import PoseInput
+from roamcal.models.spec import TIME_OFFSET
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 
@@ -166,10 +167,36 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     gnss_in = tuple(gnss.prepare_input(d, cfgs[d.name], t0, t_imu, datum) for d in gnss_data)
     poses = tuple(pose.prepare_input(_sensor(stream, n, c), c, t0, t_imu)
                   for n, c in cfgs.items() if c.kind == SensorKind.POSE)
+    imu_in, notes = imu.prepare_input(imu_data, cfgs[imu_name], t_imu)
     readings = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
                      if c.kind not in PREPARED_KINDS)
+    readings = tuple(_start_time_offset(r, imu_in, t0, notes) for r in readings)
     fix_t = [g.t_s for g in gnss_in]
     fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
     t_key = keyframe_times(fix_t, float(t_imu[0]), float(t_imu[-1]), config.keyframe_rate)
-    imu_in, notes = imu.prepare_input(imu_data, cfgs[imu_name], t_imu)
     return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, readings, tuple(notes))
+
+
+def _start_time_offset(r: StreamInput, im: ImuInput, t0_ns: int, notes: list[str]
+                       ) -> StreamInput:
+    """Start an odometry's estimated time_offset at its yaw-rate lag behind the gyro.
+
+    Only when the config leaves the start at 0 (a value the user gives is kept). The gyro's yaw
+    rate is its component along the sensor's up axis (the mean specific force at the start),
+    so the config's IMU rotation, which may still be wrong, does not enter.
+    """
+    cfg = r.config
+    cls = SENSORS[cfg.kind]
+    if (not issubclass(cls, TwistSensor) or TIME_OFFSET.name not in cfg.estimate
+            or float(cfg.param(TIME_OFFSET.name)) != 0.0):
+        return r
+    up = imu.mean_specific_force(im.t_s, im.accel, im.gyro)
+    up = up / max(float(np.linalg.norm(up)), 1e-9)
+    t_s = (r.data.t_ns - t0_ns).astype(np.float64) * 1e-9
+    found = cls.yaw_rate_lag(r.data, cfg, t_s, im.t_s, im.gyro @ up)
+    if found is None:
+        return r
+    lag, corr = found
+    notes.append(f"{cfg.name}: time_offset starts at {lag:.3f} s, the lag of its yaw rate "
+                 f"behind the gyro's (cross-correlation {corr:.2f})")
+    return replace(r, config=replace(cfg, params={**cfg.params, TIME_OFFSET.name: lag}))

@@ -189,10 +189,9 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
     converged = False
     it = 0
     trace: list[tuple[int, float, float, bool]] = []
-    last_linear: tuple[gtsam.GaussianFactorGraph, float] | None = None
+    lin = g = None
     slow = 0
     for it in range(1, max_iterations + 1):
-        last_linear = None  # one linear system alive at a time (about 0.4 GB per hour of log)
         lin = vg.nonlinear.linearize(values)
         accepted = False
         while lam < 1e12:
@@ -212,7 +211,6 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
             trace.append((it, float(new_err), lam, ok))
             if ok:
                 accepted = True
-                last_linear = (g, decrease_of(err, new_err))
                 break
             lam *= 10.0
         if not accepted:
@@ -224,7 +222,7 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
         if verbose:
             print(f"roamcal: LM iteration {it}: error {err:.6g} -> {new_err:.6g} "
                   f"(lambda {lam:.0e})", file=sys.stderr, flush=True)
-        decrease = (err - new_err) / max(err, 1e-300)
+        decrease = decrease_of(err, new_err)
         values, err = new, new_err
         lam = max(lam / 10.0, 1e-9)
         if progress:
@@ -235,9 +233,9 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
             # the priors pin (its c0 damping keeps GTSAM's Cholesky well-posed), not converging
             converged = True
             break
-    if last_linear is not None and last_linear[1] < 1e-4:
-        # the last step barely moved: its (lightly damped) system serves the marginals
-        final = last_linear[0]
-    else:
-        final = linear_system(vg, values)
+    # the marginals need the undamped system at the final values: the last step's damped one
+    # (reused here before) made weakly observed sigmas up to 17x too small (hard iron on a
+    # 60 s drive: 4.6e-9 T against 7.7e-8 T undamped), and path-dependent
+    del lin, g  # one linear system alive at a time (about 0.4 GB per hour of log)
+    final = linear_system(vg, values)
     return LMResult(values, it, err0, err, converged, final, trace)

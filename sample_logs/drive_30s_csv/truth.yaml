@@ -10,14 +10,15 @@ sensors:
       sigma: 0.0
       unit: m/s^2
     rotation_rpy:
-      value: [0.0, 0.0, 0.0]
+      value: [3.141592653589793, 0.0, 1.5707963267948966]
       sigma: 0.0
       unit: rad
   gnss:
     lever_arm:
-      value: [0.7, -0.4, 1.2]
+      value: [0.7, -0.46, 0.88]
       sigma: 0.0
       unit: m
+    time_offset: {value: 0.1, sigma: 0.0, unit: s}
   mag:
     hard_iron:
       value: [3.0e-06, -2.0e-06, 1.5e-06]
@@ -39,6 +40,7 @@ sensors:
     k_steer: {value: -0.5622, sigma: 0.0, unit: rad per raw unit}
     steer_offset: {value: -0.006, sigma: 0.0, unit: rad}
     wheelbase: {value: 1.25, sigma: 0.0, unit: m}
+    time_offset: {value: 0.03, sigma: 0.0, unit: s}
 datum: {lat: 45.47, lon: 9.23, alt: 120.0}
 units: {mag: T}
 simulation:
@@ -50,10 +52,13 @@ simulation:
   gnss_sigma_m: 0.3
   gnss_outliers: 0
   gnss_outlier_m: 1000.0
+  gnss_lag_s: 0.1
+  wheel_lag_s: 0.03
   still_s: 5.0
   stop_every_s: 150.0
   stop_s: 3.0
   terrain_scale: 1.0
+  bump_scale: 1.0
   axle_height_m: 0.3
   start_time_ns: 1700000000000000000
   imu_rate_hz: 100.0
@@ -65,6 +70,7 @@ simulation:
   truth_init: false
   init_error: 0.1
   noiseless: false
+  mag_rotation_rpy: null
   k_speed: 0.0584
   k_steer: -0.5622
   steer_offset: -0.006
@@ -80,6 +86,8 @@ simulation:
   speed_noise: 0.02
   steer_noise: 0.002
   wheel_rate_noise: 0.02
-  messages: {imu: 3000, gnss: 150, mag: 1500, wheels: 1500}
+  late_start_s: {gnss: 1.2, mag: 0.4, wheels: 0.25, diff: 0.25}
+  early_stop_s: {gnss: 0.7, mag: 0.9, wheels: 0.15, diff: 0.15}
+  messages: {imu: 3000, gnss: 141, mag: 1435, wheels: 1480}
   note: gyro_bias and accel_bias are the time means of the drifting biases; truth.csv holds their series
     (bg_*, ba_*)

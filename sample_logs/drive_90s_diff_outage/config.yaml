@@ -5,8 +5,8 @@ sensors:
   imu:
     kind: imu
     topic: /imu/data
-    position: [0.0, 0.0, 0.0]
-    rotation_rpy: [0.0, 0.0, 0.0]
+    position: [0.96, -0.03, 0.9]
+    rotation_rpy: [3.141592653589793, 0.0, 1.5707963267948966]
     noise: {gyro: 0.0002, accel: 0.002, gyro_bias_walk: 1.0e-06, accel_bias_walk: 1.0e-05}
     params:
       gyro_bias: [0.004409956901, -0.00270765482, 0.002198501462]
@@ -15,15 +15,16 @@ sensors:
   gnss:
     kind: gnss
     topic: /gnss/fix
-    position: [0.77, -0.36, 1.32]
+    position: [0.77, -0.414, 0.968]
     noise: {position: 0.3, vertical: 0.45}
     params:
-      lever_arm: [0.77, -0.36, 1.32]
-    estimate: [lever_arm]
+      lever_arm: [0.77, -0.414, 0.968]
+      time_offset: 0.0
+    estimate: [lever_arm, time_offset]
   mag:
     kind: magnetometer
     topic: /imu/mag
-    rotation_rpy: [0.0, 0.0, 0.0]
+    rotation_rpy: [3.141592653589793, 0.0, 1.5707963267948966]
     noise: {mag: 1.0e-07}
     params:
       hard_iron: [3.3e-06, -1.8e-06, 1.65e-06]
@@ -38,12 +39,12 @@ sensors:
     topic: /quadrivio/odometry
     fields: {speed: speed, steer: steer}
     noise: {speed: 0.02, yaw_rate: 0.0144}
-    params: {k_speed: 0.06424, k_steer: -0.50598, steer_offset: -0.0066, wheelbase: 1.25}
-    estimate: [k_speed, k_steer, steer_offset]
+    params: {k_speed: 0.06424, k_steer: -0.50598, steer_offset: -0.0066, time_offset: 0.0, wheelbase: 1.25}
+    estimate: [k_speed, k_steer, steer_offset, time_offset]
   diff:
     kind: diff_drive
     topic: /joint_states
     fields: {wheel_left: 'velocity[0]', wheel_right: 'velocity[1]'}
     noise: {speed: 0.00332, yaw_rate: 0.012073}
-    params: {wheel_radius_left: 0.1815, wheel_radius_right: 0.1503, track_width: 0.605}
-    estimate: [wheel_radius_left, wheel_radius_right, track_width]
+    params: {wheel_radius_left: 0.1815, wheel_radius_right: 0.1503, track_width: 0.605, time_offset: 0.0}
+    estimate: [wheel_radius_left, wheel_radius_right, track_width, time_offset]
