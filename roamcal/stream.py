@@ -221,6 +221,11 @@ class MeasurementStream(Mapping[str, SensorData]):
 
 # --- screening: the same rules for every importer ------------------------------------------
 
+#: Farthest a reading's stamp may lie from its sensor's median stamp (one day): one log is a
+#: drive, so a stamp beyond is a corrupt time field (a zeroed seconds field reads as 1970).
+MAX_STAMP_SPREAD_NS = 86_400 * 10**9
+
+
 def usable_variances(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return (rows whose variance group is usable, elements usable) of an (n, k) array.
 
@@ -308,7 +313,8 @@ def _check_quaternions(data: SensorData) -> None:
 def screen(data: SensorData) -> SensorData:
     """Apply the plausibility rules to a freshly imported sensor (in place; returns it).
 
-    Rows with an absurd value are dropped and counted (``drops.implausible``); a latitude or
+    Rows with an absurd value or a stamp a day or more from the sensor's others are dropped and
+    counted (``drops.implausible``); a latitude or
     longitude out of range, a non-unit pose quaternion, or a ROS log time at or past 2^63 ns
     (read as negative) is refused with a LogReadError naming the file and topic.
     """
@@ -318,6 +324,14 @@ def screen(data: SensorData) -> SensorData:
                                   f"past 2^63 ns (the year 2262); the log's clock or bytes are "
                                   f"corrupt", data.source.topic)
     bad, first = implausible_rows(data.kind, data.table, str(data.source))
+    if len(data):  # a stamp a day or more from the sensor's median: a corrupt time field
+        t = data.t_ns
+        far = np.abs(t - np.median(t)) > MAX_STAMP_SPREAD_NS
+        if far.any():
+            i = int(np.flatnonzero(far)[0])
+            first = first or (f"a stamp {(t[i] - np.median(t)) * 1e-9 / 86400:+.3g} days "
+                              f"from the median")
+            bad |= far
     if bad.any():
         n = len(data)
         data.table = data.table.loc[~bad].reset_index(drop=True)

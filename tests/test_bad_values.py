@@ -275,3 +275,25 @@ def test_diff_refuses_tampered_values(tmp_path, monkeypatch, capsys, text, key) 
     code, _, err = run_cli(monkeypatch, capsys, "diff", good, bad)
     assert code == 2 and len(err.strip().splitlines()) == 1  # was exit 0, "shape differs"
     assert f"b.yaml: {key}" in err
+
+
+def test_a_stamp_days_from_the_rest_is_dropped(tmp_path) -> None:
+    t = np.arange(20) * 0.2
+    t[5] = -1.7e9  # a zeroed seconds field: 1970 among stamps of today
+    log, cfg = gnss_csv(tmp_path, t=t)
+    gnss = load_stream([log], load_config(cfg))["gnss"]  # was a 127 GiB keyframe allocation
+    assert len(gnss) == 19 and gnss.drops.implausible == 1
+    assert any("days from the median" in w for w in gnss.warnings)
+
+
+def test_sensors_days_apart_are_refused(tmp_path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    log_a, _ = gnss_csv(a)
+    log_b, _ = gnss_csv(b, t=3 * 86_400 + np.arange(20) * 0.2)
+    (tmp_path / "c.yaml").write_text("sensors: {g1: {kind: gnss, file: a/gnss.csv}, "
+                                     "g2: {kind: gnss, file: b/gnss.csv}}\n")
+    with pytest.raises(LogReadError, match=r"stamps span 3 days \(g1 starts") as err:
+        load_stream([log_a, log_b], load_config(tmp_path / "c.yaml"))
+    one_line(err)

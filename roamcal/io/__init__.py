@@ -105,6 +105,25 @@ def check_distinct(logs: Sequence[str | Path]) -> None:
             seen[sha] = p
 
 
+#: Longest time one stream may span: its sensors share one drive's clock.
+MAX_SPAN_NS = 2 * 86_400 * 10**9
+
+
+def _check_span(stream: MeasurementStream, logs: Sequence[str | Path]) -> None:
+    """Refuse sensors whose stamps lie days apart (two clocks, or logs of different days)."""
+    starts = {n: int(d.t_ns[0]) for n, d in stream.items() if len(d)}
+    ends = {n: int(d.t_ns[-1]) for n, d in stream.items() if len(d)}
+    if not starts or max(ends.values()) - min(starts.values()) <= MAX_SPAN_NS:
+        return
+    early, late = min(starts, key=starts.__getitem__), max(ends, key=ends.__getitem__)
+    days = (ends[late] - starts[early]) * 1e-9 / 86_400
+    raise LogReadError(", ".join(str(x) for x in logs),
+                       f"the sensors' stamps span {days:.3g} days ({early} starts at "
+                       f"{starts[early] * 1e-9:.6g} s, {late} ends at {ends[late] * 1e-9:.6g} s "
+                       f"since its epoch): one calibration reads one drive on one clock; check "
+                       f"the time columns and units, or calibrate each drive on its own")
+
+
 def load_stream(logs: Sequence[str | Path], config: Config | None = None) -> MeasurementStream:
     """Read every log and merge them into one stream (same sensor names append in time)."""
     check_distinct(logs)
@@ -116,6 +135,7 @@ def load_stream(logs: Sequence[str | Path], config: Config | None = None) -> Mea
                 stream.add(data)
             except ValueError as err:
                 raise LogReadError(str(path), str(err)) from None
+    _check_span(stream, logs)
     if config is not None:
         missing = [n for n in config.sensors if n not in stream]
         if missing:

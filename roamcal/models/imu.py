@@ -253,8 +253,11 @@ def angular_acceleration(t_s: np.ndarray, gyro: np.ndarray, window_s: float = AL
         idx = start[:, None] + np.arange(width)[None, :]
         u = (t[idx] - t[i][:, None]) / scale
         a = np.stack([np.ones_like(u), u, u * u], axis=-1)  # (m, width, 3)
-        coef = np.linalg.solve(np.einsum("mwi,mwj->mij", a, a),
-                               np.einsum("mwi,mwk->mik", a, gyro[idx]))
+        normal, rhs = np.einsum("mwi,mwj->mij", a, a), np.einsum("mwi,mwk->mik", a, gyro[idx])
+        try:
+            coef = np.linalg.solve(normal, rhs)
+        except np.linalg.LinAlgError:  # repeated stamps in a window (a damaged log): least squares
+            coef = np.linalg.pinv(normal) @ rhs
         out[i] = coef[:, 1, :] / scale
     return out
 
