@@ -410,11 +410,7 @@ def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
         click.echo(json.dumps(doc, indent=2))
     else:
         print_table(console, diff.terminal_table(diffs, calibration_a, calibration_b))
-    worst = max((d.max_sigmas for d in diffs if d.max_sigmas is not None), default=None)
-    if fail_above is not None and worst is not None and worst > fail_above:
-        over = [d.key for d in diffs if (d.max_sigmas or 0) > fail_above]
-        raise GateFailed(f"{', '.join(over)} differ by more than {fail_above:g} sigma "
-                         f"(largest {worst:.2f})")
+    diff.gate(diffs, fail_above)  # exit 1 over the threshold; 2 for NaN or nothing compared
 
 
 @cli.command("track")
