@@ -37,22 +37,16 @@ def _rosbags_errors() -> tuple[type[BaseException], ...]:
     import struct
     import zlib
 
+    import apsw  # rosbags reads sqlite3 bags through it
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag1 import ReaderError as Reader1Error
     from rosbags.rosbag2 import ReaderError as Reader2Error
     from rosbags.serde import SerdeError
     from rosbags.typesys import TypesysError
 
-    extra: tuple[type[BaseException], ...] = ()
-    try:  # rosbags reads sqlite3 bags through apsw when it is installed
-        import apsw
-
-        extra = (apsw.Error,)
-    except ImportError:
-        pass
-    return (*extra, AnyReaderError, Reader1Error, Reader2Error, SerdeError, TypesysError, OSError,
-            ValueError, EOFError, KeyError, IndexError, struct.error, zlib.error, RuntimeError,
-            AssertionError, sqlite3.Error, OverflowError, MemoryError)
+    return (apsw.Error, AnyReaderError, Reader1Error, Reader2Error, SerdeError, TypesysError,
+            OSError, ValueError, EOFError, KeyError, IndexError, struct.error, zlib.error,
+            RuntimeError, AssertionError, sqlite3.Error, OverflowError, MemoryError)
 
 
 def open_bag(path: str, *, ros1: bool) -> Any:
