@@ -754,11 +754,10 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
         if d.kind == SensorKind.GNSS and len(d) < 5:
             raise TrackError(f"--drop-gnss leaves GNSS sensor {name!r} with {len(d)} fixes: "
                              f"keep some fixes before and after the cut")
-    spacing = 1.0 / config.keyframe_rate
-    if options.mode == TrackMode.FIXED_LAG and not options.lag_s >= spacing * (1 - 1e-6):
-        raise TrackError(f"--lag {options.lag_s:g}: the window must span at least the keyframe "
-                         f"spacing ({spacing:.3g} s at keyframe_rate {config.keyframe_rate:g}); "
-                         f"give --lag {spacing:.3g} or more")
+    if options.mode == TrackMode.FIXED_LAG:  # before the batch solve: the rate bounds spacing
+        from roamcal.vehicle.fixedlag import check_lag
+
+        check_lag(options.lag_s, 1.0 / config.keyframe_rate)
     tic = time.perf_counter()
     bt = batch_track(cut, config, sigmas=options.sigmas, progress=progress)
     seconds["batch"] = time.perf_counter() - tic

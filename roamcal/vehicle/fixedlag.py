@@ -129,6 +129,15 @@ def _estimate(sm: gtsam.FixedLagSmoother, k: int) -> tuple[gtsam.Pose3, np.ndarr
             sm.calculateEstimateConstantBias(B(k)))
 
 
+def check_lag(lag_s: float, spacing: float) -> None:
+    """Refuse a window shorter than the keyframe spacing (``spacing`` s): keyframes would leave
+    it before they are estimated (a GTSAM IndexError on 'x0' once)."""
+    if not lag_s > 0 or lag_s < spacing * (1 - 1e-6):
+        raise RoamcalError(f"--lag {lag_s:g}: the window must span at least the keyframe "
+                           f"spacing ({spacing:.3g} s here), or keyframes leave it before they "
+                           f"are estimated; give --lag {spacing:.3g} or more")
+
+
 def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental",
            batch: pd.DataFrame | None = None, progress: Progress | None = None,
            start: gtsam.Values | None = None, sigmas: bool = True) -> FixedLagResult:
@@ -139,11 +148,7 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
     departure; ``sigmas`` adds per-keyframe position sigmas (not counted in the latency).
     """
     t_key = vg.inputs.t_key
-    spacing = float(np.max(np.diff(t_key))) if len(t_key) > 1 else 0.0
-    if not lag_s > 0 or lag_s < spacing * (1 - 1e-6):
-        raise RoamcalError(f"--lag {lag_s:g}: the window must span at least the keyframe "
-                           f"spacing ({spacing:.3g} s here), or keyframes leave it before they "
-                           f"are estimated; give --lag {spacing:.3g} or more")
+    check_lag(lag_s, float(np.max(np.diff(t_key))) if len(t_key) > 1 else 0.0)
     n = vg.n_keyframes
     factors = update_factors(vg)
     init = start if start is not None else vg.values
