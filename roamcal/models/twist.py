@@ -84,6 +84,13 @@ class TwistSensor(SensorBase):
         return tuple(vals[:, i] for i in range(vals.shape[1]))
 
     @classmethod
+    def finite_readings(cls, data: SensorData) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """Return the mask of readings whose every column is finite, and those readings."""
+        z = cls.readings(data)
+        ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        return ok, tuple(a[ok] for a in z)
+
+    @classmethod
     def reverse_speed(cls, z: tuple[np.ndarray, ...], th: np.ndarray) -> np.ndarray:
         """Return the signed speed the initial guess tests for reversing (< −0.3 m/s).
 
@@ -114,10 +121,9 @@ class TwistSensor(SensorBase):
         """
         from scipy.signal import correlate
 
-        z = cls.readings(data)
-        ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        ok, z = cls.finite_readings(data)
         th = [float(cfg.param(p)) for p in cls.SPEC.param_names[:cls.n_model()]]
-        v_odo, w_odo = cls.MODEL(*(a[ok] for a in z), *th)[:2]
+        v_odo, w_odo = cls.MODEL(*z, *th)[:2]
         t_odo = t_s[ok]
         lo, hi = max(t_odo[0], t_imu[0]) + MAX_LAG_S, min(t_odo[-1], t_imu[-1]) - MAX_LAG_S
         if hi - lo < 10.0 or len(t_odo) < 50:
@@ -165,13 +171,12 @@ class TwistSensor(SensorBase):
         spec = cls.SPEC
         noise = {**spec.noise_defaults, **cfg.noise}
         t_s = frame.seconds(data.t_ns)
-        z = cls.readings(data)
-        ok = np.all(np.isfinite(np.column_stack(z)), axis=1)
+        ok, z = cls.finite_readings(data)
         dt0 = float(cfg.param(TIME_OFFSET.name))
         timed = dt0 != 0.0 or TIME_OFFSET.name in cfg.estimate
         cut = fx.linear_pieces if timed else fx.twist_pieces
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s[ok],
-                   z=tuple(a[ok] for a in z),
+                   z=z,
                    fixed=np.array([float(cfg.param(p)) for p in spec.param_names]),
                    r_bs=geo.rpy_to_matrix(np.asarray(cfg.rotation_rpy, float)),
                    t_bs=np.asarray(cfg.position, float),
