@@ -189,7 +189,6 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
     converged = False
     it = 0
     trace: list[tuple[int, float, float, bool]] = []
-    lin = g = None
     slow = 0
     for it in range(1, max_iterations + 1):
         lin = vg.nonlinear.linearize(values)
@@ -236,6 +235,6 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
     # the marginals need the undamped system at the final values: the last step's damped one
     # (reused here before) made weakly observed sigmas up to 17x too small (hard iron on a
     # 60 s drive: 4.6e-9 T against 7.7e-8 T undamped), and path-dependent
-    del lin, g  # one linear system alive at a time (about 0.4 GB per hour of log)
+    lin = g = None  # one linear system alive at a time (about 0.4 GB per hour of log)
     final = linear_system(vg, values)
     return LMResult(values, it, err0, err, converged, final, trace)
