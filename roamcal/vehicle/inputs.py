@@ -168,35 +168,41 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     poses = tuple(pose.prepare_input(_sensor(stream, n, c), c, t0, t_imu)
                   for n, c in cfgs.items() if c.kind == SensorKind.POSE)
     imu_in, notes = imu.prepare_input(imu_data, cfgs[imu_name], t_imu)
-    readings = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
-                     if c.kind not in PREPARED_KINDS)
-    readings = tuple(_start_time_offset(r, imu_in, t0, notes) for r in readings)
+    yaw_rate = _gyro_yaw_rate(imu_in)
+    started = [_start_time_offset(StreamInput(_sensor(stream, n, c), c), imu_in.t_s, yaw_rate, t0)
+               for n, c in cfgs.items() if c.kind not in PREPARED_KINDS]
+    readings = tuple(r for r, _ in started)
+    notes.extend(note for _, note in started if note)
     fix_t = [g.t_s for g in gnss_in]
     fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
     t_key = keyframe_times(fix_t, float(t_imu[0]), float(t_imu[-1]), config.keyframe_rate)
     return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, readings, tuple(notes))
 
 
-def _start_time_offset(r: StreamInput, im: ImuInput, t0_ns: int, notes: list[str]
-                       ) -> StreamInput:
-    """Start an odometry's estimated time_offset at its yaw-rate lag behind the gyro.
+def _gyro_yaw_rate(im: ImuInput) -> np.ndarray:
+    """Return the gyro's rate about the sensor's up axis (the mean specific force at the start),
+    so that the config's IMU rotation, which may still be wrong, does not enter."""
+    up = imu.mean_specific_force(im.t_s, im.accel, im.gyro)
+    return im.gyro @ (up / max(float(np.linalg.norm(up)), 1e-9))
 
-    Only when the config leaves the start at 0 (a value the user gives is kept). The gyro's yaw
-    rate is its component along the sensor's up axis (the mean specific force at the start),
-    so the config's IMU rotation, which may still be wrong, does not enter.
+
+def _start_time_offset(r: StreamInput, t_imu: np.ndarray, yaw_rate: np.ndarray, t0_ns: int
+                       ) -> tuple[StreamInput, str | None]:
+    """Start an odometry's estimated time_offset at its yaw-rate lag behind the gyro's.
+
+    Only when the config leaves the start at 0 (a value the user gives is kept). Returns the
+    reading input (its config's start replaced) and a note saying so, or None.
     """
     cfg = r.config
     cls = SENSORS[cfg.kind]
     if (not issubclass(cls, TwistSensor) or TIME_OFFSET.name not in cfg.estimate
             or float(cfg.param(TIME_OFFSET.name)) != 0.0):
-        return r
-    up = imu.mean_specific_force(im.t_s, im.accel, im.gyro)
-    up = up / max(float(np.linalg.norm(up)), 1e-9)
+        return r, None
     t_s = (r.data.t_ns - t0_ns).astype(np.float64) * 1e-9
-    found = cls.yaw_rate_lag(r.data, cfg, t_s, im.t_s, im.gyro @ up)
+    found = cls.yaw_rate_lag(r.data, cfg, t_s, t_imu, yaw_rate)
     if found is None:
-        return r
+        return r, None
     lag, corr = found
-    notes.append(f"{cfg.name}: time_offset starts at {lag:.3f} s, the lag of its yaw rate "
-                 f"behind the gyro's (cross-correlation {corr:.2f})")
-    return replace(r, config=replace(cfg, params={**cfg.params, TIME_OFFSET.name: lag}))
+    note = (f"{cfg.name}: time_offset starts at {lag:.3f} s, the lag of its yaw rate behind the "
+            f"gyro's (cross-correlation {corr:.2f})")
+    return replace(r, config=replace(cfg, params={**cfg.params, TIME_OFFSET.name: lag})), note
