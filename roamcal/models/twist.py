@@ -119,7 +119,7 @@ class TwistSensor(SensorBase):
         simulator's smooth paths the start is within about 20 ms (LM refines it); it matters
         for lags of tenths of a second and more, as CAN and phone logs have.
         """
-        from scipy.signal import correlate
+        from scipy.signal import correlate, correlation_lags
 
         ok, z = cls.finite_readings(data)
         th = [float(cfg.param(p)) for p in cls.SPEC.param_names[:cls.n_model()]]
@@ -137,9 +137,8 @@ class TwistSensor(SensorBase):
         if a.std() < 0.02 or b.std() < 0.02:  # rad/s: hardly any turning to align
             return None
         na, nb, nv = (max(float(np.linalg.norm(x)), 1e-12) for x in (a, b, v))
-        k = np.arange(-len(a) + 1, len(a))
+        k = correlation_lags(len(b), len(a), mode="full")  # the odometry shifted by k steps
         near = np.abs(k) <= round(MAX_LAG_S / step)
-        # index n-1+k: the odometry shifted by k steps against the gyro
         r_ab = correlate(b, a, mode="full", method="fft")[near] / (na * nb)
         r_av = correlate(v, a, mode="full", method="fft")[near] / (na * nv)
         r_bv = float(b @ v) / (nb * nv)
