@@ -86,19 +86,12 @@ def atomic_open(path: str | Path, mode: str = "w", **kwargs: object) -> Iterator
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, target)
-    except WriteError:
+    except BaseException as err:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
-        raise
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if err.filename not in (None, tmp, str(target), target):
-            raise
-        raise write_error(target, err) from None
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+        if isinstance(err, OSError) and not isinstance(err, WriteError) \
+                and err.filename in (None, tmp, str(target), target):  # not another file's
+            raise write_error(target, err) from None
         raise
 
 
@@ -210,6 +203,12 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _in_use(folder: Path, holder: str) -> FolderInUse:
+    """Return the one-line refusal of a folder another run holds."""
+    return FolderInUse(f"{folder} is in use by another roamcal run ({holder}); wait for it to "
+                       f"finish, or pass another --out")
+
+
 def _take_lock(path: Path, folder: Path) -> int:
     """Take the folder's lock file; return its descriptor (FolderInUse if held).
 
@@ -226,15 +225,13 @@ def _take_lock(path: Path, folder: Path) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise FolderInUse(f"{folder} is in use by another roamcal run ({_lock_holder(path)}"
-                              f"); wait for it to finish, or pass another --out") from None
+            raise _in_use(folder, _lock_holder(path)) from None
         except OSError:  # no flock here (some network file systems): trust a live pid
             holder = _lock_holder(path)
             if holder.startswith("pid ") and int(holder[4:]) != os.getpid() \
                     and _pid_alive(int(holder[4:])):
                 os.close(fd)
-                raise FolderInUse(f"{folder} is in use by another roamcal run ({holder}); wait "
-                                  f"for it to finish, or pass another --out") from None
+                raise _in_use(folder, holder) from None
         try:
             same = os.stat(path).st_ino == os.fstat(fd).st_ino
         except FileNotFoundError:
