@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from roamcal.config import bounds
 from roamcal.config.schema import Config, Datum
 from roamcal.config.validate import parse_yaml, quote, read_limited
 from roamcal.errors import ConfigError
@@ -107,7 +106,7 @@ def merge_calibration(config: Config, calibration: dict[str, Any] | str | Path,
             if not np.all(np.isfinite(arr)):
                 raise ConfigError(where, f"sensors.{name}.{pname}.value",
                                   "expected finite numbers")
-            bound = bounds.PARAMS.get(pname)
+            bound = spec.param(pname).bound
             why = bound.problem(arr) if bound is not None else None
             if why is not None:
                 raise ConfigError(where, f"sensors.{name}.{pname}.value", why)

@@ -293,7 +293,7 @@ def _params(c: _Checker, raw: Any, key: str, kind: SensorKind) -> dict[str, Any]
             raise c.fail(pkey, msg) from None
         if not np.all(np.isfinite(arr)):
             raise c.fail(pkey, f"expected finite numbers, got {quote(value)}")
-        c.within(arr, pkey, bounds.PARAMS.get(pname))
+        c.within(arr, pkey, spec.param(pname).bound)
         out[pname] = arr.tolist()
     return out
 

@@ -6,18 +6,22 @@ zero pseudo-measurements with their own sigmas.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import RAW_GAIN, TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="ackermann",
     params=(
-        ParamSpec("k_speed", (), "m/s per raw unit", 1.0, 0.5, "speed gain"),
-        ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain"),
-        ParamSpec("steer_offset", (), "rad", 0.0, 0.1, "steering offset ψ"),
-        ParamSpec("wheelbase", (), "m", 1.0, 0.5, "wheelbase L"),
+        ParamSpec("k_speed", (), "m/s per raw unit", 1.0, 0.5, "speed gain", RAW_GAIN),
+        ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain", RAW_GAIN),
+        ParamSpec("steer_offset", (), "rad", 0.0, 0.1, "steering offset ψ",
+                  Bound(-math.pi, math.pi, "an angle in radians")),
+        ParamSpec("wheelbase", (), "m", 1.0, 0.5, "wheelbase L",
+                  Bound(0.0, 50.0, "a wheelbase in metres", positive=True)),
         TIME_OFFSET,
     ),
     noise=(

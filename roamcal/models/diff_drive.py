@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
+
+_RADIUS = Bound(0.0, 10.0, "a wheel radius in metres", positive=True)
 
 SPEC = ModelSpec(
     kind="diff_drive",
     params=(
-        ParamSpec("wheel_radius_left", (), "m", 0.1, 0.05, "left wheel radius"),
-        ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius"),
-        ParamSpec("track_width", (), "m", 0.5, 0.2, "distance between the wheels"),
+        ParamSpec("wheel_radius_left", (), "m", 0.1, 0.05, "left wheel radius", _RADIUS),
+        ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius", _RADIUS),
+        ParamSpec("track_width", (), "m", 0.5, 0.2, "distance between the wheels",
+                  Bound(0.0, 50.0, "a track width in metres", positive=True)),
         TIME_OFFSET,
     ),
     noise=(

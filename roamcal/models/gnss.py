@@ -42,7 +42,7 @@ from roamcal.models.sensor import (
     reading_sigmas,
     slice_rows,
 )
-from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import PLACEMENT, TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -109,7 +109,8 @@ def prepare_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray,
 
 SPEC = ModelSpec(
     kind="gnss",
-    params=(ParamSpec("lever_arm", (3,), "m", [0.0, 0.0, 0.0], [0.5] * 3, "antenna position"),
+    params=(ParamSpec("lever_arm", (3,), "m", [0.0, 0.0, 0.0], [0.5] * 3, "antenna position",
+                      PLACEMENT),
             TIME_OFFSET),
     noise=(
         NoiseSpec("position", "m", 1.0, "fix sigma when the message has no covariance"),

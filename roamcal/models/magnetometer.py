@@ -56,7 +56,7 @@ from roamcal.models.sensor import (
     Marginals,
     SensorBase,
 )
-from roamcal.models.spec import ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import FIELD_VALUE, Bound, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.units import FIELD_UNITS
 
 if TYPE_CHECKING:
@@ -71,9 +71,12 @@ _EYE = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
 SPEC = ModelSpec(
     kind="magnetometer",
     params=(
-        ParamSpec("hard_iron", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "offset s"),
-        ParamSpec("soft_iron", (3, 3), "1", _EYE, [[0.2] * 3] * 3, "matrix M"),
-        ParamSpec("field", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "h in world ENU"),
+        ParamSpec("hard_iron", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "offset s",
+                  FIELD_VALUE),
+        ParamSpec("soft_iron", (3, 3), "1", _EYE, [[0.2] * 3] * 3, "matrix M",
+                  Bound(-1e3, 1e3, "a soft-iron matrix element")),
+        ParamSpec("field", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "h in world ENU",
+                  FIELD_VALUE),
     ),
     noise=(NoiseSpec("mag", "field unit", 1.0e-7, "reading sigma, in the reading's unit"),),
     unit_keys=("mag",),

@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="odometry",
     params=(
-        ParamSpec("speed_scale", (), "1", 1.0, 0.2, "forward speed scale"),
-        ParamSpec("yaw_rate_scale", (), "1", 1.0, 0.2, "yaw rate scale"),
+        ParamSpec("speed_scale", (), "1", 1.0, 0.2, "forward speed scale",
+                  Bound(-100.0, 100.0, "a speed scale factor")),
+        ParamSpec("yaw_rate_scale", (), "1", 1.0, 0.2, "yaw rate scale",
+                  Bound(-100.0, 100.0, "a yaw-rate scale factor")),
         TIME_OFFSET,
     ),
     noise=(

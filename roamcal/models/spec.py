@@ -7,6 +7,7 @@ the calibration writer read these specs, so names live in one place.
 
 from __future__ import annotations
 
+import math
 import reprlib
 from dataclasses import dataclass
 from typing import Any
@@ -15,8 +16,43 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class Bound:
+    """A closed range ``[lo, hi]`` (``positive``: also above 0) and what it stands for.
+
+    A value outside is a typo or a unit slip (a wheelbase of -1.25 m, a rotation of 1e308 rad),
+    refused by the config validator with the key and the range. The ranges are generous: they
+    exclude only what no vehicle can have.
+    """
+
+    lo: float
+    hi: float
+    what: str
+    positive: bool = False
+
+    def problem(self, value: np.ndarray) -> str | None:
+        """Return why a value (any shape) is out of range, or None when every element fits."""
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+        bad = ~((arr >= self.lo) & (arr <= self.hi))
+        if self.positive:
+            bad |= ~(arr > 0)
+        if not bad.any():
+            return None
+        x = float(arr[np.flatnonzero(bad)[0]])
+        low = "above 0" if self.positive and self.lo <= 0 else f"at least {self.lo:g}"
+        return f"{x:g} is out of range: {self.what}, expected {low} and at most {self.hi:g}"
+
+
+#: Ranges several parameters share (and the config's ``position:`` / ``rotation_rpy:``).
+PLACEMENT = Bound(-100.0, 100.0, "a placement on the vehicle, metres")
+ANGLES = Bound(-2 * math.pi, 2 * math.pi, "an angle in radians")
+FIELD_VALUE = Bound(-1e9, 1e9, "a magnetometer value in its unit")
+RAW_GAIN = Bound(-1e6, 1e6, "a gain of the vehicle's raw units")
+
+
+@dataclass(frozen=True)
 class ParamSpec:
-    """One calibration parameter: name, shape, unit, default value and default prior sigma."""
+    """One calibration parameter: name, shape, unit, default value, default prior sigma, and
+    the physically possible range of its value (in its unit)."""
 
     name: str
     shape: tuple[int, ...]
@@ -24,6 +60,7 @@ class ParamSpec:
     default: Any
     prior_sigma: Any
     doc: str = ""
+    bound: Bound | None = None
 
     def as_array(self, value: Any) -> np.ndarray:
         """Return a value as a float64 array of this parameter's shape (ValueError if not)."""
@@ -46,7 +83,8 @@ class ParamSpec:
 TIME_OFFSET = ParamSpec(
     "time_offset", (), "s", 0.0, 1.0,
     "stamp offset against the IMU clock: a reading stamped t was taken at IMU time "
-    "t − time_offset (positive: the stamps are late)")
+    "t − time_offset (positive: the stamps are late)",
+    Bound(-3600.0, 3600.0, "a clock offset in seconds"))
 
 
 @dataclass(frozen=True)
