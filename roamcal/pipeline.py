@@ -22,17 +22,12 @@ from typing import Any
 
 from roamcal.config import Config, default_estimate, parse_config
 from roamcal.errors import RoamcalError, SolveError
-from roamcal.fsutil import writable_folder_problem
 from roamcal.models import SPECS
 from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, write_outputs
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorKind
 
 Progress = Callable[[str, float | None], None]
-
-class OutputError(RoamcalError):
-    """The output folder cannot be made or written into."""
-
 
 class OutputExists(RoamcalError):
     """The output folder holds an earlier run's calibration and --force was not given."""
@@ -104,16 +99,11 @@ def default_out_dir(logs: Sequence[str | Path]) -> Path:
     return Path("roamcal_out") / stem
 
 
-def check_out_folder(out_dir: Path) -> None:
-    """Refuse an output folder that is a file, lies under one, or cannot be made or written."""
-    problem = writable_folder_problem(out_dir)
-    if problem is not None:
-        raise OutputError(f"--out {out_dir}: {problem}; pass --out a folder you can write to")
-
-
 def check_out_dir(out_dir: Path, force: bool) -> None:
-    """Refuse an output folder holding an earlier run's calibration.yaml unless ``force``."""
-    check_out_folder(out_dir)
+    """Refuse an output folder holding an earlier run's calibration.yaml unless ``force``.
+
+    The folder itself is checked (``fsutil.require_writable_folder``) and locked before this.
+    """
     if (out_dir / CALIBRATION_FILE).exists() and not force:
         present = ", ".join(f for f in OUTPUT_FILES if (out_dir / f).exists())
         raise OutputExists(f"{out_dir} already holds an earlier run's outputs ({present}); pass "

@@ -42,7 +42,7 @@ from roamcal.batch.outcome import BatchOutcome, LogRecord, describe, record
 from roamcal.batch.plan import BatchOptions, LogJob, Runner, expand_logs, plan, unique_stems
 from roamcal.batch.summary import SUMMARY_FILE, write_summary
 from roamcal.batch.workers import LogResult, calibrate_runner, run_log, track_runner
-from roamcal.fsutil import folder_lock, writable_folder_problem
+from roamcal.fsutil import folder_lock, require_writable_folder
 
 
 def _check_out_dir(out_dir: Path, force: bool) -> None:
@@ -53,13 +53,6 @@ def _check_out_dir(out_dir: Path, force: bool) -> None:
     if (out_dir / SUMMARY_FILE).exists() and not force:
         raise BatchError(f"{out_dir} already holds an earlier batch ({SUMMARY_FILE}); pass "
                          f"--force to replace its logs' outputs, or --out a new folder")
-
-
-def _writable(out_dir: Path) -> None:
-    """Refuse an output folder that is a file, lies under one, or cannot be made or written."""
-    problem = writable_folder_problem(out_dir)
-    if problem is not None:
-        raise BatchError(f"--out {out_dir}: {problem}; give --out a folder you can write to")
 
 
 class _Recorder:
@@ -117,7 +110,7 @@ def run_batch(opts: BatchOptions, observer: Observer | None = None) -> BatchOutc
                          f"above 0")
     if opts.scheduler:
         opts = replace(opts, scheduler=scheduler_address(opts.scheduler))
-    _writable(opts.out_dir)
+    require_writable_folder(opts.out_dir)
     with folder_lock(opts.out_dir):
         _check_out_dir(opts.out_dir, opts.force)
         return _run_locked(opts, obs)
