@@ -187,6 +187,30 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ], -2)
 
 
+def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
+                   t_query: np.ndarray) -> np.ndarray:
+    """Return quaternions Q(t_query) of the body integrated from the first gyro sample.
+
+    Each sample's rate holds until the next sample (zero-order hold). The running product is a
+    log-depth parallel prefix scan, so an hour at 100 Hz takes a few vectorised passes.
+    """
+    t_s = np.asarray(t_s, float)
+    omega = np.asarray(gyro, float) - np.asarray(bias, float)
+    dt = np.diff(t_s, append=t_s[-1])
+    steps = quat_from_rotvec(omega * dt[:, None])
+    # Q_j = step_0 · step_1 ··· step_{j-1}; prefix product (associative, order kept)
+    prefix = np.concatenate([np.array([[1.0, 0, 0, 0]]), steps[:-1]], axis=0)
+    shift = 1
+    n = len(prefix)
+    while shift < n:
+        prefix[shift:] = quat_mul(prefix[:-shift].copy(), prefix[shift:])
+        shift *= 2
+    prefix /= np.linalg.norm(prefix, axis=1, keepdims=True)
+    j = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 1)
+    partial_step = quat_from_rotvec(omega[j] * (np.asarray(t_query, float) - t_s[j])[:, None])
+    return quat_mul(prefix[j], partial_step)
+
+
 def rpy_to_quat(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     """Return the quaternion(s) (..., 4), w ≥ 0, of roll/pitch/yaw (..., 3)."""
     rpy = np.asarray(rpy, dtype=float)

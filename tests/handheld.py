@@ -12,7 +12,6 @@ import pandas as pd
 
 from roamcal import geometry as geo
 from roamcal.config import Config, parse_config
-from roamcal.models import magnetometer as mag
 from roamcal.stream import MeasurementStream, SensorData, SensorKind, Source
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
@@ -64,7 +63,7 @@ def handheld_stream(duration: float = 60.0, seed: int = 1, mag_every: int = 4,
             f, ph, a = rng.uniform(0.05, 0.5), rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.0)
             w[:, ax] += a * np.sin(2 * np.pi * f * t + ph)
     w[t < 3] = 0.0
-    rot = geo.quat_to_matrix(mag.integrate_gyro(t, w, np.zeros(3), t))
+    rot = geo.quat_to_matrix(geo.integrate_gyro(t, w, np.zeros(3), t))
     gyro = w / true["scale"] + true["bias"] + rng.normal(scale=2e-4 * np.sqrt(rate),
                                                           size=w.shape)
     lin = np.zeros_like(w)

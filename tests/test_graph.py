@@ -77,7 +77,8 @@ def test_magnetometer_rows_jacobians_match_numerical(short) -> None:
     mag = next(s for s in vg.sensors if isinstance(s, MagSensor))
     sel = slice(0, 40)
     sub = replace(mag, t_s=mag.t_s[sel], z=mag.z[sel], interval=mag.interval[sel],
-                  frac=mag.frac[sel], r_bs=geo.rpy_to_matrix(np.array([0.1, 0.2, -0.3])))
+                  frac=mag.frac[sel], turn=mag.turn[sel], turn_end=mag.turn_end[sel],
+                  r_bs=geo.rpy_to_matrix(np.array([0.1, 0.2, -0.3])))
     c = np.asarray(vg.layout.initial)
     rot, pos = vg.frame.rot, vg.state(vg.values).pos
     rows = sub.rows(rot, pos, c)

@@ -95,7 +95,7 @@ def test_integrate_gyro_matches_sequential_rot3() -> None:
     t = np.cumsum(RNG.uniform(0.008, 0.012, size=500))
     w = RNG.normal(scale=1.0, size=(500, 3))
     bias = np.array([0.01, -0.02, 0.03])
-    q = mag.integrate_gyro(t, w, bias, t)
+    q = geo.integrate_gyro(t, w, bias, t)
     rot = gtsam.Rot3()
     for j in range(499):
         rot = rot.compose(gtsam.Rot3.Expmap((w[j] - bias) * (t[j + 1] - t[j])))

@@ -50,6 +50,50 @@ def test_interpolated_rotation_jacobians_match_numerical() -> None:
         assert np.allclose(ana, num, atol=1e-6)
 
 
+def test_gyro_interpolated_rotation_jacobians_match_numerical() -> None:
+    rot, pos = random_poses(RNG, 3)
+    k = np.array([0, 0, 1, 1])
+    s = np.array([0.0, 0.3, 0.6, 1.0])
+    turn_end = geo.so3_exp(RNG.normal(scale=0.3, size=(4, 3)))
+    turn = geo.so3_exp(RNG.normal(scale=0.2, size=(4, 3)))
+    turn[0] = np.eye(3)  # at the keyframe itself the gyro has not turned
+    turn[3] = turn_end[3]  # ... and at the next one it has turned by the whole interval
+    v = RNG.normal(size=3)
+    rt, d0, d1 = fx.interpolate_rotation(rot, k, s, turn, turn_end)
+    assert np.allclose(rt[0], rot[0]) and np.allclose(rt[3], rot[2])  # the ends are keyframes
+
+    def f(r, p):
+        return np.einsum("nji,j->ni", fx.interpolate_rotation(r, k, s, turn, turn_end)[0], v)
+
+    base = geo.hat(np.einsum("nji,j->ni", rt, v))
+    for key in range(3):
+        num = numeric_pose_jac(f, rot, pos, key)[:, :, :3]
+        ana = np.where((k == key)[:, None, None], base @ d0, 0.0) + \
+            np.where((k + 1 == key)[:, None, None], base @ d1, 0.0)
+        assert np.allclose(ana, num, atol=1e-6)
+
+
+def test_gyro_interpolation_follows_rocking_between_keyframes() -> None:
+    """A body rocking at 1 Hz, keyframes 10 Hz: the chord cuts the arcs, the gyro does not."""
+    from roamcal.models.sensor import Frame
+
+    t_imu = np.arange(0.0, 2.0, 0.005)
+    amp, f_hz = np.radians(4.0), 1.0
+    rate = np.zeros((len(t_imu), 3))
+    rate[:, 0] = amp * 2 * np.pi * f_hz * np.cos(2 * np.pi * f_hz * (t_imu + 0.0025))  # midpoint
+    t_key = np.arange(0.0, 2.01, 0.1)
+    rot = geo.rpy_to_matrix(np.column_stack([amp * np.sin(2 * np.pi * f_hz * t_key),
+                                             np.zeros((len(t_key), 2))]))
+    frame = Frame(0, t_key, rot, t_imu, rate)
+    t = np.arange(0.01, 1.99, 0.02)
+    truth = amp * np.sin(2 * np.pi * f_hz * t)
+    k, frac = frame.interval_of(t)
+    chord = geo.matrix_to_rpy(fx.interpolate_rotation(rot, k, frac)[0])[:, 0]
+    gyro = geo.matrix_to_rpy(fx.interpolate_rotation(rot, k, frac, *frame.turns(t, k))[0])[:, 0]
+    assert np.max(np.abs(chord - truth)) > 5e-4  # rad: the chord's sag on these arcs
+    assert np.max(np.abs(gyro - truth)) < 0.05 * np.max(np.abs(chord - truth))
+
+
 @pytest.mark.parametrize("model,args,params", [
     (ackermann.twist, 2, (0.0584, -0.5622, -0.006, 1.25)),
     (diff_drive.twist, 2, (0.165, 0.167, 0.55)),

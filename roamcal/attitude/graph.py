@@ -83,7 +83,7 @@ def gravity_readings(imu: ImuInputs, nominal: Nominal, options: AttitudeOptions)
     The sigma grows from the tilt floor as |a| departs from g (linear acceleration).
     """
     idx = np.searchsorted(imu.t, imu.t_kf)
-    rots = geo.quat_to_matrix(mag.integrate_gyro(imu.t, imu.rates(nominal), np.zeros(3), imu.t))
+    rots = geo.quat_to_matrix(geo.integrate_gyro(imu.t, imu.rates(nominal), np.zeros(3), imu.t))
     white = imu.sigma_accel * np.sqrt(1.0 / max(imu.t[1] - imu.t[0], 1e-3)) / G0
     accel, sigmas = [], []
     for k in range(imu.n_kf):

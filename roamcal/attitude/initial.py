@@ -53,7 +53,7 @@ def tilt_rotation(a: np.ndarray) -> np.ndarray:
 
 def initial_rotations(imu: ImuInputs, nominal: Nominal) -> np.ndarray:
     """Return keyframe rotations (K, 3, 3): the gyro integrated from a gravity-levelled start."""
-    q = mag.integrate_gyro(imu.t, imu.rates(nominal), np.zeros(3), imu.t_kf)
+    q = geo.integrate_gyro(imu.t, imu.rates(nominal), np.zeros(3), imu.t_kf)
     rel = geo.quat_to_matrix(q)
     head = imu.t <= imu.t[0] + 0.2
     r0 = tilt_rotation(imu.accel[head].mean(axis=0))

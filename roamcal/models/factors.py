@@ -341,21 +341,31 @@ def twist_rows(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray, t_bs: np.ndar
 # ----------------------------------------------------------------------------- vector field
 
 
-def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray
+def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray,
+                         turn: np.ndarray | None = None, turn_end: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return R(t) = R_k·Exp(s·φ_k) at readings and dε/dθ_k, dε/dθ_k+1 (right perturbations).
+    """Return R(t) at readings and dε/dθ_k, dε/dθ_k+1 (right perturbations).
 
-    φ_k = Log(R_kᵀ R_k+1); ``interval`` gives k and ``frac`` s ∈ [0, 1] per reading.
+    ``interval`` gives k and ``frac`` s ∈ [0, 1] per reading. Without ``turn``, R(t) is the
+    geodesic chord R_k·Exp(s·φ_k), φ_k = Log(R_kᵀ R_k+1). With ``turn`` D(t) (the body's
+    rotation from t_k to the reading, from the gyro) and ``turn_end`` D_k (t_k to t_k+1), R(t)
+    follows the gyro between keyframes and shares out its mismatch with the keyframes evenly:
+    R(t) = R_k·D(t)·Exp(s·ψ), ψ = Log(D_kᵀ R_kᵀ R_k+1). The chord is the case D = Exp(s·φ_k).
+    A chord cuts the corners of a vehicle rocking on bumps faster than the keyframe rate.
     """
     r0, r1 = rot[interval], rot[interval + 1]
     rrel = np.swapaxes(r0, 1, 2) @ r1
+    if turn is not None and turn_end is not None:
+        r0 = r0 @ turn
+        rrel = np.swapaxes(turn_end, 1, 2) @ rrel  # the mismatch E
     phi = so3_log(rrel)
     sphi = frac[:, None] * phi
     es = so3_exp(sphi)
     rt = r0 @ es
     jri = so3_jr_inv(phi)
-    jrs = so3_jr(sphi) * frac[:, None, None]
-    d0 = np.swapaxes(es, 1, 2) - jrs @ jri @ np.swapaxes(rrel, 1, 2)
-    d1 = jrs @ jri
+    d1 = so3_jr(sphi) * frac[:, None, None] @ jri
+    if turn is None or turn_end is None:
+        return rt, np.swapaxes(es, 1, 2) - d1 @ np.swapaxes(rrel, 1, 2), d1
+    d0 = (np.swapaxes(es, 1, 2) @ np.swapaxes(turn, 1, 2)
+          - d1 @ np.swapaxes(rrel, 1, 2) @ np.swapaxes(turn_end, 1, 2))
     return rt, d0, d1
-

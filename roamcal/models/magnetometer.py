@@ -328,30 +328,6 @@ def field_gauge_factor(key: int, norm: float | None, sigma: float,
 
 # --- rotations at reading times ---------------------------------------------------------------
 
-def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
-                   t_query: np.ndarray) -> np.ndarray:
-    """Return quaternions Q(t_query) of the body integrated from the first gyro sample.
-
-    Each sample's rate holds until the next sample (zero-order hold). The running product is a
-    log-depth parallel prefix scan, so an hour at 100 Hz takes a few vectorised passes.
-    """
-    t_s = np.asarray(t_s, float)
-    omega = np.asarray(gyro, float) - np.asarray(bias, float)
-    dt = np.diff(t_s, append=t_s[-1])
-    steps = geo.quat_from_rotvec(omega * dt[:, None])
-    # Q_j = step_0 · step_1 ··· step_{j-1}; prefix product (associative, order kept)
-    prefix = np.concatenate([np.array([[1.0, 0, 0, 0]]), steps[:-1]], axis=0)
-    shift = 1
-    n = len(prefix)
-    while shift < n:
-        prefix[shift:] = geo.quat_mul(prefix[:-shift].copy(), prefix[shift:])
-        shift *= 2
-    prefix /= np.linalg.norm(prefix, axis=1, keepdims=True)
-    j = np.clip(np.searchsorted(t_s, t_query, side="right") - 1, 0, n - 1)
-    partial_step = geo.quat_from_rotvec(omega[j] * (np.asarray(t_query, float) - t_s[j])[:, None])
-    return geo.quat_mul(prefix[j], partial_step)
-
-
 def keyframe_index(t_kf: np.ndarray, t_read: np.ndarray) -> np.ndarray:
     """Return the index of the keyframe at or before each reading (clipped to the ends)."""
     return np.clip(np.searchsorted(t_kf, t_read, side="right") - 1, 0, len(t_kf) - 1)
@@ -364,8 +340,8 @@ def gyro_delta_rotations(t_kf: np.ndarray, t_gyro: np.ndarray, gyro: np.ndarray,
     Times in seconds on one clock (subtract a common origin before converting from ns).
     """
     idx = keyframe_index(t_kf, t_read)
-    q_kf = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_kf, float))
-    q_rd = integrate_gyro(t_gyro, gyro, bias, np.asarray(t_read, float))
+    q_kf = geo.integrate_gyro(t_gyro, gyro, bias, np.asarray(t_kf, float))
+    q_rd = geo.integrate_gyro(t_gyro, gyro, bias, np.asarray(t_read, float))
     conj = q_kf[idx] * np.array([1.0, -1.0, -1.0, -1.0])
     return idx, geo.quat_to_matrix(geo.quat_mul(conj, q_rd))
 
@@ -590,7 +566,11 @@ def spread_summary(t_s: np.ndarray, raw: np.ndarray, corrected: np.ndarray,
 
 @dataclass
 class MagSensor(SensorBase):
-    """A magnetometer in the vehicle graph: z = M·R_Sᵀ·h + s, R_S interpolated at each reading.
+    """A magnetometer in the vehicle graph: z = M·R_Sᵀ·h + s, R_S at each reading from the gyro.
+
+R_S(t) follows the gyro from the keyframe before the reading (``Frame.turns``), not the chord
+between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased hard iron z by
+47 nT on a noiseless 300 s drive (a 2σ error).
 
     Rows are grouped by keyframe interval (three per reading); M, s and h are read from c0
     where estimated, else the fixed values. An all-zero configured field starts from the data:
@@ -607,6 +587,8 @@ class MagSensor(SensorBase):
     z: np.ndarray
     interval: np.ndarray
     frac: np.ndarray
+    turn: np.ndarray | None  # the gyro's rotation from t_k to each reading (Frame.turns)
+    turn_end: np.ndarray | None  # ... and from t_k to t_k+1, per reading
     r_bs: np.ndarray
     sigma: float
     unit: str
@@ -634,15 +616,17 @@ class MagSensor(SensorBase):
                 "soft_iron": np.asarray(cfg.param("soft_iron"), float).reshape(3, 3),
                 "field": np.asarray(cfg.param("field"), float).reshape(3)}
         k, frac = frame.interval_of(t_s)
+        turn, turn_end = frame.turns(t_s, k)
         if not np.any(init["field"]):
-            rt, _, _ = fx.interpolate_rotation(frame.rot, k, frac)
+            rt, _, _ = fx.interpolate_rotation(frame.rot, k, frac, turn, turn_end)
             local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
             init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
         prior = prior_sigmas(float(np.linalg.norm(init["field"])))
         unit = data.units.get("mag", cfg.units.get("mag", "T"))
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s, z=z, interval=k,
-                   frac=frac, r_bs=r_bs, sigma=default_sigma(unit, cfg.noise.get("mag")),
-                   unit=unit, fixed=init, prior=prior)
+                   frac=frac, turn=turn, turn_end=turn_end, r_bs=r_bs,
+                   sigma=default_sigma(unit, cfg.noise.get("mag")), unit=unit,
+                   fixed=init, prior=prior)
 
     def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Return s, M (row-major), h where estimated (an unset field always is)."""
@@ -671,7 +655,10 @@ class MagSensor(SensorBase):
                    sel: slice = slice(None)) -> tuple[np.ndarray, ...]:
         """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading of ``sel``."""
         p = self.params(cvec)
-        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval[sel], self.frac[sel])
+        turn = None if self.turn is None else self.turn[sel]
+        turn_end = None if self.turn_end is None else self.turn_end[sel]
+        rt, d0, d1 = fx.interpolate_rotation(rot, self.interval[sel], self.frac[sel], turn,
+                                             turn_end)
         u = np.einsum("ji,nkj,k->ni", self.r_bs, rt, p["field"])
         return u @ p["soft_iron"].T + p["hard_iron"], rt, d0, d1, u
 

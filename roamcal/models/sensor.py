@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
+from roamcal import geometry as geo
 from roamcal.kinds import SensorKind
 from roamcal.models.factors import IntervalRows
 
@@ -84,6 +85,8 @@ class Frame:
     t0_ns: int
     t_key: np.ndarray
     rot: np.ndarray
+    gyro_t: np.ndarray | None = None  # IMU sample times (s), for :meth:`turns`
+    gyro_base: np.ndarray | None = None  # its bias-corrected rates in the base frame (rad/s)
 
     def seconds(self, t_ns: np.ndarray) -> np.ndarray:
         """Return log stamps as float seconds since ``t0_ns``."""
@@ -98,6 +101,23 @@ class Frame:
         t_key = self.t_key
         k = np.clip(np.searchsorted(t_key, t_s, side="right") - 1, 0, len(t_key) - 2)
         return k, (t_s - t_key[k]) / (t_key[k + 1] - t_key[k])
+
+    def turns(self, t_s: np.ndarray, k: np.ndarray
+              ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Return the base's gyro rotations from t_k to each t and from t_k to t_k+1.
+
+        (None, None) without a gyro. For :func:`~roamcal.models.factors.interpolate_rotation`:
+        the gyro's bias is the initial one (an error b turns by |b|·Δt, 1e-5 rad for 1e-4 rad/s
+        over 0.1 s, and the keyframes absorb the linear part of it).
+        """
+        if self.gyro_t is None or self.gyro_base is None:
+            return None, None
+        q_key = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3), self.t_key)
+        q_t = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3), t_s)
+        inv = q_key * np.array([1.0, -1.0, -1.0, -1.0])
+        turn = geo.quat_to_matrix(geo.quat_mul(inv[k], q_t))
+        turn_end = geo.quat_to_matrix(geo.quat_mul(inv[k], q_key[k + 1]))
+        return turn, turn_end
 
 
 def reading_sigmas(data: Any, var_columns: tuple[str, ...], default: list[float]) -> np.ndarray:

@@ -131,7 +131,8 @@ def block_ordering(n: int, block: int = 200, skip: int | None = None) -> list[in
 def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
                  accel_bias: np.ndarray) -> tuple[Frame, ImuSensor, list[Sensor]]:
     """Return the frame and every sensor object, in graph order (IMU first)."""
-    frame = Frame(inp.t0_ns, inp.t_key, rot)
+    rates = (inp.imu.gyro - gyro_bias) @ inp.imu.r_bs.T  # base frame
+    frame = Frame(inp.t0_ns, inp.t_key, rot, inp.imu.t_s, rates)
     imu = SENSORS[SensorKind.IMU].create(inp.imu, frame, gyro_bias=gyro_bias,
                                          accel_bias=accel_bias)
     sensors: list[Sensor] = [imu]
