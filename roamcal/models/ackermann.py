@@ -10,18 +10,34 @@ import math
 
 import numpy as np
 
-from roamcal.models.spec import RAW_GAIN, TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import (
+    RAW_GAIN,
+    TIME_OFFSET,
+    Bound,
+    ModelSpec,
+    NoiseSpec,
+    ParamSpec,
+    Physical,
+)
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="ackermann",
     params=(
-        ParamSpec("k_speed", (), "m/s per raw unit", 1.0, 0.5, "speed gain", RAW_GAIN),
-        ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain", RAW_GAIN),
+        # gains of the log's raw units: judged against the initial value (a factor 2 off, or a
+        # sign flip, is a wrong unit or a wrong sign in the config)
+        ParamSpec("k_speed", (), "m/s per raw unit", 1.0, 0.5, "speed gain", RAW_GAIN,
+                  Physical("a speed gain far from its initial value", 0.5, 2.0, relative=True)),
+        ParamSpec("k_steer", (), "rad per raw unit", 1.0, 0.5, "steering gain", RAW_GAIN,
+                  Physical("a steering gain far from its initial value", 0.5, 2.0,
+                           relative=True)),
         ParamSpec("steer_offset", (), "rad", 0.0, 0.1, "steering offset ψ",
-                  Bound(-math.pi, math.pi, "an angle in radians")),
+                  Bound(-math.pi, math.pi, "an angle in radians"),
+                  # 0.2 rad = 11 deg: a car pulling that hard to one side is not drivable
+                  Physical("a steering offset no drivable vehicle has", -0.2, 0.2)),
         ParamSpec("wheelbase", (), "m", 1.0, 0.5, "wheelbase L",
-                  Bound(0.0, 50.0, "a wheelbase in metres", positive=True)),
+                  Bound(0.0, 50.0, "a wheelbase in metres", positive=True),
+                  Physical("a ground vehicle's wheelbase", 0.1, 10.0)),
         TIME_OFFSET,
     ),
     noise=(

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec, Physical
 from roamcal.models.twist import TwistSensor
 
 _RADIUS = Bound(0.0, 10.0, "a wheel radius in metres", positive=True)
+_NEAR_INITIAL = Physical("far from its initial value", 0.5, 2.0, relative=True)
 
 SPEC = ModelSpec(
     kind="diff_drive",
     params=(
-        ParamSpec("wheel_radius_left", (), "m", 0.1, 0.05, "left wheel radius", _RADIUS),
-        ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius", _RADIUS),
+        # judged against the initial value (a measured wheel is not off by a factor 2)
+        ParamSpec("wheel_radius_left", (), "m", 0.1, 0.05, "left wheel radius", _RADIUS,
+                  _NEAR_INITIAL),
+        ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius", _RADIUS,
+                  _NEAR_INITIAL),
         ParamSpec("track_width", (), "m", 0.5, 0.2, "distance between the wheels",
-                  Bound(0.0, 50.0, "a track width in metres", positive=True)),
+                  Bound(0.0, 50.0, "a track width in metres", positive=True), _NEAR_INITIAL),
         TIME_OFFSET,
     ),
     noise=(

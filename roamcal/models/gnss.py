@@ -42,7 +42,7 @@ from roamcal.models.sensor import (
     reading_sigmas,
     slice_rows,
 )
-from roamcal.models.spec import PLACEMENT, TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import PLACEMENT, TIME_OFFSET, ModelSpec, NoiseSpec, ParamSpec, Physical
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -110,7 +110,9 @@ def prepare_input(d: SensorData, c: SensorConfig, t0: int, t_imu: np.ndarray,
 SPEC = ModelSpec(
     kind="gnss",
     params=(ParamSpec("lever_arm", (3,), "m", [0.0, 0.0, 0.0], [0.5] * 3, "antenna position",
-                      PLACEMENT),
+                      PLACEMENT,
+                      # an antenna on the vehicle: no ground vehicle is 10 m from its base frame
+                      Physical("an antenna outside any ground vehicle", -10.0, 10.0)),
             TIME_OFFSET),
     noise=(
         NoiseSpec("position", "m", 1.0, "fix sigma when the message has no covariance"),

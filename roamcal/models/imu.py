@@ -32,7 +32,7 @@ from roamcal import geometry as geo
 from roamcal.geometry import matrix_to_rpy, so3_exp
 from roamcal.kinds import SensorKind
 from roamcal.models.sensor import FactorSink, Frame, GraphState, LagFactors, Marginals, SensorBase
-from roamcal.models.spec import ANGLES, Bound, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import ANGLES, Bound, ModelSpec, NoiseSpec, ParamSpec, Physical
 from roamcal.units import G0
 
 if TYPE_CHECKING:
@@ -97,14 +97,20 @@ SPEC = ModelSpec(
     kind="imu",
     params=(
         ParamSpec("gyro_bias", (3,), "rad/s", [0.0, 0.0, 0.0], [0.01] * 3, "gyro bias (mean)",
-                  Bound(-10.0, 10.0, "a gyro bias in rad/s")),
+                  Bound(-10.0, 10.0, "a gyro bias in rad/s"),
+                  # 0.1 rad/s = 5.7 deg/s: twice a poor consumer MEMS gyro's turn-on bias
+                  Physical("beyond any MEMS gyro's bias", -0.1, 0.1)),
         ParamSpec("accel_bias", (3,), "m/s^2", [0.0, 0.0, 0.0], [0.1] * 3, "accel bias (mean)",
-                  Bound(-50.0, 50.0, "an accelerometer bias in m/s^2")),
+                  Bound(-50.0, 50.0, "an accelerometer bias in m/s^2"),
+                  # 1.5 m/s^2 = 150 mg: several times a consumer accelerometer's offset
+                  Physical("beyond any MEMS accelerometer's bias", -1.5, 1.5)),
         ParamSpec("rotation_rpy", (3,), "rad", [0.0, 0.0, 0.0], [0.1] * 3, "mounting rotation",
                   ANGLES),
         ParamSpec("gyro_scale", (3,), "1", [1.0, 1.0, 1.0], [0.05] * 3,
                   "per-axis gyro scale: rate = gyro_scale ∘ (reading − gyro_bias)",
-                  Bound(0.1, 10.0, "a gyro scale factor")),
+                  Bound(0.1, 10.0, "a gyro scale factor"),
+                  # MEMS scale errors are a few percent; 20 % off is a unit or axis mix-up
+                  Physical("a gyro scale error beyond any MEMS part's", 0.8, 1.25)),
     ),
     noise=(
         NoiseSpec("gyro", "rad/s/sqrt(Hz)", 1.0e-3, "gyro white noise density"),

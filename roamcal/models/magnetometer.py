@@ -56,7 +56,7 @@ from roamcal.models.sensor import (
     Marginals,
     SensorBase,
 )
-from roamcal.models.spec import FIELD_VALUE, Bound, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import FIELD_VALUE, Bound, ModelSpec, NoiseSpec, ParamSpec, Physical
 from roamcal.units import FIELD_UNITS
 
 if TYPE_CHECKING:
@@ -72,9 +72,14 @@ SPEC = ModelSpec(
     kind="magnetometer",
     params=(
         ParamSpec("hard_iron", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "offset s",
-                  FIELD_VALUE),
+                  FIELD_VALUE,
+                  # an offset larger than the Earth's field swamps it: the fit absorbed motion
+                  # or a magnet, not the vehicle's iron
+                  Physical("an offset larger than the field it measures", below_field=True)),
         ParamSpec("soft_iron", (3, 3), "1", _EYE, [[0.2] * 3] * 3, "matrix M",
-                  Bound(-1e3, 1e3, "a soft-iron matrix element")),
+                  Bound(-1e3, 1e3, "a soft-iron matrix element"),
+                  # det <= 0 is a reflection; a condition number > 10 squashes one axis tenfold
+                  Physical("a reflection or an axis squashed tenfold", max_condition=10.0)),
         ParamSpec("field", (3,), "field unit", [0.0, 0.0, 0.0], [1.0] * 3, "h in world ENU",
                   FIELD_VALUE),
     ),

@@ -7,16 +7,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec
+from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec, Physical
 from roamcal.models.twist import TwistSensor
 
 SPEC = ModelSpec(
     kind="odometry",
     params=(
         ParamSpec("speed_scale", (), "1", 1.0, 0.2, "forward speed scale",
-                  Bound(-100.0, 100.0, "a speed scale factor")),
+                  Bound(-100.0, 100.0, "a speed scale factor"),
+                  # a scale of m/s readings: a factor 2 off is a wrong unit or a wrong topic
+                  Physical("a speed scale far from 1", 0.5, 2.0)),
         ParamSpec("yaw_rate_scale", (), "1", 1.0, 0.2, "yaw rate scale",
-                  Bound(-100.0, 100.0, "a yaw-rate scale factor")),
+                  Bound(-100.0, 100.0, "a yaw-rate scale factor"),
+                  Physical("a yaw-rate scale far from 1", 0.5, 2.0)),
         TIME_OFFSET,
     ),
     noise=(

@@ -50,9 +50,41 @@ RAW_GAIN = Bound(-1e6, 1e6, "a gain of the vehicle's raw units")
 
 
 @dataclass(frozen=True)
+class Physical:
+    """The range a *solved* value must lie in to be physical (the built-in quality check).
+
+    Much narrower than :class:`Bound`, which refuses a config's typos: a solve that ends
+    outside is not refused but fails the check ``physical_range`` (``roamcal.checks``; exit 1
+    unless ``--accept-checks``). ``lo``/``hi`` bound each element; with ``relative`` they bound
+    the ratio of each element to its initial value instead (a gain whose unit is the log's own);
+    ``max_condition``: a matrix must have a positive determinant and a condition number at most
+    this; ``below_field``: the vector's norm must stay below the magnetometer field's norm.
+    ``why`` says, in a few words, what lies beyond.
+    """
+
+    why: str
+    lo: float = -math.inf
+    hi: float = math.inf
+    relative: bool = False
+    max_condition: float | None = None
+    below_field: bool = False
+
+    @property
+    def limit(self) -> str:
+        """Return the limit as a report shows it, e.g. ``[-0.1, 0.1]``."""
+        if self.max_condition is not None:
+            return f"det > 0, condition number <= {self.max_condition:g}"
+        if self.below_field:
+            return "norm < |field|"
+        span = f"[{self.lo:g}, {self.hi:g}]"
+        return f"{span} x the initial value" if self.relative else span
+
+
+@dataclass(frozen=True)
 class ParamSpec:
-    """One calibration parameter: name, shape, unit, default value, default prior sigma, and
-    the physically possible range of its value (in its unit)."""
+    """One calibration parameter: name, shape, unit, default value, default prior sigma, the
+    range a config may give it (``bound``) and the range a solved value must lie in to be
+    physical (``physical``; None: any value within ``bound``), both in its unit."""
 
     name: str
     shape: tuple[int, ...]
@@ -61,6 +93,7 @@ class ParamSpec:
     prior_sigma: Any
     doc: str = ""
     bound: Bound | None = None
+    physical: Physical | None = None
 
     def as_array(self, value: Any) -> np.ndarray:
         """Return a value as a float64 array of this parameter's shape (ValueError if not)."""
@@ -84,7 +117,10 @@ TIME_OFFSET = ParamSpec(
     "time_offset", (), "s", 0.0, 1.0,
     "stamp offset against the IMU clock: a reading stamped t was taken at IMU time "
     "t − time_offset (positive: the stamps are late)",
-    Bound(-3600.0, 3600.0, "a clock offset in seconds"))
+    Bound(-3600.0, 3600.0, "a clock offset in seconds"),
+    # driver and recorder lags are tens to hundreds of ms; seconds mean a wrong clock or a
+    # solve that slid along the track
+    Physical("a stamp lag beyond any driver's or recorder's: a wrong clock", -2.0, 2.0))
 
 
 @dataclass(frozen=True)
