@@ -12,6 +12,7 @@ import pandas as pd
 from gtsam.symbol_shorthand import B, R, S
 
 from roamcal import diagnostics as dg
+from roamcal import geomag
 from roamcal.attitude.base import AttitudeError
 from roamcal.attitude.graph import MagGate, bias_series, mag_errors
 from roamcal.attitude.initial import MagInit
@@ -167,12 +168,23 @@ def mag_params(m: MagInputs, init: MagInit, result: gtsam.Values,
         prior = init.prior[name].reshape(value.shape)
         note = ""
         observable = bool(np.all(sigma < 0.5 * prior))
+        if name == "soft_iron" and init.diagonal and init.excitation is not None:
+            sigma = np.where(mag.OFF_DIAGONAL, 0.0, sigma)
+            diag = ~mag.OFF_DIAGONAL
+            observable = bool(np.all(sigma[diag] < 0.5 * prior[diag]))
+            note = (f"per-axis scale only: the off-diagonal elements are held fixed at their "
+                    f"configured values (sigma 0), because {init.excitation.reason()}")
         if name == "field":
             note = ("east component fixed to 0 (world yaw is unobservable without a "
                     "position source)")
             if p.soft_iron_key is not None:
-                note += (f"; norm fixed to {init.field_norm:.6g} {m.unit}, the median "
-                         f"reading norm after hard-iron removal (only M·|h| is observable)")
+                source = (f"the World Magnetic Model's ({m.earth.model})" if m.earth is not None
+                          else "the median reading norm after hard-iron removal")
+                note += (f"; norm fixed to {init.field_norm:.6g} {m.unit}, {source} (only "
+                         f"M·|h| is observable)")
+            if m.earth is not None:
+                note += (f"; dip prior {np.degrees(m.earth.dip_rad):.2f} ± "
+                         f"{np.degrees(geomag.DIP_SIGMA_RAD):g} deg from the model")
             observable = bool(np.all(sigma[1:] < 0.5 * prior[1:]))
         if not observable:
             note = (note + "; " if note else "") + (

@@ -13,6 +13,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, R, S
 
+from roamcal import geomag
 from roamcal import geometry as geo
 from roamcal.attitude.base import AttitudeError, AttitudeOptions, Nominal, readonly
 from roamcal.attitude.gyro import add_gyro_factors, preintegrate
@@ -152,7 +153,7 @@ def yaw_gauge(mags: tuple[MagInputs, ...], inits: tuple[MagInit, ...]) -> int | 
 def add_mag_factors(graph: gtsam.NonlinearFactorGraph, m: MagInputs, *, imu: ImuInputs,
                     init: MagInit, gate: MagGate, nominal: Nominal, east: bool,
                     options: AttitudeOptions) -> None:
-    """Add one magnetometer's chunked factors (kept readings), priors and gauge factors."""
+    """Add one magnetometer's chunked factors (kept readings), priors, gauges and WMM prior."""
     idx, d_r = mag.gyro_delta_rotations(imu.t_kf, imu.t, imu.rates(nominal), np.zeros(3),
                                         m.t[gate.keep])
     mag.add_magnetometer_factors(
@@ -171,6 +172,11 @@ def add_mag_factors(graph: gtsam.NonlinearFactorGraph, m: MagInputs, *, imu: Imu
         if east or norm is not None:
             graph.add(mag.field_gauge_factor(params.field_key, norm, 1e-3 * gate.sigma,
                                              east=east))
+        if m.earth is not None:  # the World Magnetic Model's norm and dip, loosely
+            model = float(np.linalg.norm(m.earth.in_unit(m.unit)))
+            graph.add(mag.field_model_factor(params.field_key, model, m.earth.dip_rad,
+                                             geomag.NORM_SIGMA_FRACTION * model,
+                                             geomag.DIP_SIGMA_RAD))
 
 
 def mag_errors(m: MagInputs, init: MagInit, *, imu: ImuInputs, values: gtsam.Values,

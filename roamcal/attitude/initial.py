@@ -30,8 +30,10 @@ class MagInit:
     hard_iron: np.ndarray  # (3,) initial s
     soft_iron: np.ndarray  # (3, 3) initial M
     field: np.ndarray  # (3,) initial h
-    field_norm: float  # |h| gauge: median |z − s| (or of the corrected readings)
+    field_norm: float  # |h| gauge: the WMM's norm, else median |z − s| (or corrected readings)
     prior: Mapping[str, np.ndarray]  # prior sigmas of hard_iron, soft_iron (flat), field
+    excitation: mag.Excitation | None = None  # of the stage-one rotations at the readings
+    diagonal: bool = False  # one axis turned only: soft iron held diagonal (per-axis scale)
 
 
 @dataclass(frozen=True)
@@ -92,45 +94,63 @@ def start_mags(imu: ImuInputs, mags: tuple[MagInputs, ...], *, rotations: gtsam.
             notes.append(m.cfg.field_note())
         idx, d_r = mag.gyro_delta_rotations(imu.t_kf, imu.t, rates, np.zeros(3), m.t)
         r_s = np.einsum("nab,nbc->nac", rots[idx], d_r) @ m.r_is
-        s0, m0, norm, corrected = _iron_guess(m, r_s, est, options)
+        excited = mag.excitation(r_s)
+        diagonal = excited.one_axis and "soft_iron" in est
+        if diagonal:
+            notes.append(f"{m.name}: hard iron and per-axis scale (diagonal soft iron) only: "
+                         f"{excited.reason()}")
+        s0, m0, norm, corrected = _iron_guess(m, r_s, est, options,
+                                              excited if excited.one_axis else None)
         world = np.einsum("nab,nb->na", r_s, corrected)
         heading = float(np.median(np.arctan2(world[:, 0], world[:, 1])))
         h_cfg = np.asarray(m.cfg.param("field"), float)
         if m.index == 0:
             yaw = heading if "field" in est else float(heading - np.arctan2(h_cfg[0], h_cfg[1]))
-        if "field" in est:  # the mean field in the world turned by the first one's yaw
+        if "field" in est and m.earth is not None and not np.any(h_cfg):
+            h0 = m.earth.magnetic_frame(m.unit)  # world y is magnetic north here
+        elif "field" in est:  # the mean field in the world turned by the first one's yaw
             h0 = gtsam.Rot3.Rz(yaw).matrix() @ np.median(world, axis=0)
             h0 *= norm / np.linalg.norm(h0)
         else:
             h0 = h_cfg
-        inits.append(_mag_init(m, est, s0, m0, h0, norm))
+        inits.append(_mag_init(m, est, s0, m0, h0, norm, excited, diagonal))
     return MagStart(mags=tuple(inits), yaw=yaw, notes=tuple(notes))
 
 
-def _iron_guess(m: MagInputs, r_s: np.ndarray, est: set[str], options: AttitudeOptions
+def _iron_guess(m: MagInputs, r_s: np.ndarray, est: set[str], options: AttitudeOptions,
+                one_axis: mag.Excitation | None = None
                 ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Return initial s, M, the |h| gauge and the readings corrected with them.
 
     Candidates: the configured values and a plain ellipsoid fit; the one whose corrected
-    readings, turned into the world with ``r_s``, scatter least wins.
+    readings, turned into the world with ``r_s``, scatter least wins. Turned about one axis
+    only, the readings lie on a circle: its centre across the axis, the configured hard iron
+    along it, and the configured soft iron's diagonal. The |h| gauge is the World Magnetic
+    Model's norm where there is one, else the median |z − s|.
     """
     s_cfg = np.asarray(m.cfg.param("hard_iron"), float)
     m_cfg = np.asarray(m.cfg.param("soft_iron"), float)
-    candidates = [(s_cfg, m_cfg)]
-    try:
-        start = mag.fit_ellipsoid(m.z)
-        candidates.append((start.hard_iron if "hard_iron" in est else s_cfg,
-                           start.soft_iron if "soft_iron" in est else m_cfg))
-    except ValueError:
-        pass
-    scores = [world_scatter(r_s, m.z, s0, m0)
-              if np.linalg.cond(m0) <= options.max_soft_iron_condition else np.inf
-              for s0, m0 in candidates]
-    scores[0] = min(scores[0], np.inf)  # the configured guess always stays a candidate
-    s0, m0 = candidates[int(np.argmin(scores))]
+    if one_axis is not None:
+        s0 = mag.one_axis_guess(m.z, one_axis.axis, s_cfg) if "hard_iron" in est else s_cfg
+        m0 = np.diag(np.diag(m_cfg)) if "soft_iron" in est else m_cfg
+    else:
+        candidates = [(s_cfg, m_cfg)]
+        try:
+            start = mag.fit_ellipsoid(m.z)
+            candidates.append((start.hard_iron if "hard_iron" in est else s_cfg,
+                               start.soft_iron if "soft_iron" in est else m_cfg))
+        except ValueError:
+            pass
+        scores = [world_scatter(r_s, m.z, s0, m0)
+                  if np.linalg.cond(m0) <= options.max_soft_iron_condition else np.inf
+                  for s0, m0 in candidates]
+        scores[0] = min(scores[0], np.inf)  # the configured guess always stays a candidate
+        s0, m0 = candidates[int(np.argmin(scores))]
     norm = float(np.median(np.linalg.norm(m.z - s0, axis=1)))
     b0 = mag.corrected_field(m.z, s0, m0)
-    if "soft_iron" in est and "field" in est:  # scale gauge: |h| = median |z − s|
+    if "soft_iron" in est and "field" in est:  # scale gauge: |h| = the model's, or median |z − s|
+        if m.earth is not None:
+            norm = float(np.linalg.norm(m.earth.in_unit(m.unit)))
         m0 = m0 * float(np.median(np.linalg.norm(b0, axis=1))) / norm
         b0 = mag.corrected_field(m.z, s0, m0)
     else:
@@ -139,8 +159,12 @@ def _iron_guess(m: MagInputs, r_s: np.ndarray, est: set[str], options: AttitudeO
 
 
 def _mag_init(m: MagInputs, est: set[str], s0: np.ndarray, m0: np.ndarray, h0: np.ndarray,
-              norm: float) -> MagInit:
-    """Return the keys of what ``est`` lists (configured values for the rest) and the guess."""
+              norm: float, excited: mag.Excitation | None = None,
+              diagonal: bool = False) -> MagInit:
+    """Return the keys of what ``est`` lists (configured values for the rest) and the guess.
+
+    ``diagonal``: the soft iron's off-diagonal elements are held at 0 by their prior.
+    """
     i = m.index
     params = mag.MagParams(hard_iron_key=H(i) if "hard_iron" in est else None,
                            soft_iron_key=M(i) if "soft_iron" in est else None,
@@ -148,10 +172,13 @@ def _mag_init(m: MagInputs, est: set[str], s0: np.ndarray, m0: np.ndarray, h0: n
                            hard_iron=np.asarray(m.cfg.param("hard_iron"), float),
                            soft_iron=np.asarray(m.cfg.param("soft_iron"), float),
                            field=np.asarray(m.cfg.param("field"), float))
+    prior = mag.prior_sigmas(norm)
+    if diagonal:
+        prior["soft_iron"] = mag.diagonal_sigmas(prior["soft_iron"])
     return MagInit(params=params, hard_iron=readonly(s0), soft_iron=readonly(m0),
                    field=readonly(h0), field_norm=norm,
-                   prior=MappingProxyType({k: readonly(v)
-                                           for k, v in mag.prior_sigmas(norm).items()}))
+                   prior=MappingProxyType({k: readonly(v) for k, v in prior.items()}),
+                   excitation=excited, diagonal=diagonal)
 
 
 def full_values(imu: ImuInputs, stage_one: gtsam.Values, nominal: Nominal,

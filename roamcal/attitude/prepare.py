@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from roamcal import geomag
 from roamcal import geometry as geo
 from roamcal.attitude.base import MAG_ROBUST_K, AttitudeError, AttitudeOptions, Nominal, readonly
 from roamcal.config import Config, SensorConfig
@@ -75,6 +76,7 @@ class MagInputs:
     unit: str
     sigma: float  # reading sigma: configured, else the default (re-estimated by the solve)
     r_is: np.ndarray  # magnetometer orientation in the IMU frame
+    earth: geomag.EarthField | None = None  # the WMM at the config's datum and the log's date
 
     @property
     def sigma_given(self) -> bool:
@@ -200,7 +202,11 @@ def _imu_inputs(stream: MeasurementStream, config: Config | None,
 
 def _mag_inputs(data: SensorData, index: int, config: Config | None, imu: ImuInputs,
                 options: AttitudeOptions) -> tuple[MagInputs, list[str]]:
-    """Return one magnetometer's inputs and a note when it samples and holds."""
+    """Return one magnetometer's inputs, a note when it samples and holds, and the WMM's note.
+
+    The World Magnetic Model needs a place and a date: the config's ``datum`` (an attitude-only
+    log has no GNSS for ``auto``) and the IMU's first stamp read as epoch time.
+    """
     cfg = _sensor_cfg(config, data)
     z = data.values("mag_x", "mag_y", "mag_z")
     fresh = mag.fresh_mask(z)
@@ -219,7 +225,14 @@ def _mag_inputs(data: SensorData, index: int, config: Config | None, imu: ImuInp
                             f"finite readings; a calibration needs at least 50")
     unit = data.units.get("mag", "T")
     r_is = imu.r_bi.T @ geo.rpy_to_matrix(cfg.rotation_rpy)
+    earth = None
+    if "field" in cfg.effective_estimate:  # a configured, fixed field needs no model
+        datum = config.datum if config is not None else None
+        earth, note = geomag.field_at(data.name, None if datum is None else
+                                      (datum.lat, datum.lon, datum.alt), imu.t0_ns)
+        notes.append(note)
     m = MagInputs(name=data.name, source=data.source, cfg=cfg, index=index,
                   t=readonly((data.t_ns[ok] - imu.t0_ns) * 1e-9), z=readonly(z[ok]), unit=unit,
-                  sigma=mag.default_sigma(unit, cfg.noise.get("mag")), r_is=readonly(r_is))
+                  sigma=mag.default_sigma(unit, cfg.noise.get("mag")), r_is=readonly(r_is),
+                  earth=earth)
     return m, notes

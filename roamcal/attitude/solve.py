@@ -10,7 +10,7 @@ disturbance gates from the residuals; the passes stop when neither moved.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -27,6 +27,7 @@ from roamcal.attitude.graph import (
 )
 from roamcal.attitude.initial import MagInit, MagStart, full_values, initial_rotations, start_mags
 from roamcal.attitude.prepare import Inputs
+from roamcal.models import magnetometer as mag
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,9 @@ def solve(inputs: Inputs, progress: Progress | None = None) -> Solved:
         state = full_pass(inputs, mags, state, report)
         if state.settled:
             break
-    notes = [*one.notes, *mags.notes, *gate_notes(inputs, state.gates)]
+    values, flip_notes = physical_values(inputs, mags, state.values)
+    state = replace(state, values=values)
+    notes = [*one.notes, *mags.notes, *gate_notes(inputs, state.gates), *flip_notes]
     return Solved(values=state.values, initial=initial, built=final_graph(inputs, mags, state),
                   nominal=state.nominal, mags=mags.mags, gates=state.gates,
                   scale_sigma=one.scale_sigma, iterations=state.iterations,
@@ -246,3 +249,31 @@ def gate_notes(inputs: Inputs, gates: tuple[MagGate, ...]) -> list[str]:
             notes.append(f"{m.name}: reading sigma {gate.sigma:.3g} {m.unit} estimated from "
                          f"residuals (noise.mag not set)")
     return notes
+
+
+def physical_values(inputs: Inputs, mags: MagStart, values: gtsam.Values
+                    ) -> tuple[gtsam.Values, list[str]]:
+    """Return the values with every soft iron's det > 0, and notes on any that was not.
+
+    A reflection (det M < 0) with the field estimated and no World Magnetic Model prior (which
+    fixes the sign of h) is the mirror of (−M, −h), which predicts the same readings: that one
+    is kept. Otherwise it is reported as physically impossible.
+    """
+    out = gtsam.Values(values)
+    notes = []
+    for m, init in zip(inputs.mags, mags.mags, strict=True):
+        p = init.params
+        if p.soft_iron_key is None:
+            continue
+        soft = values.atVector(p.soft_iron_key).reshape(3, 3)
+        det = float(np.linalg.det(soft))
+        if det > 0:
+            continue
+        free = p.field_key if m.earth is None else None
+        h = None if free is None else values.atVector(free)
+        soft, h, flipped = mag.physical_soft_iron(soft, h)
+        if flipped and free is not None and h is not None:
+            out.update(p.soft_iron_key, soft.reshape(9))
+            out.update(free, h)
+        notes.append(mag.reflection_note(m.name, det, flipped))
+    return out, notes

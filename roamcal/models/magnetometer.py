@@ -331,6 +331,136 @@ def field_gauge_factor(key: int, norm: float | None, sigma: float,
                               partial(_field_gauge_error, norm, east, sigma))
 
 
+def _field_model_error(norm: float, dip: float, sigma_norm: float, sigma_dip: float,
+                       this: gtsam.CustomFactor, values: gtsam.Values,
+                       jacobians: list[np.ndarray] | None) -> np.ndarray:
+    e, jac = field_model_rows(values.atVector(this.keys()[0]), norm, dip, sigma_norm, sigma_dip)
+    if jacobians is not None:
+        jacobians[0] = jac
+    return e
+
+
+def field_model_rows(h: np.ndarray, norm: float, dip: float, sigma_norm: float,
+                     sigma_dip: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return the whitened (|h| − norm, dip(h) − dip) and its Jacobian (2, 3) on h (ENU).
+
+    The World Magnetic Model prior (:mod:`roamcal.geomag`): it fixes the M·|h| gauge and the
+    sign of h when soft iron is estimated, and holds the dip where the motion cannot see it.
+    """
+    from roamcal.geomag import norm_dip
+
+    n, d, jac = norm_dip(h)
+    scale = np.array([1.0 / sigma_norm, 1.0 / sigma_dip])
+    return np.array([n - norm, d - dip]) * scale, jac * scale[:, None]
+
+
+def field_model_factor(key: int, norm: float, dip: float, sigma_norm: float,
+                       sigma_dip: float) -> gtsam.CustomFactor:
+    """Return a prior on the field's norm and dip (key: the field's 3-vector, ENU)."""
+    import gtsam
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), gtsam.KeyVector([key]),
+                              partial(_field_model_error, norm, dip, sigma_norm, sigma_dip))
+
+
+# --- physical soft iron and excitation ----------------------------------------------------------
+
+#: Prior sigma that holds a soft-iron element at its value (off-diagonals in the fallback).
+HELD_SIGMA = 1e-6
+#: Smallest eigenvalue of the direction spread (:func:`excitation`) below which the log is taken
+#: as turning about one axis only: an RMS tilt of that axis under 2.6°. Simulated drives on
+#: hills and bumps give 7e-3 (and estimate the full soft iron), the Phidgets bag 4e-5.
+ONE_AXIS_EXCITATION = 2e-3
+OFF_DIAGONAL = ~np.eye(3, dtype=bool)
+
+
+@dataclass(frozen=True)
+class Excitation:
+    """How the motion spreads world directions in the sensor frame (eigenvalues ascending).
+
+    ``values`` are the eigenvalues of I − R̄ᵀR̄ (R̄ the mean sensor→world rotation over the
+    readings): the summed variance of the world axes seen in the sensor frame along each
+    eigenvector. Turning about one axis n leaves n's variance at 0; full rotations give 1.
+    """
+
+    values: np.ndarray  # (3,)
+    axis: np.ndarray  # (3,) sensor-frame eigenvector of the smallest value: the turning axis
+
+    @property
+    def one_axis(self) -> bool:
+        """Tell whether only one axis is turned about (the full soft iron is not observable)."""
+        return bool(self.values[0] < ONE_AXIS_EXCITATION)
+
+    def axis_name(self) -> str:
+        """Return the turning axis as text: 'z' when within 15° of a sensor axis, else a vector."""
+        i = int(np.argmax(np.abs(self.axis)))
+        if abs(self.axis[i]) >= np.cos(np.radians(15.0)):
+            return "xyz"[i]
+        return np.array2string(self.axis, precision=2)
+
+    def reason(self) -> str:
+        """Return why the full model is not estimated, for notes."""
+        return (f"the log turns the sensor about one axis only ({self.axis_name()}; spread of "
+                f"the other directions along it {self.values[0]:.1e}, below "
+                f"{ONE_AXIS_EXCITATION:g}), so the off-diagonal soft iron is not observable")
+
+
+def excitation(r_s: np.ndarray) -> Excitation:
+    """Return the excitation of sensor→world rotations (n, 3, 3) at the readings."""
+    mean = np.asarray(r_s, float).mean(axis=0)
+    vals, vecs = np.linalg.eigh(np.eye(3) - mean.T @ mean)
+    return Excitation(values=np.clip(vals, 0.0, None), axis=vecs[:, 0])
+
+
+def diagonal_sigmas(sigmas: np.ndarray) -> np.ndarray:
+    """Return soft-iron prior sigmas (9, row-major) with the off-diagonals held."""
+    out = np.asarray(sigmas, float).reshape(3, 3).copy()
+    out[OFF_DIAGONAL] = HELD_SIGMA
+    return out.reshape(9)
+
+
+def one_axis_guess(readings: np.ndarray, axis: np.ndarray,
+                   hard_iron: np.ndarray) -> np.ndarray:
+    """Return a hard-iron start for readings turned about ``axis`` only (sensor frame).
+
+    The readings lie on a circle about the axis: its centre gives the hard iron across the
+    axis; along it the offset cannot be told from the field's component, so it keeps the
+    configured value (a sphere fit puts it anywhere: 335 µT on a 40 µT field).
+    """
+    z = np.asarray(readings, float)
+    z = z[np.all(np.isfinite(z), axis=1)]
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    basis = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]  # the plane across the axis
+    flat = _spread_evenly(z) @ basis
+    design = np.column_stack([2 * flat, np.ones(len(flat))])
+    coef, *_ = np.linalg.lstsq(design, (flat * flat).sum(axis=1), rcond=None)
+    s = np.asarray(hard_iron, float)
+    return basis @ coef[:2] + n * float(n @ s)
+
+
+def physical_soft_iron(m: np.ndarray, h: np.ndarray | None
+                       ) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    """Return (M, h) with det M > 0, flipping (M, h) → (−M, −h) if needed; and whether it did.
+
+    The two predict the same readings (M·R_Sᵀ·h), so with h estimated a reflection is only the
+    wrong one of two equal solutions. With h fixed (None) nothing is flipped.
+    """
+    m = np.asarray(m, float)
+    if h is None or np.linalg.det(m) > 0:
+        return m, h, False
+    return -m, -np.asarray(h, float), True
+
+
+def reflection_note(sensor: str, det: float, flipped: bool) -> str:
+    """Return the note on a soft iron whose determinant came out negative."""
+    if flipped:
+        return (f"{sensor}.soft_iron: the solve ended at a reflection (det {det:.3g}); the "
+                f"equivalent (−M, −h), which predicts the same readings, is reported")
+    return (f"{sensor}.soft_iron: det {det:.3g} <= 0 is a reflection, physically impossible, "
+            f"with the field held fixed: check params.field and the magnetometer's "
+            f"rotation_rpy")
+
+
 # --- rotations at reading times ---------------------------------------------------------------
 
 def keyframe_index(t_kf: np.ndarray, t_read: np.ndarray) -> np.ndarray:
