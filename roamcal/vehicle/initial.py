@@ -11,7 +11,7 @@ it); an estimated rotation is then a graph node whose prior is centred on it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -82,17 +82,47 @@ def _window(n: int, rate_pts: float, seconds: float) -> int:
 
 
 def _screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Return a mask of fixes agreeing with their neighbours' median (drops jumps)."""
+    """Return a mask of fixes agreeing with their neighbours (drops jumps, keeps curves).
+
+    Each fix is compared with the median of its neighbours' predictions of it, over about
+    ±1.5 s (at least 3 fixes each side), along the median of the central differences around
+    it; the threshold widens by the predictions' own spread (a curve makes them miss by
+    ½·a·τ², and spreads them as much). Repeated on the fixes kept, so a burst of jumped fixes
+    up to about 1.5 s long is peeled from its edges. A running median of the positions (used
+    before) is biased on every curve: it dropped 124 good fixes of 1491 in the turns of a 300 s
+    simulated drive, whose chords then put the start 14 m off.
+    """
+    keep = np.ones(len(t), bool)
+    for _ in range(4):
+        idx = np.flatnonzero(keep)
+        bad = idx[~_agree(t[idx], enu[idx], sigma[idx])]
+        if not len(bad):
+            break
+        keep[bad] = False
+    return keep
+
+
+def _agree(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Return which fixes agree with their neighbours' predictions (:func:`_screen_fixes`)."""
     n = len(t)
     if n < 7:
         return np.ones(n, bool)
-    from scipy.ndimage import median_filter
-
     rate = (n - 1) / max(float(t[-1] - t[0]), 1e-9)
-    size = max(7, int(10.0 * rate) | 1)  # 10 s: a jump lasting up to ~5 s is screened out
-    med = median_filter(enu, size=(size, 1), mode="nearest")
-    dev = np.linalg.norm(enu - med, axis=1)
-    return dev < np.maximum(5.0, 10.0 * np.linalg.norm(sigma, axis=1))
+    h = min(max(3, round(1.5 * rate)), (n - 1) // 2)
+    idx = np.arange(n)
+    off = np.arange(1, h + 1)
+    lo = np.clip(idx[:, None] - off[None, :], 0, n - 1)
+    hi = np.clip(idx[:, None] + off[None, :], 0, n - 1)
+    span = np.maximum(t[hi] - t[lo], 1e-6)[:, :, None]
+    # velocity at each fix: the median of the central differences around it (unbiased under
+    # constant acceleration; a jumped fix spoils one pair per offset at most)
+    v = np.median((enu[hi] - enu[lo]) / span, axis=1)
+    j = np.concatenate([lo, hi], axis=1)
+    pred = enu[j] - v[:, None, :] * (t[j] - t[:, None])[:, :, None]
+    centre = np.median(pred, axis=1)
+    dev = np.linalg.norm(enu - centre, axis=1)
+    spread = np.median(np.linalg.norm(pred - centre[:, None, :], axis=2), axis=1)
+    return dev < np.maximum(np.maximum(5.0, 10.0 * np.linalg.norm(sigma, axis=1)), 4.0 * spread)
 
 
 def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
@@ -147,7 +177,11 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     course = np.where(sign < 0, course + np.pi, course)
     # the offset course − yaw_g drifts slowly (gyro bias): average it as a unit phasor, weighted
     # by speed² (the course is noisy when slow), so neither noise nor wrapping can flip it
-    wgt = np.where(moving, hspeed ** 2, 0.0)
+    # spans without fixes give a chord, whose course is no heading: they do not vote
+    in_gap = np.zeros(n, bool)
+    for t_a, t_b in fix_gaps(t_fix, float(t_key[0]), float(t_key[-1])):
+        in_gap |= (t_key > t_a) & (t_key < t_b)
+    wgt = np.where(moving & ~in_gap, hspeed ** 2, 0.0)
     ph = wgt * np.exp(1j * (course - yaw_g))
     win = _window(n, rate, 10.0)
     kern = np.ones(win)
@@ -182,8 +216,200 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     roll = np.arctan2(gb[:, 1], gb[:, 2])
     pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
     rot = geo.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
-    pos = ant_s - rot @ lever
+    pos = ant_s - np.einsum("nij,j->ni", rot, lever)
+    rot, pos, vel = dead_reckon_gaps(inp, rot, pos, vel, t_fix, p_fix, lever, gyro_bias,
+                                     accel_bias)
+    if inp.gnss:
+        rot, pos, vel = smooth_gaps(inp, rot, pos, vel, t_fix, gyro_bias, accel_bias)
     return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias)
+
+
+#: Seconds of fixes on each side of a gap that its smoothing problem includes.
+SMOOTH_SIDE_S = 10.0
+
+
+def smooth_gaps(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                t_fix: np.ndarray, gyro_bias: np.ndarray, accel_bias: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the keyframe states with each span without fixes solved as a small problem.
+
+    The dead-reckoned start of a span drifts with the attitude the gravity guess gives at its
+    edge (1° of pitch is 0.17 m/s² of acceleration: tens of metres over 30 s), so each span
+    and :data:`SMOOTH_SIDE_S` of screened fixes on each side is solved on its own: the IMU's
+    preintegrated factors, the fixes without a robust kernel, the biases free, everything
+    else held at its configured value. That pulls the span to the fixes on both sides (one
+    side at the log's ends). A span whose small problem fails keeps its dead-reckoned start.
+    """
+    from roamcal.errors import SolveError
+    from roamcal.vehicle.graph import build, poses_of
+    from roamcal.vehicle.lm import levenberg_marquardt
+
+    t_key = inp.t_key
+    gaps = fix_gaps(t_fix, float(t_key[0]), float(t_key[-1]))
+    rot, pos, vel = rot.copy(), pos.copy(), vel.copy()
+    im = inp.imu
+    for t_a, t_b in gaps:
+        k0 = int(np.searchsorted(t_key, t_a - SMOOTH_SIDE_S))
+        k1 = int(np.searchsorted(t_key, t_b + SMOOTH_SIDE_S, side="right")) - 1
+        if k1 - k0 < 3:
+            continue
+        lo, hi = float(t_key[k0]), float(t_key[k1])
+        si = np.flatnonzero((im.t_s >= lo) & (im.t_s <= hi))
+        si = np.arange(max(0, si[0] - 1), min(len(im.t_s), si[-1] + 2)) if len(si) else si
+        if len(si) < 2:
+            continue
+        sub_imu = replace(im, t_s=im.t_s[si], gyro=im.gyro[si], accel=im.accel[si],
+                          gyro_rate=None if im.gyro_rate is None else im.gyro_rate[si],
+                          estimate=tuple(e for e in im.estimate if e != "rotation_rpy"))
+        fixes = []
+        for g in inp.gnss:
+            m = (g.t_s >= lo) & (g.t_s <= hi) & np.isin(g.t_s, t_fix)
+            if np.count_nonzero(m) >= 3:
+                fixes.append(replace(g, t_s=g.t_s[m], enu=g.enu[m], sigma=g.sigma[m],
+                                     robust="none", estimate=False, estimate_offset=False))
+        if not fixes:
+            continue
+        sub = replace(inp, t_key=t_key[k0:k1 + 1], imu=sub_imu, gnss=tuple(fixes), poses=(),
+                      readings=())
+        sl = slice(k0, k1 + 1)
+        try:
+            vg = build(sub, rot[sl], pos[sl], vel[sl], gyro_bias=gyro_bias,
+                       accel_bias=accel_bias)
+            res = levenberg_marquardt(vg, 20, 1e-6)
+        except (RuntimeError, SolveError):
+            continue
+        r_new, p_new = poses_of(res.values)
+        rot[sl], pos[sl] = r_new, p_new
+        vel[sl] = gtsam_vectors(res.values, "v")
+    return rot, pos, vel
+
+
+def gtsam_vectors(values: object, prefix: str) -> np.ndarray:
+    """Return the Vector values of one symbol character, in index order."""
+    import gtsam
+
+    return gtsam.utilities.extractVectors(values, prefix)
+
+
+#: A span without fixes longer than this (and than 3 fix periods) is dead-reckoned, s.
+GAP_S = 1.0
+#: Dead reckoning starts this far inside the fixes (at most 5 fixes), s.
+EDGE_S = 2.0
+
+
+def fix_gaps(t_fix: np.ndarray, t_start: float, t_end: float) -> list[tuple[float, float]]:
+    """Return the spans without fixes: (t_start, first fix), interior gaps, (last fix, t_end).
+
+    An interior gap counts when longer than :data:`GAP_S` and three median fix periods; the
+    log's ends count when longer than half a fix period.
+    """
+    if len(t_fix) < 2:
+        return []
+    d = np.diff(t_fix)
+    period = float(np.median(d))
+    out = []
+    if t_fix[0] - t_start > 0.5 * period:
+        out.append((t_start, float(t_fix[0])))
+    for i in np.flatnonzero(d > max(GAP_S, 3.0 * period)):
+        out.append((float(t_fix[i]), float(t_fix[i + 1])))
+    if t_end - t_fix[-1] > 0.5 * period:
+        out.append((float(t_fix[-1]), t_end))
+    return out
+
+
+def _near(t_fix: np.ndarray, at: float, side: int, count: int = 5) -> float:
+    """Return the time of the ``count``-th fix after (side 1) or before (−1) ``at``."""
+    i = int(np.searchsorted(t_fix, at))
+    j = min(len(t_fix) - 1, i + count) if side > 0 else max(0, i - count)
+    return float(t_fix[j])
+
+
+def dead_reckon_gaps(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                     t_fix: np.ndarray, p_fix: np.ndarray, lever: np.ndarray,
+                     gyro_bias: np.ndarray, accel_bias: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the keyframe states with every span without fixes dead-reckoned by the IMU.
+
+    Inside a span the fixes give only a chord (50 m off the truth in a 30 s outage of a
+    simulated drive), and the roll/pitch from gravity absorb the unknown acceleration. So the
+    attitude follows the gyro from the edge before, the velocity and position the
+    accelerometer (the readings moved to the base origin, gravity removed). An interior gap
+    is then pulled to the fixes on both sides: the attitude's mismatch at the far edge is
+    spread linearly along the gap, and a constant velocity and acceleration correction
+    (δv₀ + δa·τ, the shape of a bias's drift) makes the end position and velocity match. The
+    log's ends (a sensor starting late or stopping early) are dead-reckoned from their one
+    edge, backwards for the start.
+    """
+    im = inp.imu
+    t_key = inp.t_key
+    gaps = fix_gaps(t_fix, float(t_key[0]), float(t_key[-1]))
+    if not gaps or len(im.t_s) < 2:
+        return rot, pos, vel
+    rot, pos, vel = rot.copy(), pos.copy(), vel.copy()
+    w_b = (im.gyro - gyro_bias) @ im.r_bs.T
+    f_b = (imu_model.base_origin_force(im, gyro_bias) - accel_bias) @ im.r_bs.T
+    q = geo.integrate_gyro(im.t_s, w_b, np.zeros(3), t_key)
+    r_int = geo.quat_to_matrix(q)  # body attitude relative to the first sample, at keyframes
+    q_imu = geo.integrate_gyro(im.t_s, w_b, np.zeros(3), im.t_s)
+    r_imu = geo.quat_to_matrix(q_imu)
+    g_up = np.array([0.0, 0.0, G0])
+    for t_a, t_b in gaps:
+        head = t_a <= t_key[0] and t_b < t_key[-1]
+        tail = t_b >= t_key[-1] and not head
+        # anchors EDGE_S inside the fixes: the smoothed velocity and the gravity attitude at
+        # the gap's very edge see the chord across it
+        anchor = min(t_b + EDGE_S, _near(t_fix, t_b, 1)) if head else max(
+            t_a - EDGE_S, _near(t_fix, t_a, -1))
+        ka = int(np.argmin(np.abs(t_key - anchor)))
+        inside = np.flatnonzero((t_key > t_a) & (t_key < t_b)) if not (head or tail) else (
+            np.flatnonzero(t_key < t_b) if head else np.flatnonzero(t_key > t_a))
+        if not len(inside):
+            continue
+        lo, hi = min(t_a, t_key[ka]), max(t_b, t_key[ka])
+        si = np.flatnonzero((im.t_s >= lo - 0.05) & (im.t_s <= hi + 0.05))
+        if len(si) < 2:
+            continue
+        # attitude: the keyframe's, carried by the gyro; anchored at keyframe ka
+        r_anchor = rot[ka] @ r_int[ka].T
+        r_s = r_anchor @ r_imu[si]
+        r_k = r_anchor @ r_int[inside]
+        kb = int(np.argmin(np.abs(t_key - min(t_b + EDGE_S, _near(t_fix, t_b, 1)))))
+        if not (head or tail):
+            miss = geo.so3_log((r_anchor @ r_int[kb]).T @ rot[kb])
+            s_s = np.clip((im.t_s[si] - t_a) / (t_b - t_a), 0.0, 1.0)
+            s_k = (t_key[inside] - t_a) / (t_b - t_a)
+            r_s = r_s @ geo.so3_exp(s_s[:, None] * miss)
+            r_k = r_k @ geo.so3_exp(s_k[:, None] * miss)
+        acc = np.einsum("nij,nj->ni", r_s, f_b[si]) - g_up
+        ts = im.t_s[si]
+        t_anchor = float(t_key[ka])
+        v_anchor = vel[ka]
+        v_s = _integral(ts, acc, t_anchor) + v_anchor
+        p_s = _integral(ts, v_s, t_anchor) + pos[ka]
+        tk = t_key[inside]
+        v_k = np.column_stack([np.interp(tk, ts, v_s[:, i]) for i in range(3)])
+        p_k = np.column_stack([np.interp(tk, ts, p_s[:, i]) for i in range(3)])
+        if not (head or tail):
+            span = float(t_key[kb] - t_anchor)
+            p_end = np.array([np.interp(t_key[kb], ts, p_s[:, i]) for i in range(3)])
+            v_end = np.array([np.interp(t_key[kb], ts, v_s[:, i]) for i in range(3)])
+            p_err, v_err = p_end - pos[kb], v_end - vel[kb]
+            da = 2.0 * (v_err * span - p_err) / span ** 2
+            dv0 = v_err - da * span
+            tau = (tk - t_anchor)[:, None]
+            p_k = p_k - dv0 * tau - 0.5 * da * tau ** 2
+            v_k = v_k - dv0 - da * tau
+        rot[inside], pos[inside], vel[inside] = r_k, p_k, v_k
+    return rot, pos, vel
+
+
+def _integral(t: np.ndarray, x: np.ndarray, t0: float) -> np.ndarray:
+    """Return ∫ from t0 to each t of x (trapezoid on the samples; t0 within or near them)."""
+    from scipy.integrate import cumulative_trapezoid
+
+    c = cumulative_trapezoid(x, t, axis=0, initial=0.0)
+    at0 = np.array([np.interp(t0, t, c[:, i]) for i in range(x.shape[1])])
+    return c - at0
 
 
 def _still_start(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray | None:
