@@ -116,8 +116,35 @@ def run_one(geometry: str, seed: int, duration_s: float, mounting: bool) -> dict
     tt = tr.t_ns.to_numpy() * 1e-9
     e = np.column_stack([t[a] - np.interp(t.t, tt, tr[a]) for a in "xyz"])
     out["ate_m"] = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+    out["ate_h_m"] = float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
+    out["ate_v_m"] = float(np.sqrt(np.mean(e[:, 2] ** 2)))
+    out["lever_bound_m"] = lever_bound(sim, opts).tolist()
     out["notes"] = list(sol.notes)
     return out
+
+
+def lever_bound(sim, opts) -> np.ndarray:
+    """The lever arm's and GNSS time offset's Cramér-Rao bound (m, m, m, s), best case.
+
+    Fixes at the GNSS rate with the simulator's noise (σ, 1.5σ vertical) see the antenna
+    p(t − dt) + R·l; the path p is taken as known up to a constant offset (what dead reckoning
+    leaves), the true attitude R and velocity as known. Only tilt moves R·l against that
+    offset, and the time offset trades with l_x through the speed, so the bound says what any
+    estimator can reach on this drive. A second way of computing these sigmas, sharing nothing
+    with the graph.
+    """
+    from roamcal import geometry as geo
+
+    step = max(1, round(opts.truth_rate_hz / opts.gnss_rate_hz))
+    q = sim.truth[["qw", "qx", "qy", "qz"]].to_numpy()[::step]
+    rot = geo.quat_to_matrix(q)
+    sig = opts.gnss_sigma_m * np.array([1.0, 1.0, 1.5])
+    vel = sim.truth[["vx", "vy", "vz"]].to_numpy()[::step]
+    jac = np.concatenate([rot, np.broadcast_to(np.eye(3), rot.shape), -vel[:, :, None]],
+                         axis=2) / sig[:, None]
+    info = np.einsum("nij,nik->jk", jac, jac)
+    cov = np.linalg.inv(info)
+    return np.sqrt(np.diag(cov)[[0, 1, 2, 6]])
 
 
 def _components(key: str, n: int) -> list[str]:
@@ -169,6 +196,17 @@ def table(runs: list[dict]) -> str:
     ate = np.array([r["ate_m"] for r in runs])
     lines.append(f"| ATE (RMSE, no alignment) | m | {np.median(ate):.3g} | < 0.05 | "
                  f"{'yes' if np.median(ate) < 0.05 else '**no**'} | - | - | - |")
+    for key, label in (("ate_h_m", "horizontal"), ("ate_v_m", "vertical")):
+        if all(key in r for r in runs):
+            lines.append(f"| ATE {label} | m | {np.median([r[key] for r in runs]):.3g} | - | - "
+                         f"| - | - | - |")
+    if all("lever_bound_m" in r for r in runs):
+        bound = np.median([r["lever_bound_m"] for r in runs], axis=0)
+        lines.append("")
+        lines.append(f"Cramér-Rao bound of the GNSS placement (true attitude, velocity and path "
+                     f"known but for a constant; sigmas, a median |error| is 0.67 sigma), median "
+                     f"over seeds: lever arm x {100 * bound[0]:.2f} cm, y {100 * bound[1]:.2f} "
+                     f"cm, z {100 * bound[2]:.2f} cm, time offset {1e3 * bound[3]:.2f} ms")
     return "\n".join(lines)
 
 

@@ -112,8 +112,10 @@ class Frame:
         """
         if self.gyro_t is None or self.gyro_base is None:
             return None, None
-        q_key = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3), self.t_key)
-        q_t = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3), t_s)
+        n_key = len(self.t_key)
+        q = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3),
+                               np.concatenate([self.t_key, t_s]))  # one scan for both
+        q_key, q_t = q[:n_key], q[n_key:]
         inv = q_key * np.array([1.0, -1.0, -1.0, -1.0])
         turn = geo.quat_to_matrix(geo.quat_mul(inv[k], q_t))
         turn_end = geo.quat_to_matrix(geo.quat_mul(inv[k], q_key[k + 1]))
