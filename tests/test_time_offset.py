@@ -198,21 +198,29 @@ def test_linear_variance_derivative_matches_numerical() -> None:
     assert np.ptp(var[inner, 0]) > 0  # the cut's position changes the noise: why it is tracked
 
 
-@pytest.mark.parametrize("kind", ["wheels", "diff"])
-def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(kind: str
-                                                                               ) -> None:
+@pytest.mark.parametrize("kind,noiseless,smooth_s,rtol", [
+    ("wheels", False, 0.0, 1e-4), ("diff", False, 0.0, 1e-4),
+    ("wheels", True, None, 0.02), ("diff", True, None, 0.02)])
+def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(
+        kind: str, noiseless: bool, smooth_s: float | None, rtol: float, monkeypatch) -> None:
     """The whitened rows' time-offset column is d(e)/d(offset) including the whitening's share.
 
     The interval variance Σcᵢ²σ² moves with the offset (the keyframes cut the moved readings
     elsewhere); its derivative is part of the column. Checked on a built graph, at a state off
-    the truth so the errors (and so the whitening's share) are not zero.
+    the truth so the errors (and so the whitening's share) are not zero. Exactly with the
+    readings' smoothing of that column switched off (span 0); with it on, on noiseless
+    readings, where smoothing a smooth series changes it little.
     """
+    from roamcal.models import twist
     from roamcal.models.twist import TwistSensor
     from roamcal.vehicle.graph import build, poses_of
     from roamcal.vehicle.initial import start
     from roamcal.vehicle.inputs import prepare
 
-    res = sim.simulate(sim.SimOptions(duration_s=25.0, seed=5, diff_drive=True))
+    if smooth_s is not None:
+        monkeypatch.setattr(twist, "SHIFT_SMOOTH_S", smooth_s)
+    res = sim.simulate(sim.SimOptions(duration_s=25.0, seed=5, diff_drive=True,
+                                      noiseless=noiseless))
     cfg = copy.deepcopy(res.config)
     cfg["sensors"]["wheels" if kind == "diff" else "diff"]["estimate"] = []
     guess = start(prepare(res.stream, parse_config(cfg)))
@@ -234,7 +242,7 @@ def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(k
     pick = [np.searchsorted(r.interval, same) for r in (rows, rp, rm)]
     num = (rp.e[pick[1]] - rm.e[pick[2]]) / (2 * h)
     jac = rows.jc[pick[0], :, col]
-    np.testing.assert_allclose(jac, num, rtol=1e-4, atol=1e-4 * np.abs(num).max())
+    np.testing.assert_allclose(jac, num, rtol=rtol, atol=rtol * np.abs(num).max())
     assert np.abs(jac).max() > 1.0  # not vacuous
     # the whitening's share, −½·e·(dσ²/dt)/σ², is far above the tolerance: a column that left
     # it out would fail the check above

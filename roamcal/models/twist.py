@@ -46,7 +46,27 @@ MAX_LAG_S = 1.0
 MIN_LAG_CORRELATION = 0.7
 #: Sigma on the odometer's relative roll/pitch in the fixed-lag factor (the model says nothing).
 LOOSE_TILT_RAD = 0.1
+#: The time-offset column is taken from readings smoothed over this long (s; see ``rows``).
+SHIFT_SMOOTH_S = 0.3
 COMPONENTS = ("speed", "yaw_rate", "lateral", "vertical")
+
+
+def smoothed(t_s: np.ndarray, x: np.ndarray, span_s: float | None = None) -> np.ndarray:
+    """Return a per-reading series smoothed over about ``span_s`` (Savitzky-Golay, quadratic).
+
+    ``span_s`` None: :data:`SHIFT_SMOOTH_S`. As it is for a span of 0 or when there are too
+    few readings for a window of five.
+    """
+    from scipy.signal import savgol_filter
+
+    span_s = SHIFT_SMOOTH_S if span_s is None else span_s
+    if len(t_s) < 6 or span_s <= 0:
+        return x
+    period = float(np.median(np.diff(t_s)))
+    n = max(5, int(span_s / period) | 1)  # odd, at least five readings
+    if n >= len(x):
+        return x
+    return savgol_filter(x, n, 2, axis=0)
 
 
 @dataclass
@@ -241,9 +261,14 @@ class TwistSensor(SensorBase):
         """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``).
 
         The calibration Jacobian's columns follow the SPEC; the last, the time offset's,
-        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``). With an offset
-        (linear pieces) the whitening follows it: each interval's variance Σcᵢ²σ² depends on
-        where the keyframes cut the moved readings (``fx.linear_variance``), and a whitening
+        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``) of the readings
+        smoothed over :data:`SHIFT_SMOOTH_S`: that column is the readings' rate of change, and
+        from raw readings the noise of their differences (0.02 m/s per 50 Hz sample: 1.4 m/s²)
+        outweighed the vehicle's own accelerations, so J'J counted the noise as information
+        and the offset's sigma came out about half its true error (errors in variables).
+        With an offset (linear pieces) the whitening follows it: each interval's variance
+        Σcᵢ²σ² depends on where the keyframes cut the moved readings (``fx.linear_variance``),
+        and a whitening
         held at the configured offset let the solver lower the cost by moving the cuts to
         noisier places (a +1–2 ms bias at 10 Hz keyframes). An interval the moved readings
         no longer cover, or the configured offset's did not, is left out.
@@ -251,6 +276,9 @@ class TwistSensor(SensorBase):
         v, w, dv, dw = self.twist(cvec)
         pieces = self.pieces_at(self.time_offset(cvec))
         delta, jd = fx.preintegrate_twist(pieces, v, w, dv, dw, shift=True)
+        if self.slots[self.n_model()] is not None:
+            vs, ws = smoothed(self.t_s, v), smoothed(self.t_s, w)
+            jd[:, :, -1] = fx.preintegrate_twist(pieces, vs, ws, dv, dw, shift=True)[1][:, :, -1]
         jfull = np.zeros((len(delta), 3, self.n_calib))
         for i, s in enumerate(self.slots):
             if s is not None:
