@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
@@ -186,3 +188,104 @@ def test_huber_scale_keeps_inliers_and_shrinks_outliers() -> None:
 def test_fresh_mask_drops_held_repeats() -> None:
     z = np.array([[1.0, 2, 3], [1, 2, 3], [1, 2, 3], [4, 5, 6], [4, 5, 6], [1, 2, 3]])
     assert mag.fresh_mask(z).tolist() == [True, False, False, True, False, True]
+
+
+# --- physical soft iron: WMM gauge, det > 0, one-axis fallback --------------------------------
+
+PHIDGETS = Path(__file__).resolve().parents[2] / "shared/data/real/phidgets_imu_mag_nan.bag"
+
+
+def _mag_params(sol) -> dict[str, object]:
+    return {p.name: p for p in sol.params if p.sensor == "mag"}
+
+
+def test_excitation_tells_one_axis_from_full_rotations() -> None:
+    """Turning about z only leaves z unexcited; random rotations excite every direction."""
+    yaw = np.array([geo.rpy_to_matrix([0.0, 0.0, a]) for a in np.linspace(0, 6, 300)])
+    one = mag.excitation(yaw)
+    assert one.one_axis and one.axis_name() == "z"
+    assert one.held()[2, 2] and one.held()[0, 1] and not one.held()[0, 0]
+    full = mag.excitation(np.array([_random_rot().matrix() for _ in range(300)]))
+    assert not full.one_axis and full.values[0] > 0.5
+
+
+def test_a_reflection_is_flipped_to_the_equal_physical_solution() -> None:
+    """(−M, −h) predicts the same readings as (M, h); det > 0 is kept, a fixed h is not flipped."""
+    m = np.diag([1.0, 1.1, -0.9])
+    h = np.array([0.0, 20.0, -40.0])
+    r = _random_rot().matrix()
+    m2, h2, flipped = mag.physical_soft_iron(m, h)
+    assert flipped and np.linalg.det(m2) > 0
+    assert m2 @ r.T @ h2 == pytest.approx(m @ r.T @ h)
+    assert not mag.physical_soft_iron(m, None)[2]
+
+
+def test_wmm_fixes_the_field_norm_when_soft_iron_is_estimated(sim_drive) -> None:
+    """Field unset, soft iron estimated: |h| lands within 3 % of the WMM (not the M·|h| drift).
+
+    The simulator's field (45.7 uT) is not the WMM's at its datum (47.8 uT): the gauge follows
+    the model, the readings' fit (hard iron) does not suffer.
+    """
+    from roamcal.config import parse_config
+    from roamcal.vehicle.calibrate import calibrate
+
+    sim = sim_drive(duration_s=60.0, seed=3)
+    config = dict(sim.config)
+    config["sensors"] = {**config["sensors"], "mag": dict(config["sensors"]["mag"])}
+    config["sensors"]["mag"]["params"] = {k: v for k, v in
+                                          config["sensors"]["mag"]["params"].items()
+                                          if k != "field"}
+    sol = calibrate(sim.stream, parse_config(config))
+    p = _mag_params(sol)
+    assert p["field"].estimated and "WMM-2020" in p["field"].note
+    assert np.linalg.norm(p["field"].value) == pytest.approx(47.76e-6, rel=0.03)
+    assert np.linalg.det(p["soft_iron"].value) > 0
+    assert p["hard_iron"].value == pytest.approx(sim.options.hard_iron_t, abs=0.5e-6)
+
+
+def test_one_axis_drive_falls_back_to_hard_iron_and_diagonal_scale(sim_drive) -> None:
+    """Flat ground, no bumps: the vehicle turns about z only.
+
+    Hard iron and the x/y scales are estimated; the off-diagonals and the z scale are reported
+    held (sigma 0) with the reason, and a note says so.
+    """
+    from roamcal.config import parse_config
+    from roamcal.vehicle.calibrate import calibrate
+
+    sim = sim_drive(duration_s=60.0, seed=3, terrain_scale=0.0, bump_scale=0.0)
+    sol = calibrate(sim.stream, parse_config(sim.config))
+    p = _mag_params(sol)
+    soft = p["soft_iron"]
+    sig = np.asarray(soft.sigma)
+    assert soft.estimated and np.all(sig[[0, 1], [0, 1]] > 0)
+    assert np.all(sig[~np.eye(3, dtype=bool)] == 0) and sig[2, 2] == 0
+    assert "held fixed" in soft.note and "one axis only (z" in soft.note
+    configured = np.asarray(sim.config["sensors"]["mag"]["params"]["soft_iron"])
+    held = ~np.eye(3, dtype=bool)
+    assert np.asarray(soft.value)[held] == pytest.approx(configured[held], abs=1e-5)
+    true = np.asarray(sim.options.soft_iron)
+    assert np.diag(soft.value)[:2] == pytest.approx(np.diag(true)[:2], abs=0.01)
+    hard = p["hard_iron"]
+    assert hard.estimated and hard.value[:2] == pytest.approx(sim.options.hard_iron_t[:2],
+                                                              abs=0.3e-6)
+    assert "soft_iron[2,2]" in hard.note
+    assert any("diagonal soft iron" in n for n in sol.notes)
+    assert np.linalg.det(soft.value) > 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not PHIDGETS.exists(), reason="real Phidgets bag absent")
+def test_phidgets_bag_stays_physical() -> None:
+    """The Phidgets bag (no config, turned about z only; was hard iron 335 uT, det −34.7)."""
+    from roamcal.io import load_stream
+    from roamcal.pipeline import config_from_stream, solve
+
+    stream = load_stream([PHIDGETS])
+    sol, _ = solve(stream, config_from_stream(stream))
+    p = {x.name: x for x in sol.params if x.sensor == "imu_mag"}
+    soft, hard, field = (np.asarray(p[n].value) for n in ("soft_iron", "hard_iron", "field"))
+    assert np.linalg.det(soft) > 0
+    assert np.linalg.norm(hard) < np.linalg.norm(field)
+    assert 25e-6 < np.linalg.norm(field) < 65e-6  # an Earth field
+    assert "one axis only (z" in p["soft_iron"].note
+    assert any("no datum" in n for n in sol.notes)  # and no invented place

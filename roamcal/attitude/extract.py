@@ -169,11 +169,14 @@ def mag_params(m: MagInputs, init: MagInit, result: gtsam.Values,
         note = ""
         observable = bool(np.all(sigma < 0.5 * prior))
         if name == "soft_iron" and init.diagonal and init.excitation is not None:
-            sigma = np.where(mag.OFF_DIAGONAL, 0.0, sigma)
-            diag = ~mag.OFF_DIAGONAL
-            observable = bool(np.all(sigma[diag] < 0.5 * prior[diag]))
-            note = (f"per-axis scale only: the off-diagonal elements are held fixed at their "
-                    f"configured values (sigma 0), because {init.excitation.reason()}")
+            held = init.excitation.held()
+            sigma = np.where(held, 0.0, sigma)
+            observable = bool(np.all(sigma[~held] < 0.5 * prior[~held]))
+            note = mag.held_note(init.excitation)
+        if name == "hard_iron" and init.diagonal and init.excitation is not None:
+            axis = int(np.argmax(np.abs(init.excitation.axis)))
+            along = float(np.median(mag.corrected_field(m.z, s, mm)[:, axis]))
+            note = mag.hard_iron_axis_note(init.excitation, mm, along, m.unit)
         if name == "field":
             note = ("east component fixed to 0 (world yaw is unobservable without a "
                     "position source)")

@@ -151,7 +151,8 @@ def _iron_guess(m: MagInputs, r_s: np.ndarray, est: set[str], options: AttitudeO
     if "soft_iron" in est and "field" in est:  # scale gauge: |h| = the model's, or median |z − s|
         if m.earth is not None:
             norm = float(np.linalg.norm(m.earth.in_unit(m.unit)))
-        m0 = m0 * float(np.median(np.linalg.norm(b0, axis=1))) / norm
+        ratio = float(np.median(np.linalg.norm(b0, axis=1))) / norm
+        m0 = np.where(one_axis.held(), m0, m0 * ratio) if one_axis is not None else m0 * ratio
         b0 = mag.corrected_field(m.z, s0, m0)
     else:
         norm = float(np.median(np.linalg.norm(b0, axis=1)))
@@ -174,7 +175,7 @@ def _mag_init(m: MagInputs, est: set[str], s0: np.ndarray, m0: np.ndarray, h0: n
                            field=np.asarray(m.cfg.param("field"), float))
     prior = mag.prior_sigmas(norm)
     if diagonal:
-        prior["soft_iron"] = mag.diagonal_sigmas(prior["soft_iron"])
+        prior["soft_iron"] = mag.diagonal_sigmas(prior["soft_iron"], excited.held())
     return MagInit(params=params, hard_iron=readonly(s0), soft_iron=readonly(m0),
                    field=readonly(h0), field_norm=norm,
                    prior=MappingProxyType({k: readonly(v) for k, v in prior.items()}),

@@ -45,6 +45,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from roamcal import geometry as geo
+from roamcal.geomag import DIP_SIGMA_RAD, NORM_SIGMA_FRACTION, EarthField
 from roamcal.kinds import SensorKind
 from roamcal.models import factors as fx
 from roamcal.models.sensor import (
@@ -398,11 +399,27 @@ class Excitation:
             return "xyz"[i]
         return np.array2string(self.axis, precision=2)
 
+    def held(self) -> np.ndarray:
+        """Return the soft-iron elements (3, 3) bool the one-axis fallback holds fixed.
+
+        The off-diagonals, and the scale along the turning axis when it is a sensor axis: the
+        field along that axis never changes, so its scale cannot be told from hard iron.
+        """
+        out = OFF_DIAGONAL.copy()
+        name = self.axis_name()
+        if name in ("x", "y", "z"):
+            i = "xyz".index(name)
+            out[i, i] = True
+        return out
+
     def reason(self) -> str:
         """Return why the full model is not estimated, for notes."""
-        return (f"the log turns the sensor about one axis only ({self.axis_name()}; spread of "
-                f"the other directions along it {self.values[0]:.1e}, below "
-                f"{ONE_AXIS_EXCITATION:g}), so the off-diagonal soft iron is not observable")
+        name = self.axis_name()
+        along = (f" nor the {name} scale from hard iron {name}" if name in ("x", "y", "z")
+                 else "")
+        return (f"the log turns the sensor about one axis only ({name}; spread of the other "
+                f"directions along it {self.values[0]:.1e}, below {ONE_AXIS_EXCITATION:g}), "
+                f"so the off-diagonal soft iron is not observable{along}")
 
 
 def excitation(r_s: np.ndarray) -> Excitation:
@@ -412,10 +429,10 @@ def excitation(r_s: np.ndarray) -> Excitation:
     return Excitation(values=np.clip(vals, 0.0, None), axis=vecs[:, 0])
 
 
-def diagonal_sigmas(sigmas: np.ndarray) -> np.ndarray:
-    """Return soft-iron prior sigmas (9, row-major) with the off-diagonals held."""
+def diagonal_sigmas(sigmas: np.ndarray, held: np.ndarray = OFF_DIAGONAL) -> np.ndarray:
+    """Return soft-iron prior sigmas (9, row-major) with the ``held`` (3, 3) elements held."""
     out = np.asarray(sigmas, float).reshape(3, 3).copy()
-    out[OFF_DIAGONAL] = HELD_SIGMA
+    out[held] = HELD_SIGMA
     return out.reshape(9)
 
 
@@ -436,6 +453,30 @@ def one_axis_guess(readings: np.ndarray, axis: np.ndarray,
     coef, *_ = np.linalg.lstsq(design, (flat * flat).sum(axis=1), rcond=None)
     s = np.asarray(hard_iron, float)
     return basis @ coef[:2] + n * float(n @ s)
+
+
+def held_note(excited: Excitation) -> str:
+    """Return the soft-iron note of the one-axis fallback: what is held, and why."""
+    held = excited.held()
+    diag = [f"[{i},{i}]" for i in range(3) if held[i, i]]
+    what = "the off-diagonal elements" + (f" and {diag[0]}" if diag else "")
+    return (f"per-axis scale only: {what} are held fixed at their configured values (sigma 0, "
+            f"not estimated), because {excited.reason()}")
+
+
+def hard_iron_axis_note(excited: Excitation, soft: np.ndarray, along: float, unit: str) -> str:
+    """Return the hard-iron note of the fallback: its axis component rests on the held scale.
+
+    ``along`` is the mean field component along the turning axis (sensor frame): a scale error
+    d there moves hard iron along it by d·along.
+    """
+    held = excited.held()
+    axis = [i for i in range(3) if held[i, i]]
+    if not axis:
+        return ""
+    i = axis[0]
+    return (f"its {'xyz'[i]} component assumes soft_iron[{i},{i}] = {soft[i, i]:.4g} (held): a "
+            f"scale error d moves it by d × {abs(along):.3g} {unit}")
 
 
 def physical_soft_iron(m: np.ndarray, h: np.ndarray | None
@@ -731,11 +772,21 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
     prior: dict[str, np.ndarray]
     slots: dict[str, CalibEntry | None] = field(default_factory=dict)
     n_calib: int = 0
+    earth: EarthField | None = None  # the World Magnetic Model: norm and dip prior on h
+    excited: Excitation | None = None  # of the initial attitude at the readings
+    diagonal: bool = False  # one axis turned only: the soft iron's off-diagonals are held
+    setup_notes: list[str] = field(default_factory=list)  # and the solve's (det > 0) after it
 
     @classmethod
-    def create(cls, data: SensorData, cfg: SensorConfig, frame: Frame) -> MagSensor:
-        """Return the sensor over its finite readings in the keyframe span (SolveError if few)."""
+    def create(cls, data: SensorData, cfg: SensorConfig, frame: Frame,
+               datum: tuple[float, float, float] | None = None) -> MagSensor:
+        """Return the sensor over its finite readings in the keyframe span (SolveError if few).
+
+        ``datum`` (lat, lon, alt): where the World Magnetic Model is taken, at the date of the
+        log's first stamp, for an estimated field; None (or the x/y/z placeholder) = no model.
+        """
         from roamcal.errors import SolveError
+        from roamcal.geomag import field_at
 
         t_key = frame.t_key
         t_s = frame.seconds(data.t_ns)
@@ -747,21 +798,36 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
                              f"finite readings within the IMU's time span: check its topic or "
                              f"drop it")
         r_bs = geo.rpy_to_matrix(np.asarray(cfg.rotation_rpy, float))
+        unit = data.units.get("mag", cfg.units.get("mag", "T"))
         init = {"hard_iron": np.asarray(cfg.param("hard_iron"), float).reshape(3),
                 "soft_iron": np.asarray(cfg.param("soft_iron"), float).reshape(3, 3),
                 "field": np.asarray(cfg.param("field"), float).reshape(3)}
         k, frac = frame.interval_of(t_s)
         turn, turn_end = frame.turns(t_s, k)
+        rt, _, _ = fx.interpolate_rotation(frame.rot, k, frac, turn, turn_end)
+        est = set(cfg.effective_estimate)
+        earth, notes = None, []
+        if "field" in est:
+            earth, note = field_at(cfg.name, datum, frame.t0_ns)
+            notes.append(note)
         if not np.any(init["field"]):
-            rt, _, _ = fx.interpolate_rotation(frame.rot, k, frac, turn, turn_end)
-            local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
-            init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
+            if earth is not None:
+                init["field"] = earth.in_unit(unit)
+            else:
+                local = np.linalg.solve(init["soft_iron"], (z - init["hard_iron"]).T).T
+                init["field"] = np.einsum("nij,jk,nk->ni", rt, r_bs, local).mean(axis=0)
         prior = prior_sigmas(float(np.linalg.norm(init["field"])))
-        unit = data.units.get("mag", cfg.units.get("mag", "T"))
+        excited = excitation(rt @ r_bs)
+        diagonal = excited.one_axis and "soft_iron" in est
+        if diagonal:
+            prior["soft_iron"] = diagonal_sigmas(prior["soft_iron"], excited.held())
+            notes.append(f"{cfg.name}: hard iron and per-axis scale (diagonal soft iron) only: "
+                         f"{excited.reason()}")
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s, z=z, interval=k,
                    frac=frac, turn=turn, turn_end=turn_end, r_bs=r_bs,
                    sigma=default_sigma(unit, cfg.noise.get("mag")), unit=unit,
-                   fixed=init, prior=prior)
+                   fixed=init, prior=prior, earth=earth, excited=excited, diagonal=diagonal,
+                   setup_notes=notes)
 
     def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Return s, M (row-major), h where estimated (an unset field always is)."""
@@ -775,8 +841,26 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
         self.n_calib = layout.dim
 
     def notes(self) -> list[str]:
-        """Return the note that an unset field is estimated."""
-        return [self.config.field_note()] if self.config.field_unset else []
+        """Return the notes on its field (unset, model), one-axis fallback and soft iron."""
+        return [*([self.config.field_note()] if self.config.field_unset else []),
+                *self.setup_notes]
+
+    def field_model_rows(self, cvec: np.ndarray) -> fx.IntervalRows | None:
+        """Return the World Magnetic Model's norm and dip prior as one row block, or None.
+
+        A numpy row (attached to interval 0, no pose Jacobian) rather than a C++ factor, so
+        that every stage that fits c0 from the rows sees it: the M·|h| gauge is flat but for it.
+        """
+        slot = self.slots.get("field")
+        if self.earth is None or slot is None:
+            return None
+        norm = float(np.linalg.norm(self.earth.in_unit(self.unit)))
+        e, jac = field_model_rows(cvec[slot.start:slot.start + 3], norm, self.earth.dip_rad,
+                                  NORM_SIGMA_FRACTION * norm, DIP_SIGMA_RAD)
+        jc = np.zeros((1, 3, self.n_calib))
+        jc[0, :2, slot.start:slot.start + 3] = jac
+        return fx.IntervalRows(np.zeros(1, dtype=np.int64), np.append(e, 0.0)[None, :],
+                               np.zeros((1, 3, 6)), np.zeros((1, 3, 6)), jc)
 
     def params(self, cvec: np.ndarray) -> dict[str, np.ndarray]:
         """Return hard_iron (3), soft_iron (3, 3), field (3) at c0."""
@@ -805,7 +889,8 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
             sel = slice(a, a + chunk)
             e = (self.predict_at(rot, c, sel)[0] - self.z[sel]) / self.sigma
             total += 0.5 * float(np.sum(e * e))
-        return total
+        model = self.field_model_rows(c)
+        return total + (0.5 * float(np.sum(model.e ** 2)) if model is not None else 0.0)
 
     def readings_in(self, lo: int, hi: int) -> slice:
         """Return the slice of readings whose interval is in [lo, hi)."""
@@ -814,8 +899,23 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
 
     def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
                    ) -> Callable[[int, int], fx.IntervalRows]:
-        """Return its rows per range of intervals (built per range: no large temporaries)."""
-        return lambda lo, hi: self.rows(rot, pos, c, self.readings_in(lo, hi))
+        """Return its rows per range of intervals (built per range: no large temporaries).
+
+        The range holding interval 0 also carries the field model's prior rows, if any.
+        """
+        model = self.field_model_rows(c)
+
+        def source(lo: int, hi: int) -> fx.IntervalRows:
+            rows = self.rows(rot, pos, c, self.readings_in(lo, hi))
+            if model is None or lo > 0:
+                return rows
+            return fx.IntervalRows(*(np.concatenate([a, b]) for a, b in
+                                     zip((model.interval, model.e, model.jx0, model.jx1,
+                                          model.jc),
+                                         (rows.interval, rows.e, rows.jx0, rows.jx1, rows.jc),
+                                         strict=True)))
+
+        return source
 
     def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray,
              sel: slice = slice(None)) -> fx.IntervalRows:
@@ -873,9 +973,44 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
                    .reshape(shape) if slot is not None and marginals.calib is not None
                    else None)
             prior = np.asarray(self.prior[p.name], float).reshape(shape) if slot else None
+            note = ""
+            if p.name == "soft_iron" and self.diagonal and sig is not None:
+                sig = np.where(self.excited.held(), 0.0, sig)
+                note = held_note(self.excited)
+            if p.name == "hard_iron" and self.diagonal and slot is not None:
+                u = self.predict_at(state.rot, state.c)[4]
+                axis = int(np.argmax(np.abs(self.excited.axis)))
+                note = hard_iron_axis_note(self.excited, mp["soft_iron"],
+                                           float(np.mean(u[:, axis])), self.unit)
+            if p.name == "field" and self.earth is not None and slot is not None:
+                note = (f"norm and dip prior from the {self.earth.describe(self.unit)} (sigma "
+                        f"{100 * NORM_SIGMA_FRACTION:g} %, {np.degrees(DIP_SIGMA_RAD):g} deg)")
             out.append(ParamEstimate(self.name, p.name, np.asarray(mp[p.name]), sig,
                                      self.unit if p.unit == "field unit" else p.unit,
-                                     slot is not None, prior))
+                                     slot is not None, prior, note=note))
+        return self._physical(out)
+
+    def _physical(self, out: list[ParamEstimate]) -> list[ParamEstimate]:
+        """Return the estimates with det(soft iron) > 0 where (−M, −h) is an equal solution.
+
+        With the field estimated and no model prior on its sign, a reflection M and its h
+        predict exactly what −M and −h do: that pair is reported (with a note). Otherwise a
+        det <= 0 is noted as physically impossible (the quality checks fail it).
+        """
+        by = {pe.name: pe for pe in out}
+        soft, fld = by["soft_iron"], by["field"]
+        if not soft.estimated:
+            return out
+        det = float(np.linalg.det(np.asarray(soft.value, float)))
+        if det > 0:
+            return out
+        free = fld.estimated and self.earth is None
+        _, _, flipped = physical_soft_iron(soft.value, fld.value if free else None)
+        note = reflection_note(self.name, det, flipped)
+        if note not in self.setup_notes:
+            self.setup_notes.append(note)
+        if flipped:
+            soft.value, fld.value = -np.asarray(soft.value), -np.asarray(fld.value)
         return out
 
     def extras(self, state: GraphState) -> dict[str, object]:

@@ -139,7 +139,10 @@ def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
     sensors.extend(SENSORS[SensorKind.GNSS].create(g, frame, index=i)
                    for i, g in enumerate(inp.gnss))
     sensors.extend(SENSORS[SensorKind.POSE].create(p, frame) for p in inp.poses)
-    sensors.extend(SENSORS[s.config.kind].create(s.data, s.config, frame)
+    datum = (inp.datum.lat, inp.datum.lon, inp.datum.alt)  # magnetometers: the field model's
+    sensors.extend(SENSORS[s.config.kind].create(s.data, s.config, frame, datum=datum)
+                   if s.config.kind == SensorKind.MAGNETOMETER
+                   else SENSORS[s.config.kind].create(s.data, s.config, frame)
                    for s in inp.readings)
     sensors.sort(key=lambda s: s.GROUP)
     return frame, imu, sensors
