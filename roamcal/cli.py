@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from rich.console import Console
 
     from roamcal.batch import LogResult
+    from roamcal.checks import CheckReport
 
 err_console = make_console(stderr=True)
 console = make_console()
@@ -30,6 +31,12 @@ console = make_console()
 LOGS = click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
 CONFIG = click.option("--config", "-c", "config_path", type=click.Path(path_type=Path),
                       help="YAML config naming the sensors (see README).")
+ACCEPT_CHECKS = click.option(
+    "--accept-checks", "accept_checks", is_flag=True,
+    help="Take a run whose built-in quality checks fail (not converged, > 20 % of a sensor's "
+         "readings down-weighted, a parameter out of its physical range, a moving IMU without "
+         "a position source) as it is: the failures stay listed, as warnings, and the exit "
+         "code is 0.")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -162,21 +169,26 @@ def inspect_cmd(logs: tuple[Path, ...], as_json: bool, config_out: Path | None, 
 @click.option("--json", "as_json", is_flag=True,
               help="Print a machine-readable summary (parameters, sigmas, convergence, checks) "
                    "to stdout instead of the tables.")
+@ACCEPT_CHECKS
 def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Path | None,
-                  force: bool, calibration_path: Path | None, as_json: bool) -> None:
+                  force: bool, calibration_path: Path | None, as_json: bool,
+                  accept_checks: bool) -> None:
     """Calibrate the sensors of one run (one or more logs) and write the results.
 
-    Logs with GNSS or poses use the vehicle graph; an IMU with a magnetometer and no position
-    source uses the attitude-only graph. A --out folder that holds an earlier run's
-    calibration.yaml is refused (exit 2) unless --force. CSV logs need --config; ROS logs
-    without one are mapped by message type.
+    Logs with GNSS or poses use the vehicle graph; a hand-held IMU (maybe with a magnetometer)
+    and no position source uses the attitude-only graph (a moving vehicle needs GNSS or poses).
+    A --out folder that holds an earlier run's calibration.yaml is refused (exit 2) unless
+    --force. CSV logs need --config; ROS logs without one are mapped by message type. Exit 1
+    when a built-in quality check fails (not converged, more than 20 % of a sensor's readings
+    down-weighted, a parameter out of its physical range, a moving IMU without a position
+    source); every output is still written, the failures listed first.
     """
     from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
     from roamcal import pipeline
     from roamcal.fsutil import check_log_paths
     from roamcal.report import OUTPUT_FILES
-    from roamcal.report.calibration import terminal_table
+    from roamcal.report.calibration import check_lines, terminal_table
     from roamcal.stream import MeasurementStream
 
     check_log_paths(logs)
@@ -203,8 +215,12 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
                        completed=fraction if fraction is not None else None)
 
         result = pipeline.calibrate(logs, config, out, progress=progress,
-                                    calibration=calibration_path, on_stream=show_stream)
+                                    calibration=calibration_path, on_stream=show_stream,
+                                    accept_checks=accept_checks)
     sol = result.solution
+    if not as_json:
+        for line in check_lines(result.checks):
+            console.print(line, markup=False, soft_wrap=True)
     if result.auto_config and not as_json:
         console.print("no --config: sensors mapped by message type "
                       f"({', '.join(result.config.sensors)})", markup=False)
@@ -215,6 +231,7 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
         import json
 
         click.echo(json.dumps(pipeline.summary_doc(result), indent=2))
+        _gate_checks(result.checks, out)
         return
     print_table(console, terminal_table(sol))
     from roamcal.report.residuals import residuals_doc
@@ -241,6 +258,14 @@ def calibrate_cmd(logs: tuple[Path, ...], config_path: Path | None, out_dir: Pat
                   f"write {t.get('write', 0):.2f} s", markup=False)
     console.print(f"wrote {', '.join(str(f) for f in result.files)}", markup=False,
                   soft_wrap=True)
+    _gate_checks(result.checks, out)
+
+
+def _gate_checks(checks: CheckReport, out: Path) -> None:
+    """Exit 1 (GateFailed) when a built-in check failed and --accept-checks was not given."""
+    if checks.blocking:
+        raise GateFailed(f"{checks.headline()}; every output is written to {out}; pass "
+                         f"--accept-checks to take the result as it is")
 
 
 class _BatchProgress:
@@ -328,15 +353,17 @@ class _BatchProgress:
               default=None, metavar="SECONDS",
               help="Stop a log that runs longer (its process is killed) and record it as "
                    "timed out; local processes only [default: no limit].")
+@ACCEPT_CHECKS
 def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: int | None,
               scheduler: str | None, fail_on: tuple[str, ...], reference: Path | None,
               max_drift: tuple[str, ...], junit_path: Path | None,
               calibration_path: Path | None, track_mode: bool, force: bool,
-              timeout_s: float | None) -> None:
+              timeout_s: float | None, accept_checks: bool) -> None:
     """Calibrate many logs in parallel, check quality gates, write summaries (and JUnit).
 
-    Exit code 0 when every log ran and every gate passed, 1 when a gate failed, 2 when a log
-    could not be calibrated (the others still run) or the options are wrong.
+    Exit code 0 when every log ran and every gate passed, 1 when a gate or a built-in quality
+    check failed (as calibrate's), 2 when a log could not be calibrated (the others still run)
+    or the options are wrong.
     """
     from roamcal import batch as bt
 
@@ -355,7 +382,8 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     rules = bt.parse_gates(fail_on, max_drift, reference, config, track=track_mode)
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
                            jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
-                           force=force, track=track_mode, timeout_s=timeout_s)
+                           force=force, track=track_mode, timeout_s=timeout_s,
+                           accept_checks=accept_checks)
     with _BatchProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:
@@ -436,9 +464,10 @@ def diff_cmd(calibration_a: Path, calibration_b: Path, as_json: bool,
               help="Cut GNSS fixes from T0 to T1 seconds after the log start (simulate an "
                    "outage; the report gives the drift against them); repeat for several.")
 @click.option("--force", is_flag=True, help="Write into a folder holding a calibrate run.")
+@ACCEPT_CHECKS
 def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path | None,
               out_dir: Path | None, refine: bool, mode: str, lag_s: float, smoother: str,
-              drop: tuple[str, ...], force: bool) -> None:
+              drop: tuple[str, ...], force: bool, accept_checks: bool) -> None:
     """Rebuild the trajectory of a drive with a known calibration.
 
     Without --config, the config.used.yaml beside the calibration is used (else ROS topics are
@@ -447,11 +476,13 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
     departure from the batch track) and report.html, atomically as calibrate does; fixed-lag
     mode adds trajectory_causal.csv/.tum. With --drop-gnss the drift is given against the
     held-out fixes (beside their own noise) and against the batch track that kept every fix.
+    The built-in quality checks run as in calibrate (exit 1 unless --accept-checks).
     """
     from roamcal import track as tk
 
     options = tk.TrackOptions(mode=tk.TrackMode(mode), refine=refine, lag_s=lag_s,
-                              smoother=smoother, drop_gnss=tk.parse_windows(drop))
+                              smoother=smoother, drop_gnss=tk.parse_windows(drop),
+                              accept_checks=accept_checks)
     from roamcal.fsutil import check_log_paths
 
     check_log_paths(logs)
@@ -473,6 +504,8 @@ def track_cmd(logs: tuple[Path, ...], calibration_path: Path, config_path: Path 
         console.print(line, markup=False, soft_wrap=True)
     console.print(f"wrote {', '.join(str(f) for f in result.files)}", markup=False,
                   soft_wrap=True)
+    if result.solution.checks is not None:
+        _gate_checks(result.solution.checks, out)
 
 
 def _hold_out(out: Path, names: Sequence[str]) -> None:

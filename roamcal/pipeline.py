@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from roamcal.checks import CheckReport, run_checks
 from roamcal.config import Config, default_estimate, parse_config
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
@@ -46,6 +47,7 @@ class RunResult:
     seconds: dict[str, float] = field(default_factory=dict)  # load, solve, write
     auto_config: bool = False
     skipped: list[str] = field(default_factory=list)  # calibration entries the config lacks
+    checks: CheckReport = field(default_factory=CheckReport)  # the built-in quality checks
 
     @property
     def messages(self) -> int:
@@ -57,8 +59,10 @@ def summary_doc(result: RunResult) -> dict[str, Any]:
     """Return what ``calibrate --json`` prints: parameters, sigmas, convergence and checks.
 
     Parameter entries are calibration.yaml's (value, sigma, unit, estimated, observable,
-    note), keyed ``sensor.param``; ``checks`` lists what a reviewer should look at: the
-    notes, strong correlations, noise hints from the residuals and the magnetometer spread.
+    note), keyed ``sensor.param``; ``checks`` (first) holds the built-in quality checks
+    (``status``, ``failed``, ``checked``, as calibration.yaml's ``checks:``) and what a
+    reviewer should look at: the notes, strong correlations, noise hints from the residuals
+    and the magnetometer spread.
     """
     from roamcal.report.calibration import (
         correlation_entries,
@@ -71,12 +75,8 @@ def summary_doc(result: RunResult) -> dict[str, Any]:
     sol = result.solution
     res = residuals_doc(sol)
     return {
-        "pipeline": result.pipeline,
-        "converged": bool(sol.solver.converged),
-        "solver": solver_entry(sol),
-        "parameters": {p.key: param_entry(p) for p in sol.params},
-        "residuals": res["sensors"],
         "checks": {
+            **result.checks.as_doc(),
             "notes": list(sol.notes),
             "correlations": correlation_entries(sol),
             "noise_hints": [{"sensor": r["sensor"], "component": r["component"],
@@ -84,6 +84,11 @@ def summary_doc(result: RunResult) -> dict[str, Any]:
             "field_norm_spread": plain(sol.extras.get("field_norm_spread")),
             "ignored_calibration_keys": list(result.skipped),
         },
+        "pipeline": result.pipeline,
+        "converged": bool(sol.solver.converged),
+        "solver": solver_entry(sol),
+        "parameters": {p.key: param_entry(p) for p in sol.params},
+        "residuals": res["sensors"],
         "auto_config": result.auto_config,
         "sensors": {n: sc.kind.value for n, sc in result.config.sensors.items()},
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
@@ -190,8 +195,11 @@ def check(stream: MeasurementStream, config: Config) -> Readiness:
             notes.extend(start(prepare(stream, config)).inputs.notes)
         else:
             from roamcal.attitude import check_inputs
+            from roamcal.checks import position_source
 
             notes.extend(check_inputs(stream, config))
+            notes.extend(f"calibrate's check {f.name} would fail: {f.message}"
+                         for f in position_source(stream)[0])
     except SolveError as err:
         if str(err) not in " ".join(problems):
             problems.append(str(err))
@@ -238,11 +246,15 @@ def _effective_noise(config: Config, solution: Solution) -> Config:
 def calibrate(logs: Sequence[str | Path], config: Config | None = None,
               out_dir: str | Path | None = None, *, progress: Progress | None = None,
               calibration: str | Path | None = None,
-              on_stream: Callable[[MeasurementStream], None] | None = None) -> RunResult:
+              on_stream: Callable[[MeasurementStream], None] | None = None,
+              accept_checks: bool = False) -> RunResult:
     """Calibrate the logs and, if ``out_dir`` is given, write the run's files there (OUTPUT_FILES).
 
     ``calibration``: an earlier calibration.yaml whose values become initial values.
     ``on_stream`` sees the stream right after import (the CLI prints the drop summary).
+    The built-in quality checks (:mod:`roamcal.checks`) run on the solution and go into the
+    files; a failed one raises nothing here (``result.checks.blocking``: the CLI exits 1).
+    ``accept_checks`` records the failures as accepted (warnings).
     """
     from roamcal.io import load_stream
 
@@ -271,8 +283,11 @@ def calibrate(logs: Sequence[str | Path], config: Config | None = None,
     solution, which = solve(stream, config, progress)
     seconds["solve"] = time.perf_counter() - tic
     config = _effective_noise(config, solution)
+    solution.checks = run_checks(solution, config, stream=stream, pipeline=which,
+                                 accepted=accept_checks)
     result = RunResult(solution=solution, stream=stream, config=config, pipeline=which,
-                       seconds=seconds, auto_config=auto, skipped=skipped)
+                       seconds=seconds, auto_config=auto, skipped=skipped,
+                       checks=solution.checks)
     if out_dir is not None:
         tic = time.perf_counter()
         step("write", None)

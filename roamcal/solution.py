@@ -8,11 +8,15 @@ Every pipeline (the vehicle graph, the attitude-only graph, fixed-lag tracking) 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from roamcal.geometry import Datum
+
+if TYPE_CHECKING:
+    from roamcal.checks import CheckReport
 
 #: trajectory.csv columns (contract): at least t..qz; the rest when known.
 TRAJECTORY_COLUMNS = (
@@ -84,6 +88,7 @@ class Solution:
     notes: list[str] = field(default_factory=list)
     correlations: list[tuple[str, str, float]] = field(default_factory=list)
     extras: dict[str, object] = field(default_factory=dict)  # e.g. field-norm spread
+    checks: CheckReport | None = None  # the built-in quality checks (roamcal.checks), once run
 
     def param(self, sensor: str, name: str) -> ParamEstimate:
         """Return one parameter's estimate (KeyError if absent)."""

@@ -28,6 +28,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import geometry as geo
 from roamcal import report as rp
+from roamcal.checks import run_checks
 from roamcal.config import (
     Config,
     calibration_datum,
@@ -41,6 +42,7 @@ from roamcal.models import SPECS
 from roamcal.models.gnss import gnss_enu
 from roamcal.models.sensor import key_index
 from roamcal.models.twist import TwistSensor
+from roamcal.report.calibration import check_lines
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 from roamcal.units import parse_window
@@ -79,6 +81,7 @@ class TrackOptions:
     smoother: str = "incremental"  # incremental | batch (GTSAM's fixed-lag smoothers)
     drop_gnss: tuple[tuple[float, float], ...] = ()  # seconds from the log start
     sigmas: bool = True
+    accept_checks: bool = False  # --accept-checks: failed built-in checks are warnings
 
 
 @dataclass
@@ -613,7 +616,8 @@ def report_doc(result: TrackResult) -> dict[str, Any]:
 
     sol = result.solution
     s = sol.solver
-    doc: dict[str, Any] = {
+    doc: dict[str, Any] = {} if sol.checks is None else {"checks": sol.checks.as_doc()}
+    doc |= {
         "roamcal_version": __version__,
         "mode": result.options.mode.value,
         "calibration": "refined" if result.options.refine else "fixed",
@@ -661,7 +665,8 @@ def summary_lines(result: TrackResult) -> list[str]:
     xy = traj[["x", "y"]].to_numpy(float)
     dist = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
     b = result.batch.solver if result.batch is not None else sol.solver
-    lines = [f"{result.options.mode.value} track: {len(traj)} keyframes over {span:.1f} s, "
+    lines = check_lines(sol.checks)
+    lines += [f"{result.options.mode.value} track: {len(traj)} keyframes over {span:.1f} s, "
              f"{dist:.0f} m driven; calibration "
              f"{'refined' if result.options.refine else 'fixed'}; batch solve "
              f"{b.iterations} iterations, {'converged' if b.converged else 'NOT converged'} "
@@ -788,6 +793,8 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
         seconds["full_batch"] = time.perf_counter() - tic
     result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal, dead,
                                result.full.trajectory if result.full is not None else None)
+    result.solution.checks = run_checks(result.solution, config, stream=cut,
+                                        accepted=options.accept_checks)
     return result
 
 

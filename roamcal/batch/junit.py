@@ -2,8 +2,9 @@
 
 The layout is the one GitHub Actions reporters, GitLab (``artifacts:reports:junit``) and Jenkins
 read: ``<testsuites>`` → ``<testsuite>`` → ``<testcase classname name time>`` with ``<error>``
-(the log could not be calibrated), ``<failure>`` (a gate failed) or ``<skipped>`` (a gate not
-checked because the run failed). A gate's message names the value and the limit.
+(the log could not be calibrated), ``<failure>`` (a gate failed, or a built-in quality check:
+type ``QualityCheckFailed``, case ``check <check> <sensor.parameter>``) or ``<skipped>`` (a gate
+not checked because the run failed). A gate's message names the value and the limit.
 """
 
 from __future__ import annotations
@@ -57,12 +58,14 @@ def _suite(record: LogRecord, timestamp: str, gate_names: list[str],
         err = ET.SubElement(run, "error", {"message": _text(r.error),
                                            "type": r.error_type or "error"})
         err.text = _text(r.detail or r.error)
-    for gate in record.gates:
-        case = _case(suite, classname, f"gate {gate.gate}", 0.0)
+    verdicts = [(f"gate {g.gate}", "GateFailed", g) for g in record.gates]
+    verdicts += [(g.gate, "QualityCheckFailed", g) for g in record.check_verdicts]
+    for name, kind, gate in verdicts:
+        case = _case(suite, classname, name, 0.0)
         if not gate.passed:
             failures += 1
             fail = ET.SubElement(case, "failure", {"message": _text(gate.message),
-                                                   "type": "GateFailed"})
+                                                   "type": kind})
             fail.text = _text(gate.message)
         else:
             ET.SubElement(case, "system-out").text = _text(gate.message)
@@ -71,7 +74,7 @@ def _suite(record: LogRecord, timestamp: str, gate_names: list[str],
             case = _case(suite, classname, f"gate {name}", 0.0)
             skipped += 1
             ET.SubElement(case, "skipped", {"message": "not checked: the run failed"})
-    tests = 1 + len(record.gates) + skipped
+    tests = 1 + len(verdicts) + skipped
     suite.attrib.update({"tests": str(tests), "failures": str(failures), "errors": str(errors),
                          "skipped": str(skipped), "time": _seconds(r.duration_s)})
     return suite

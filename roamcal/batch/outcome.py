@@ -20,11 +20,13 @@ from roamcal.batch.errors import one_line
 from roamcal.batch.gates import Drift, GateResult, Rule, check
 from roamcal.batch.plan import LogJob
 from roamcal.batch.workers import LogResult
+from roamcal.checks import failures_from_doc
 from roamcal.fsutil import atomic_write_bytes
 from roamcal.report import (
     CALIBRATION_FILE,
     OUTPUT_FILES,
     RESIDUALS_FILE,
+    TRACK_FILE,
     TRACK_ONLY_FILES,
     clear_debris,
 )
@@ -32,16 +34,38 @@ from roamcal.report import (
 
 @dataclass
 class LogRecord:
-    """A finished log with what its output files say and its gate verdicts."""
+    """A finished log with what its output files say and its gate verdicts.
+
+    ``checks`` are the built-in quality checks that failed (calibration.yaml's or track.json's
+    ``checks.failed`` entries); with ``accepted`` (``--accept-checks``) they are warnings.
+    """
 
     result: LogResult
     outputs: dict[str, Any] = field(default_factory=dict)
     gates: list[GateResult] = field(default_factory=list)
+    checks: list[dict[str, Any]] = field(default_factory=list)
+    accepted: bool = False
+
+    @property
+    def check_verdicts(self) -> list[GateResult]:
+        """Return each failed built-in check as a verdict (passed only when accepted)."""
+        return [GateResult(self.result.stem, check_name(c), self.accepted,
+                           c.get("value") if isinstance(c.get("value"), int | float) else None,
+                           f"{check_name(c)}: {c.get('message', '')}"
+                           + (" (accepted: --accept-checks)" if self.accepted else ""))
+                for c in self.checks]
 
     @property
     def gates_failed(self) -> int:
-        """Return how many gates failed on this log."""
-        return sum(not g.passed for g in self.gates)
+        """Return how many gates and built-in checks failed on this log."""
+        return sum(not g.passed for g in (*self.gates, *self.check_verdicts))
+
+
+def check_name(entry: dict[str, Any]) -> str:
+    """Return a failed-check entry's name: ``check <check> <sensor.parameter>``."""
+    sensor, param = entry.get("sensor"), entry.get("parameter")
+    subject = "solver" if not sensor else (f"{sensor}.{param}" if param else str(sensor))
+    return f"check {entry.get('check', '?')} {subject}"
 
 
 @dataclass
@@ -75,8 +99,8 @@ class BatchOutcome:
 
     @property
     def gate_failures(self) -> list[GateResult]:
-        """Return every failed gate verdict."""
-        return [g for r in self.records for g in r.gates if not g.passed]
+        """Return every failed gate verdict, the built-in checks' included."""
+        return [g for r in self.records for g in (*r.gates, *r.check_verdicts) if not g.passed]
 
     @property
     def exit_code(self) -> int:
@@ -98,12 +122,21 @@ def load_outputs(folder: Path, track: bool = False) -> dict[str, Any]:
             yaml.safe_load(cal.read_text(encoding="utf-8")) or {}
         out["residuals"] = json.loads(res.read_text(encoding="utf-8")) \
             if res.exists() or track else {}
+        if track and (folder / TRACK_FILE).exists():
+            out["track"] = json.loads((folder / TRACK_FILE).read_text(encoding="utf-8"))
     except (OSError, yaml.YAMLError, json.JSONDecodeError) as err:
         raise ValueError(f"cannot read the run's outputs in {folder} ({one_line(err)})"
                          ) from None
     if not isinstance(out["calibration"], dict):
         raise ValueError(f"{cal}: not a calibration mapping")
     return out
+
+
+def failed_checks(outputs: dict[str, Any]) -> list[dict[str, Any]]:
+    """Return the failed built-in checks a run's files list (track.json's for a track run)."""
+    head = outputs.get("track") if isinstance(outputs.get("track"), dict) else \
+        outputs.get("calibration")
+    return failures_from_doc((head or {}).get("checks"))
 
 
 def _store(result: LogResult, folder: Path) -> None:
@@ -141,7 +174,8 @@ def record(result: LogResult, job: LogJob, rules: Sequence[Rule | Drift]) -> Log
         bad = replace(result, ok=False, error=one_line(err), error_type="OutputError",
                       files=None)
         return LogRecord(bad)
-    return LogRecord(replace(result, files=None), outputs, check(rules, job.stem, outputs))
+    return LogRecord(replace(result, files=None), outputs, check(rules, job.stem, outputs),
+                     failed_checks(outputs), job.accept_checks)
 
 
 def describe(outcome: BatchOutcome) -> str:
@@ -156,8 +190,13 @@ def describe(outcome: BatchOutcome) -> str:
     if stopped:
         parts.append(f"{len(stopped)} timed out after {outcome.timeout_s:g} s "
                      f"({', '.join(stopped)})")
+    checks = [g for r in outcome.records for g in r.check_verdicts]
+    if checks:
+        logs = sorted({g.log for g in checks})
+        word = "accepted as warnings" if all(g.passed for g in checks) else "failed"
+        parts.append(f"{len(checks)} built-in check(s) {word} on {', '.join(logs)}")
     if outcome.gate_names:
-        bad = outcome.gate_failures
+        bad = [g for r in outcome.records for g in r.gates if not g.passed]
         logs = sorted({g.log for g in bad})
         parts.append(f"{len(bad)} gate check(s) failed on {', '.join(logs)}" if bad
                      else f"all {len(outcome.gate_names)} gate(s) passed")

@@ -36,6 +36,7 @@ class BatchOptions:
     track: bool = False  # track with a known calibration (config from tracking_config)
     runner: Runner | None = None
     timeout_s: float | None = None  # stop a log running longer (local processes only)
+    accept_checks: bool = False  # failed built-in quality checks are warnings, not failures
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class LogJob:
     ship: bool = False  # write into a temporary folder and return the files (Dask)
     runner: Runner | None = None  # None: calibrate (or track) with roamcal's own pipeline
     track: bool = False  # track with the calibration in config instead of calibrating
+    accept_checks: bool = False  # failed built-in quality checks are warnings, not failures
 
 
 def is_url(log: str) -> bool:
@@ -188,5 +190,5 @@ def plan(opts: BatchOptions) -> list[LogJob]:
         log_folder(opts.out_dir, stem)
     return [LogJob(log, log if is_url(log) else str(Path(log.removeprefix("file://")).absolute()),
                    stem, str(opts.out_dir / stem), opts.config, ship=ship, runner=opts.runner,
-                   track=opts.track)
+                   track=opts.track, accept_checks=opts.accept_checks)
             for log, stem in zip(opts.logs, stems, strict=True)]

@@ -102,6 +102,8 @@ def log_entry(record: LogRecord) -> dict[str, Any]:
         "params": key_params(record.outputs), "residuals": residual_stats(record.outputs),
         "gates": [{"gate": g.gate, "passed": g.passed, "value": _num(g.value),
                    "message": g.message} for g in record.gates],
+        "checks": [{**c, "value": _num(c.get("value")), "accepted": record.accepted}
+                   for c in record.checks],
     }
 
 
@@ -109,7 +111,8 @@ def pending_entry(job: LogJob) -> dict[str, Any]:
     """Return the summary.json entry of a log that has not finished (yet)."""
     return {"log": job.log, "stem": job.stem, "status": "pending", "exit_code": None,
             "duration_s": None, "messages": None, "host": None, "error": None,
-            "error_type": None, "detail": None, "params": {}, "residuals": {}, "gates": []}
+            "error_type": None, "detail": None, "params": {}, "residuals": {}, "gates": [],
+            "checks": []}
 
 
 def metadata() -> Mapping[str, Any]:
@@ -158,7 +161,8 @@ def _flatten(prefix: str, value: Any, suffix: str = "") -> dict[str, Any]:
 def csv_row(entry: dict[str, Any]) -> dict[str, Any]:
     """Return one log's summary.csv row (gate spellings as column names)."""
     row = {k: entry.get(k) for k in FIXED_COLUMNS}
-    row["gates_failed"] = sum(not g["passed"] for g in entry["gates"])
+    row["gates_failed"] = sum(not g["passed"] for g in entry["gates"]) + sum(
+        not c["accepted"] for c in entry.get("checks") or [])
     for key, p in entry["params"].items():
         row.update(_flatten(key, p["value"]))
         row.update(_flatten(key, p["sigma"], ".sigma"))

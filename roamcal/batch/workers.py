@@ -12,6 +12,7 @@ import tempfile
 import time
 import traceback
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path, PurePosixPath
 
 from roamcal import pipeline
@@ -41,15 +42,21 @@ class LogResult:
     timed_out: bool = False  # stopped by --timeout-per-log
 
 
-def calibrate_runner(log: Path, config: Config, out: Path) -> int | None:
-    """Run roamcal's calibrate pipeline on one log into ``out``; return its message count."""
-    return pipeline.calibrate([log], config, out).messages
+def calibrate_runner(log: Path, config: Config, out: Path, *, accept_checks: bool = False
+                     ) -> int | None:
+    """Run roamcal's calibrate pipeline on one log into ``out``; return its message count.
+
+    The built-in checks go into its calibration.yaml (failed ones marked accepted or not).
+    """
+    return pipeline.calibrate([log], config, out, accept_checks=accept_checks).messages
 
 
-def track_runner(log: Path, config: Config, out: Path) -> int | None:
+def track_runner(log: Path, config: Config, out: Path, *, accept_checks: bool = False
+                 ) -> int | None:
     """Track one log with the calibration already in ``config`` (roamcal.track's batch mode)."""
     stream = load_stream([log], config)
-    tk.write_outputs(out, tk.track_stream(stream, config, tk.TrackOptions()))
+    tk.write_outputs(out, tk.track_stream(stream, config,
+                                          tk.TrackOptions(accept_checks=accept_checks)))
     return stream.n_messages
 
 
@@ -81,7 +88,8 @@ def run_log(job: LogJob) -> LogResult:
     """Run one log into its folder; never raise: a failure is a result with its error."""
     tic = time.perf_counter()
     host = socket.gethostname()
-    runner = job.runner or (track_runner if job.track else calibrate_runner)
+    runner = job.runner or partial(track_runner if job.track else calibrate_runner,
+                                   accept_checks=job.accept_checks)
     with tempfile.TemporaryDirectory(prefix="roamcal-batch-") as tmp:
         out = Path(tmp) / "out" if job.ship else Path(job.out_dir)
         try:

@@ -2,6 +2,11 @@
 
 Schema (a public contract)::
 
+    checks:                # the built-in quality checks (roamcal.checks), first
+      status: passed | failed | accepted     # accepted: failed, --accept-checks given
+      accepted: false
+      failed: [{check, sensor, parameter, value, limit, message}]
+      checked: {converged: [solver], downweighted: [<sensor>...], physical_range: [...]}
     roamcal_version: 0.1.0
     created: 2026-01-01T00:00:00Z
     log: {files: [{name, path, bytes, sha256}], start_s, end_s, duration_s, sensors: {...}}
@@ -126,7 +131,10 @@ def calibration_doc(solution: Solution, *, config: Config | None = None,
             if kind:
                 entry["kind"] = kind
         entry[p.name] = param_entry(p)
-    doc: dict[str, Any] = {
+    doc: dict[str, Any] = {}
+    if solution.checks is not None:
+        doc["checks"] = solution.checks.as_doc()
+    doc |= {
         "roamcal_version": __version__,
         "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "log": _log_section(logs, stream),
@@ -142,6 +150,18 @@ def calibration_doc(solution: Solution, *, config: Config | None = None,
         "extras": plain(solution.extras),
     }
     return doc
+
+
+def check_lines(checks: Any) -> list[str]:
+    """Return the terminal lines of a run's failed built-in checks (none when all passed).
+
+    ``checks`` is a :class:`roamcal.checks.CheckReport` (or None).
+    """
+    if checks is None or not checks.failed:
+        return []
+    word = "accepted (--accept-checks), as warnings" if checks.accepted else "FAILED"
+    return [f"built-in quality checks {word}:",
+            *(f"  {f.name}: {f.message}" for f in checks.failed)]
 
 
 def calibration_yaml(solution: Solution, **kwargs: Any) -> str:

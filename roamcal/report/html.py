@@ -136,6 +136,31 @@ def _summary(cal: dict[str, Any], res: dict[str, Any]) -> str:
     return f"<div class='box {cls}'>" + "<br>".join(lines) + "</div>"
 
 
+def checks_box(checks: Any) -> str:
+    """Return the built-in quality checks (a run file's ``checks:``) as the page's first box."""
+    if not isinstance(checks, dict):
+        return ""
+    failed = [f for f in checks.get("failed") or [] if isinstance(f, dict)]
+    if not failed:
+        return ("<div class='box ok'>built-in quality checks passed: converged, down-weighted "
+                "share, physical ranges</div>")
+    accepted = checks.get("status") == "accepted"
+    head = ("built-in quality checks failed, accepted as warnings (--accept-checks)" if accepted
+            else "<b>built-in quality checks FAILED</b> (the command exited 1)")
+    items = "".join(f"<li><code>{_e(f.get('check'))}</code> "
+                    f"<code>{_e(_subject(f))}</code>: value {_num(f.get('value'), 4)}, limit "
+                    f"{_e(f.get('limit'))}; {_e(f.get('message'))}</li>" for f in failed)
+    return f"<div class='box {'warn' if accepted else 'bad'}'>{head}<ul>{items}</ul></div>"
+
+
+def _subject(entry: dict[str, Any]) -> str:
+    """Return ``sensor.parameter`` (or the sensor, or 'solver') of a failed-check entry."""
+    sensor, param = entry.get("sensor"), entry.get("parameter")
+    if not sensor:
+        return "solver"
+    return f"{sensor}.{param}" if param else str(sensor)
+
+
 def _notes(cal: dict[str, Any]) -> str:
     items = [f"<li>{_e(n)}</li>" for n in cal.get("notes") or []]
     corr = cal.get("correlations") or []
@@ -205,7 +230,8 @@ def report_html(cal: dict[str, Any], res: dict[str, Any], trajectory: pd.DataFra
     """Return the whole report page from the run's documents and tables."""
     names = ", ".join(f.get("name", "") for f in (cal.get("log") or {}).get("files") or [])
     title = title or f"roamcal calibration — {names or 'run'}"
-    body = [_summary(cal, res), "<h2>Calibration</h2>", calibration_table(cal),
+    body = [checks_box(cal.get("checks")), _summary(cal, res), "<h2>Calibration</h2>",
+            calibration_table(cal),
             *_residual_section(res), "<h2>Notes and warnings</h2>", _notes(cal)]
     return _page(title, body, trajectory, residuals, plotdata,
                  ["<h2>Provenance</h2>", _provenance(cal)])
@@ -294,7 +320,8 @@ def track_report_html(doc: dict[str, Any], res: dict[str, Any], trajectory: pd.D
     notes = [*(doc.get("notes") or []),
              *(f"{k}: in the calibration but not a parameter of this config; ignored"
                for k in doc.get("skipped_calibration_entries") or [])]
-    body = [_track_summary(doc, res), "<h2>Calibration</h2>", _track_calibration(doc),
+    body = [checks_box(doc.get("checks")), _track_summary(doc, res), "<h2>Calibration</h2>",
+            _track_calibration(doc),
             "<h2>GNSS gaps and drift</h2>",
             "<p class=small>Horizontal errors. Against held-out fixes (cut windows) the error "
             "holds the fixes' own noise, shown beside it; against the batch track that kept "
