@@ -43,8 +43,15 @@ class InitialGuess:
 
 
 def start(inp: Inputs) -> InitialGuess:
-    """Check the IMU mounting against gravity, then guess the keyframe states."""
-    return initial_guess(check_mounting(inp))
+    """Check the IMU mounting against gravity, then guess the keyframe states.
+
+    When gravity showed the configured rotation wrong, its heading about the up axis is
+    unknown too (gravity does not fix it): the guess then aligns the whole rotation with the
+    vehicle's motion, as for an estimated rotation (a CSV log calibrated without a config
+    otherwise ran with the IMU's x axis 26° off the vehicle's: 569 of 591 fixes down-weighted).
+    """
+    checked = check_mounting(inp)
+    return initial_guess(checked, align=checked is not inp)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -134,8 +141,11 @@ def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) ->
     return (c[hi] - c[lo]) / cnt
 
 
-def initial_guess(inp: Inputs) -> InitialGuess:
-    """Return the initial keyframe states (SolveError when the log shows no motion)."""
+def initial_guess(inp: Inputs, *, align: bool = False) -> InitialGuess:
+    """Return the initial keyframe states (SolveError when the log shows no motion).
+
+    ``align``: align the IMU rotation with the motion even when it is not estimated.
+    """
     t_key = inp.t_key
     n = len(t_key)
     im = inp.imu
@@ -203,7 +213,7 @@ def initial_guess(inp: Inputs) -> InitialGuess:
     spd = np.maximum(hspeed, 1e-3)
     good = moving & (sig_vz / spd < np.radians(2.0))
     pitch_geo = np.where(good, -np.arctan2(vz, spd), 0.0)
-    if "rotation_rpy" in im.estimate:
+    if "rotation_rpy" in im.estimate or align:
         rot_geo = geo.rpy_to_matrix(np.column_stack([np.zeros(n), pitch_geo, yaw]))
         inp = _align_mounting(inp, rot_geo, vel, gyro_bias, accel_bias, moving)
         im = inp.imu
@@ -472,7 +482,13 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     r = vt.T @ dfix @ u.T
     before = np.degrees(geo.matrix_to_rpy(im.r_bs)).round(1).tolist()
     after = np.degrees(geo.matrix_to_rpy(r)).round(2).tolist()
+    if "rotation_rpy" in im.estimate:
+        how = "estimated before the solve"
+        what = "the graph's starting value"
+    else:
+        how = "found"
+        what = "held in the solve (add rotation_rpy to estimate: to refine it)"
     return inp.with_imu_rotation(r, (
-        f"IMU {im.name}: rotation_rpy estimated before the solve by aligning the IMU's rates "
-        f"and specific force with the vehicle's motion from the fixes (Wahba), the graph's "
-        f"starting value: {after} deg (was {before} deg)"))
+        f"IMU {im.name}: rotation_rpy {how} by aligning the IMU's rates and specific force "
+        f"with the vehicle's motion from the fixes (Wahba), {what}: {after} deg (was "
+        f"{before} deg)"))

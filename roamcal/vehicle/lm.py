@@ -211,6 +211,10 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
             if ok:
                 accepted = True
                 break
+            if np.isfinite(new_err) and new_err - err <= rel_tol * err:
+                # the step changes the cost by less than the tolerance: at the minimum, up to
+                # rounding; raising λ until a step "lowers" it took up to 9 more solves
+                break
             lam *= 10.0
         if not accepted:
             if verbose:
