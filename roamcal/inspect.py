@@ -236,8 +236,9 @@ def readiness_warnings(kinds: set[SensorKind], custom: Sequence[str]) -> list[st
                    "CSV with gyro_x..accel_z) as kind: imu, or nothing can be calibrated")
     if not position and (wheels or custom):
         out.append("no position source (GNSS or pose): the vehicle graph cannot run, so wheel "
-                   "odometry is not calibrated (only the attitude-only graph: gyro bias and "
-                   "scale, hard/soft iron); add a NavSatFix or pose topic to calibrate the vehicle")
+                   "odometry is not calibrated, and a moving vehicle's IMU cannot be either (the "
+                   "attitude-only graph holds only for a hand-held sensor: it takes every "
+                   "accelerometer reading for gravity); add a NavSatFix or pose topic")
     return out
 
 

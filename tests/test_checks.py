@@ -172,3 +172,42 @@ def test_hand_held_sensor_is_not_taken_for_a_vehicle() -> None:
     stream, _ = handheld_stream(duration=40.0)
     motion = horizontal_motion(stream["imu"])
     assert not motion.vehicle_like and motion.seconds == 0.0
+
+
+REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
+HUSKY_CONFIG = {"datum": "auto", "sensors": {  # bench/husky.py's starter config
+    "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
+            "rotation_rpy": [-1.5707963, 0, 1.5707963],
+            "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
+            "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
+                      "accel_bias_walk": 1e-3}},
+    "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
+    "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
+             "estimate": ["speed_scale", "yaw_rate_scale"]}}}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("log", "config"), [("husky_gps_imu_odom.bag", HUSKY_CONFIG),
+                                             ("phidgets_imu_mag_nan.bag", None)])
+def test_real_logs_give_physical_results_or_a_named_check(log, config) -> None:
+    """Every estimated value is inside its physical range unless a check names it, and a
+    sensor with more than 20 % of its readings down-weighted is named too."""
+    from roamcal import pipeline
+    from roamcal.config import parse_config
+    from roamcal.models import SPECS
+
+    if not (REAL / log).exists():
+        pytest.skip("real log absent")
+    result = pipeline.calibrate([REAL / log], None if config is None else parse_config(config))
+    named = {(f.check.value, f.sensor, (f.parameter or "").split("[")[0])
+             for f in result.checks.failed}
+    sol = result.solution
+    for p in sol.params:
+        phys = SPECS[result.config.sensors[p.sensor].kind].param(p.name).physical
+        if p.estimated and phys is not None and not (phys.relative or phys.below_field
+                                                     or phys.max_condition):
+            inside = np.all((np.asarray(p.value) >= phys.lo) & (np.asarray(p.value) <= phys.hi))
+            assert inside or ("physical_range", p.sensor, p.name) in named, p.key
+    for name, r in sol.residuals.items():
+        share = r.downweighted / max(1, len(r.table))
+        assert share <= 0.2 or ("downweighted", name, "") in named, name
