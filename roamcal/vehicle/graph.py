@@ -87,14 +87,50 @@ class VehicleGraph:
         return GraphState(self.frame, values, self.nonlinear, self.handles, rot, pos,
                           gtsam.utilities.extractVectors(values, "v"), self.cvec(values))
 
+    def lacking(self, t: float) -> list[tuple[str, float, float]]:
+        """Return (sensor, from, to) for each sensor with no reading within a second of t.
+
+        The span is the sensor's gap around t (from/to in seconds into the log; the log's
+        start or end where the sensor starts late or stops early).
+        """
+        inp = self.inputs
+        t_lo, t_hi = float(inp.t_key[0]), float(inp.t_key[-1])
+        times = [(inp.imu.name, inp.imu.t_s)]
+        times.extend((g.name, g.t_s) for g in inp.gnss)
+        times.extend((p.config.name, p.t_s) for p in inp.poses)
+        times.extend((r.config.name, (r.data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9)
+                     for r in inp.readings)
+        out = []
+        for name, ts in times:
+            ts = np.sort(np.asarray(ts, float))
+            i = int(np.searchsorted(ts, t))
+            a = float(ts[i - 1]) if i > 0 else t_lo
+            b = float(ts[i]) if i < len(ts) else t_hi
+            if b - a > 2.0 and min(t - a, b - t) > -1.0:
+                out.append((name, a, b))
+        return out
+
     def explain(self, err: RuntimeError) -> SolveError:
-        """Turn GTSAM's indeterminant-system error into a one-line explanation."""
+        """Turn GTSAM's indeterminant-system error into a one-line explanation.
+
+        Near a keyframe it names each sensor without readings around it, the span it lacks,
+        and what to change.
+        """
         m = re.search(r"Symbol: ([a-z])(\d+)", str(err))
         where = ""
         if m:
             sym, idx = m.group(1), int(m.group(2))
             if sym in "xvb" and idx < self.n_keyframes:
-                where = f" near keyframe {idx} (t = {self.inputs.t_key[idx]:.1f} s into the log)"
+                t = float(self.inputs.t_key[idx])
+                where = f" near keyframe {idx} (t = {t:.1f} s into the log)"
+                gaps = self.lacking(t)
+                if gaps:
+                    spans = "; ".join(f"{n} has no readings from {a:.1f} s to {b:.1f} s"
+                                      for n, a, b in gaps)
+                    return SolveError(
+                        f"the graph is degenerate{where}: {spans}; cut the log to the span "
+                        f"the sensors cover (or fill the gap), or estimate fewer parameters "
+                        f"of {', '.join(dict.fromkeys(n for n, _, _ in gaps))}")
             elif sym == "c":
                 names = ", ".join(f"{e.sensor}.{e.param}" for e in self.layout.entries)
                 where = f" in the calibration ({names})"
