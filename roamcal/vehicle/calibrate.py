@@ -14,6 +14,7 @@ import gtsam
 import numpy as np
 
 from roamcal.config import Config
+from roamcal.errors import SolveError
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream
 from roamcal.vehicle.assemble import Reporting, assemble
@@ -194,19 +195,26 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
     LAST_STAGES.clear()
     values = vg.values
     used = 0
-    sub = motion_graph(vg)
-    if sub is not None:
-        one = levenberg_marquardt(sub, min(STAGE_ONE_ITERATIONS, max_iterations), rel_tol,
-                                  verbose=verbose)
-        LAST_STAGES.append(StageReport("imu+fixes", one.iterations, one.initial_error,
-                                       one.final_error, one.converged))
-        values, used = one.values, one.iterations
-    if vg.layout.dim:
-        before = row_error(vg, values)
-        values, n = fit_calibration(vg, values)
-        LAST_STAGES.append(StageReport("calibration", n, before, row_error(vg, values), True))
-    res = levenberg_marquardt(replace(vg, values=values), max(1, max_iterations - used),
-                              rel_tol, progress, verbose=verbose)
+    sub = motion_graph(vg) if max_iterations > 1 else None
+    try:
+        if sub is not None:
+            one = levenberg_marquardt(sub, min(STAGE_ONE_ITERATIONS, max_iterations), rel_tol,
+                                      verbose=verbose)
+            LAST_STAGES.append(StageReport("imu+fixes", one.iterations, one.initial_error,
+                                           one.final_error, one.converged))
+            values, used = one.values, one.iterations
+        if vg.layout.dim:
+            before = row_error(vg, values)
+            values, n = fit_calibration(vg, values)
+            LAST_STAGES.append(StageReport("calibration", n, before, row_error(vg, values),
+                                           True))
+        res = levenberg_marquardt(replace(vg, values=values), max(1, max_iterations - used),
+                                  rel_tol, progress, verbose=verbose)
+    except SolveError:
+        # a degenerate system from the staged start: the single solve from the guess decides
+        LAST_STAGES.append(StageReport("staged start failed", used, 0.0, 0.0, False))
+        used = 0
+        res = levenberg_marquardt(vg, max_iterations, rel_tol, progress, verbose=verbose)
     LAST_STAGES.append(StageReport("all", res.iterations, res.initial_error, res.final_error,
                                    res.converged))
     res.iterations += used
