@@ -259,7 +259,7 @@ def physical_values(inputs: Inputs, mags: MagStart, values: gtsam.Values
     fixes the sign of h) is the mirror of (−M, −h), which predicts the same readings: that one
     is kept. Otherwise it is reported as physically impossible.
     """
-    out = gtsam.Values(values)
+    out = values  # copied only when a soft iron is flipped
     notes = []
     for m, init in zip(inputs.mags, mags.mags, strict=True):
         p = init.params
@@ -273,6 +273,7 @@ def physical_values(inputs: Inputs, mags: MagStart, values: gtsam.Values
         h = None if free is None else values.atVector(free)
         soft, h, flipped = mag.physical_soft_iron(soft, h)
         if flipped and free is not None and h is not None:
+            out = gtsam.Values(out) if out is values else out
             out.update(p.soft_iron_key, soft.reshape(9))
             out.update(free, h)
         notes.append(mag.reflection_note(m.name, det, flipped))
