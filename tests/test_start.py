@@ -11,7 +11,7 @@ from roamcal import pipeline, sim
 from roamcal.config import parse_config
 from roamcal.sim import SimOptions, simulate
 from roamcal.vehicle.calibrate import LAST_STAGES, calibrate
-from roamcal.vehicle.initial import _screen_fixes, start
+from roamcal.vehicle.initial import screen_fixes, start
 from roamcal.vehicle.inputs import prepare
 
 
@@ -23,11 +23,11 @@ def _truth_at(res, t0_ns: int, t: np.ndarray, cols: str = "xyz") -> np.ndarray:
 def test_screen_keeps_every_fix_in_turns_and_drops_a_jumping_burst() -> None:
     res = simulate(SimOptions(duration_s=120.0, seed=1))
     g = prepare(res.stream, parse_config(res.config)).gnss[0]
-    assert _screen_fixes(g.t_s, g.enu, g.sigma).all()
+    assert screen_fixes(g.t_s, g.enu, g.sigma).all()
     enu = g.enu.copy()
     enu[200:205, 1] += 2000.0  # one second 2 km north
     enu[400, 0] += 30.0
-    ok = _screen_fixes(g.t_s, enu, g.sigma)
+    ok = screen_fixes(g.t_s, enu, g.sigma)
     assert np.flatnonzero(~ok).tolist() == [200, 201, 202, 203, 204, 400]
 
 

@@ -93,13 +93,13 @@ def motion_graph(vg: VehicleGraph) -> VehicleGraph | None:
     from roamcal.models import gnss as gnss_model
     from roamcal.models.gnss import GnssSensor
     from roamcal.models.pose import PoseSensor
-    from roamcal.vehicle.initial import _screen_fixes
+    from roamcal.vehicle.initial import screen_fixes
 
     keep_sensors = []
     for s in vg.sensors:
         if isinstance(s, GnssSensor):
             src = s.source
-            ok = _screen_fixes(src.t_s, src.enu, src.sigma)
+            ok = screen_fixes(src.t_s, src.enu, src.sigma)
             plain = replace(src, t_s=src.t_s[ok], enu=src.enu[ok], sigma=src.sigma[ok],
                             robust="none")
             keep_sensors.append(replace(s, source=plain, kidx=s.kidx[ok]))

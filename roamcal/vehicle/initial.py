@@ -88,7 +88,7 @@ def _window(n: int, rate_pts: float, seconds: float) -> int:
     return w if w <= n else (n if n % 2 else n - 1)
 
 
-def _screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+def screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """Return a mask of fixes agreeing with their neighbours (drops jumps, keeps curves).
 
     Each fix is compared with the median of its neighbours' predictions of it, over about
@@ -110,7 +110,7 @@ def _screen_fixes(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarr
 
 
 def _agree(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Return which fixes agree with their neighbours' predictions (:func:`_screen_fixes`)."""
+    """Return which fixes agree with their neighbours' predictions (:func:`screen_fixes`)."""
     n = len(t)
     if n < 7:
         return np.ones(n, bool)
@@ -154,7 +154,7 @@ def initial_guess(inp: Inputs, *, align: bool = False) -> InitialGuess:
     # antenna (or pose) positions at the keyframes
     if inp.gnss:
         g = inp.gnss[0]
-        ok = _screen_fixes(g.t_s, g.enu, g.sigma)
+        ok = screen_fixes(g.t_s, g.enu, g.sigma)
         t_fix, p_fix, lever = g.t_s[ok], g.enu[ok], g.lever_arm
     else:
         p = inp.poses[0]
