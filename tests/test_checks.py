@@ -24,8 +24,8 @@ from roamcal.solution import ParamEstimate
 
 
 def _drive(folder: Path, edit=None, drop: tuple[str, ...] = (), **options) -> tuple[Path, Path]:
-    """Write a 20 s simulated drive (MCAP) and its config, the config edited by ``edit``."""
-    result = sim.simulate(sim.SimOptions(duration_s=20.0, seed=4, **options))
+    """Write a 30 s simulated drive (MCAP) and its config, the config edited by ``edit``."""
+    result = sim.simulate(sim.SimOptions(duration_s=30.0, seed=4, **options))
     for name in drop:
         result.stream.sensors.pop(name)
     log = writer.write_log(folder / "drive.mcap", result.stream, "mcap",
@@ -75,7 +75,7 @@ def test_not_converged_exits_1_with_outputs_and_accept_checks_gives_0(tmp_path, 
 
 def test_many_downweighted_fixes_fail_the_gnss_sensor(tmp_path, monkeypatch, capsys) -> None:
     """A third of the fixes jump 5 m (17 sigma): the kernel down-weights them, the check fails."""
-    log, config = _drive(tmp_path, gnss_outliers=35, gnss_outlier_m=5.0)
+    log, config = _drive(tmp_path, gnss_outliers=50, gnss_outlier_m=5.0)
     out = tmp_path / "out"
     code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "-c", config, "--out", out)
     assert code == 1, err
