@@ -203,10 +203,10 @@ def mounted_imu_error(inner: gtsam.CombinedImuFactor, r0: gtsam.Rot3, keys: list
         return inner.evaluateError(*args)
     h = [np.zeros((15, d), order="F") for d in (6, 3, 6, 3, 6, 6)]
     e = inner.evaluateError(*args, *h)
-    ad_inv = np.kron(np.eye(2), rd.matrix().T)  # Ad((R_δ, 0)⁻¹)
-    jacobians[0] = h[0] @ ad_inv
+    rdt = rd.matrix().T  # Ad((R_δ, 0)⁻¹) = diag(R_δᵀ, R_δᵀ), applied block by block
+    jacobians[0] = np.hstack([h[0][:, :3] @ rdt, h[0][:, 3:] @ rdt])
     jacobians[1] = h[1]
-    jacobians[2] = h[2] @ ad_inv
+    jacobians[2] = np.hstack([h[2][:, :3] @ rdt, h[2][:, 3:] @ rdt])
     jacobians[3] = h[3]
     jacobians[4] = h[4]
     jacobians[5] = h[5]
