@@ -40,15 +40,12 @@ def _assert_calibrated(sim, stream: MeasurementStream | None = None) -> None:
 
 @pytest.mark.parametrize("opts", [
     pytest.param(dict(gnss_outage_s=(30.0, 45.0)), id="outage"),
-    # GNSS stopping 10 s before the IMU: GTSAM's elimination of the IMU-only tail reports the
-    # system indeterminate (even for the IMU chain alone, in any ordering tried): open
-    pytest.param(dict(gnss_outage_s=(50.0, 60.0)), id="outage-to-the-end",
-                 marks=pytest.mark.xfail(strict=True, reason="IMU-only tail of 10 s")),
+    # GNSS stopping 10 s before the IMU (stage one meets GTSAM's indeterminate IMU-only tail;
+    # the single solve from the guess converges)
+    pytest.param(dict(gnss_outage_s=(50.0, 60.0)), id="outage-to-the-end"),
     pytest.param(dict(imu_rate_hz=10.0, gnss_rate_hz=1.0, truth_rate_hz=10.0), id="imu10-gnss1"),
     pytest.param(dict(imu_rate_hz=200.0, gnss_rate_hz=10.0), id="imu200-gnss10"),
-    # the same with 1.7 s of IMU after the last 0.5 Hz fix: open
-    pytest.param(dict(gnss_rate_hz=0.5), id="gnss0.5",
-                 marks=pytest.mark.xfail(strict=True, reason="IMU-only tail after the last fix")),
+    pytest.param(dict(gnss_rate_hz=0.5), id="gnss0.5"),
 ])
 def test_default_keyframe_rate_calibrates(opts) -> None:
     _assert_calibrated(simulate(SimOptions(duration_s=60.0, seed=3, **opts)))
