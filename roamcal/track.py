@@ -46,11 +46,12 @@ from roamcal.report.calibration import check_lines
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
 from roamcal.units import parse_window
+from roamcal.vehicle import extract as ex
 from roamcal.vehicle.assemble import Reporting, assemble
 from roamcal.vehicle.calibrate import initial_graph
 from roamcal.vehicle.graph import VehicleGraph, poses_of
 from roamcal.vehicle.inputs import Inputs
-from roamcal.vehicle.lm import levenberg_marquardt
+from roamcal.vehicle.lm import LMResult, levenberg_marquardt, linear_system
 
 Progress = Callable[[str, float | None], None]
 
@@ -308,6 +309,7 @@ class BatchTrack:
     vg: VehicleGraph
     values: gtsam.Values
     solution: Solution
+    noise_factors: dict[str, np.ndarray] = field(default_factory=dict)  # GNSS, effective/set
 
 
 def _fix_gaps(inp: Inputs) -> list[tuple[int, int]]:
@@ -472,14 +474,48 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
                               config.solver.relative_tolerance, step,
                               verbose=config.solver.verbose)
     step("marginals", 0.0)
-    sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=sigmas,
-                                      every_sigma=True, calibration_notes=False,
-                                      field_spread=False),
+    sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=False,
+                                      calibration_notes=False, field_spread=False),
                    started=tic)
     moved = {p.key for p in sol.params if p.estimated} - _state_keys(config)
     sol.solver.method += f" (calibration {'refined' if moved else 'fixed'})"
+    factors = ex.gnss_noise_factors(vg, sol.residuals)
+    if sigmas:
+        sol.trajectory = track_sigmas(vg, res, factors)
+        sol.notes.extend(noise_notes(factors))
+    sol.extras["gnss_noise_factors"] = {k: [round(float(x), 3) for x in v]
+                                        for k, v in factors.items()}
     step("done", 1.0)
-    return BatchTrack(vg, res.values, sol)
+    return BatchTrack(vg, res.values, sol, factors)
+
+
+def track_sigmas(vg: VehicleGraph, res: LMResult, factors: dict[str, np.ndarray]
+                 ) -> pd.DataFrame:
+    """Return the trajectory with position sigmas at every keyframe, GNSS at its effective noise.
+
+    The marginals come from the system linearised at the solution with each GNSS sensor's
+    sigmas times its factor (:func:`roamcal.vehicle.extract.effective_noise_graph`); the solve's
+    own undamped system when no factor exceeds 1.
+    """
+    if vg.n_keyframes > ex.MAX_SIGMA_KEYFRAMES:
+        return ex.trajectory_table(vg, res.values, None)
+    if not any(np.any(f > 1.0) for f in factors.values()):
+        return ex.trajectory_table(vg, res.values, res.linear, None)
+    cov = ex.effective_noise_graph(vg, factors)
+    res.linear = None  # one linear system alive at a time (about 0.4 GB per hour of log)
+    return ex.trajectory_table(cov, res.values, linear_system(cov, res.values), None)
+
+
+def noise_notes(factors: dict[str, np.ndarray]) -> list[str]:
+    """Return a note per GNSS sensor whose effective noise the sigmas use (factor above 1.5)."""
+    out = []
+    for name, f in factors.items():
+        if float(np.max(f)) > 1.5:
+            out.append(f"{name}: position sigmas count the fixes at {f[0]:.1f}x (horizontal) "
+                       f"and {f[2]:.1f}x (vertical) their sigma: their residuals are "
+                       f"correlated in time or larger than the noise setting, so the fixes "
+                       f"inform less than as many independent readings")
+    return out
 
 
 def _state_keys(config: Config) -> set[str]:

@@ -2,10 +2,13 @@
 
 Marginals of the calibration come from eliminating every keyframe node of the final linear
 system and inverting what is left (a small dense matrix); position sigmas per keyframe from one
-Bayes tree of the same system.
+Bayes tree of the same system, or (a track) of the system with each GNSS sensor's noise at its
+effective value (:func:`gnss_noise_factors`, :func:`effective_noise_graph`).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import gtsam
 import numpy as np
@@ -13,6 +16,7 @@ import pandas as pd
 from gtsam.symbol_shorthand import B, X
 
 from roamcal import geometry as geo
+from roamcal.models import gnss as gnss_model
 from roamcal.models.sensor import GraphState, Marginals
 from roamcal.solution import ParamEstimate, SensorResiduals
 from roamcal.vehicle.graph import C_KEY, VehicleGraph, block_ordering, poses_of
@@ -29,7 +33,12 @@ def position_sigmas(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph, rot: np
     ``most=None`` takes every keyframe (the track, whose gaps are what it reports).
     """
     n = vg.n_keyframes
-    bt = linear.eliminateMultifrontal(vg.ordering)
+    try:
+        bt = linear.eliminateMultifrontal(vg.ordering)
+    except RuntimeError:
+        # Cholesky's pivot test refuses some poorly scaled but regular systems (the Husky's
+        # with its fixes at their effective noise); QR takes them, at the same marginals
+        bt = linear.eliminateMultifrontal(vg.ordering, gtsam.EliminateQR)
     if most is None:
         sig = np.empty((n, 3))
         for k in range(n):
@@ -42,6 +51,104 @@ def position_sigmas(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph, rot: np
         c = bt.marginalCovariance(X(int(k)))[3:, 3:]
         at[i] = np.sqrt(np.maximum(np.diag(rot[k] @ c @ rot[k].T), 0.0))
     return np.column_stack([np.interp(np.arange(n), ks, at[:, j]) for j in range(3)])
+
+
+#: An autocorrelation below this ends the sum of :func:`correlation_length` (its noise floor
+#: on a few hundred white residuals is about 0.05).
+RHO_FLOOR = 0.05
+#: Noise factors below this are taken as 1: white residuals give up to about 1.1 by chance.
+NOISE_FACTOR_MIN = 1.2
+
+
+def correlation_length(w: np.ndarray, most: float = 0.2) -> float:
+    """Return the integrated autocorrelation time of a residual series, in samples (>= 1).
+
+    τ = 1 + 2·Σρ_k, summed over lags k while ρ_k >= :data:`RHO_FLOOR` (at most ``most`` of the
+    series). N readings whose errors are correlated over τ samples inform like N/τ independent
+    ones: a fixed error mean over a window of T samples has variance σ²·τ/T, not σ²/T.
+    """
+    x = np.asarray(w, float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n < 20:
+        return 1.0
+    x = x - x.mean()
+    var = float(x @ x) / n
+    if var <= 0:
+        return 1.0
+    tau = 1.0
+    for k in range(1, max(2, int(most * n))):
+        rho = float(x[:-k] @ x[k:]) / (n * var)
+        if rho < RHO_FLOOR:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def noise_factor(w: np.ndarray, k: float) -> float:
+    """Return how much a sensor's configured sigma understates its effective noise (>= 1).
+
+    ``w`` are whitened residuals (time order) of one component, clipped at the robust kernel's
+    ``k`` sigmas (outliers would rule the variance). The factor is √(max(1, mean w²)·τ): the a
+    posteriori variance factor (noise set too tight) times the correlation length
+    (:func:`correlation_length`). Never below 1: a loose noise setting is kept; below
+    :data:`NOISE_FACTOR_MIN` it is 1.
+    """
+    x = np.asarray(w, float)
+    x = x[np.isfinite(x)]
+    if len(x) < 20:
+        return 1.0
+    if k > 0:
+        x = np.clip(x, -k, k)
+    f = float(np.sqrt(max(1.0, float(np.mean(x ** 2))) * correlation_length(x)))
+    return f if f >= NOISE_FACTOR_MIN else 1.0
+
+
+def gnss_noise_factors(vg: VehicleGraph, residuals: dict[str, SensorResiduals]
+                       ) -> dict[str, np.ndarray]:
+    """Return GNSS sensor → (east, north, up) factors of its effective noise over its sigmas.
+
+    From the sensor's whitened residuals (:func:`noise_factor`), horizontal axes sharing the
+    larger of their two. GNSS errors (multipath, atmosphere, SBAS corrections) drift over tens
+    of seconds: the Husky's fixes are correlated over about 40 fixes (16 s), so the graph that
+    counts them as independent claims a position about 6x better than the fixes give.
+    """
+    out = {}
+    for s in vg.gnss:
+        r = residuals.get(s.name)
+        if r is None or not len(r.table):
+            continue
+        tab = r.table
+        k = s.source.robust_k if s.source.robust != "none" else 0.0
+        fe, fn, fu = (noise_factor(tab[f"w_{c}"].to_numpy(float), k) for c in "enu")
+        out[s.name] = np.array([max(fe, fn), max(fe, fn), fu])
+    return out
+
+
+def effective_noise_graph(vg: VehicleGraph, factors: dict[str, np.ndarray]) -> VehicleGraph:
+    """Return a copy of the graph whose GNSS sensors' sigmas are multiplied by ``factors``.
+
+    The copy shares everything else; its GPS factors (or the timed form's rows) are rebuilt
+    with the larger sigmas. Used for the covariance only: linearised at the solved values, its
+    marginals are those of the effective noise.
+    """
+    graph = vg.nonlinear.clone()
+    sensors = list(vg.sensors)
+    for i, s in enumerate(sensors):
+        f = factors.get(s.name)
+        if not isinstance(s, gnss_model.GnssSensor) or f is None or np.all(f <= 1.0):
+            continue
+        src = dataclasses.replace(s.source, sigma=s.source.sigma * f)
+        sensors[i] = dataclasses.replace(s, source=src)
+        idx = vg.handles.get(s.name, {}).get("fixes", [])
+        if s.timed or not idx:
+            continue
+        tmp = gtsam.NonlinearFactorGraph()
+        gnss_model.add_factors(tmp, [X(int(k)) for k in s.kidx], src.enu, src.sigma,
+                               src.robust, src.robust_k, s.lever_key, src.lever_arm)
+        for j, gi in enumerate(idx):
+            graph.replace(gi, tmp.at(j))
+    return dataclasses.replace(vg, nonlinear=graph, sensors=sensors)
 
 
 def trajectory_frame(vg: VehicleGraph, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray,
