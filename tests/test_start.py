@@ -52,7 +52,7 @@ def test_outage_calibrates_as_the_drive_without_it() -> None:
     _, base = _calibrated(None)
     _, gap = _calibrated((135.0, 165.0))
     assert gap.solver.converged and base.solver.converged
-    assert [s.name for s in LAST_STAGES] == ["imu+fixes", "calibration", "all"]
+    assert [s.name for s in LAST_STAGES] == ["calibration", "all"]
     for p in base.params:
         if not p.estimated or p.sigma is None:
             continue

@@ -79,6 +79,9 @@ class StageReport:
 
 #: The stages of the last :func:`solve_in_stages` (for benchmarks and tests).
 LAST_STAGES: list[StageReport] = []
+#: Run stage one (IMU + fixes): off, since the start from the data made it unnecessary on every
+#: case measured and it doubled the 1-hour solve (93.8 s against 40.4 s).
+STAGE_ONE = False
 STAGE_ONE_ITERATIONS = 30  # cap of the IMU + GNSS stage: it only has to come near the optimum
 CALIB_ITERATIONS = 8  # Gauss-Newton steps on c0 alone, the trajectory held
 
@@ -195,7 +198,7 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
     LAST_STAGES.clear()
     values = vg.values
     used = 0
-    sub = motion_graph(vg) if max_iterations > 1 else None
+    sub = motion_graph(vg) if max_iterations > 1 and STAGE_ONE else None
     try:
         if sub is not None:
             one = levenberg_marquardt(sub, min(STAGE_ONE_ITERATIONS, max_iterations), rel_tol,
