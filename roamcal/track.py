@@ -309,7 +309,7 @@ class BatchTrack:
     vg: VehicleGraph
     values: gtsam.Values
     solution: Solution
-    noise_factors: dict[str, np.ndarray] = field(default_factory=dict)  # GNSS, effective/set
+    noise_factors: dict[str, np.ndarray] = field(default_factory=dict)  # effective/set
 
 
 def _fix_gaps(inp: Inputs) -> list[tuple[int, int]]:
@@ -479,11 +479,11 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
                    started=tic)
     moved = {p.key for p in sol.params if p.estimated} - _state_keys(config)
     sol.solver.method += f" (calibration {'refined' if moved else 'fixed'})"
-    factors = ex.gnss_noise_factors(vg, sol.residuals)
+    factors = ex.noise_factors(vg, sol.residuals)
     if sigmas:
         sol.trajectory = track_sigmas(vg, res, factors)
         sol.notes.extend(noise_notes(factors))
-    sol.extras["gnss_noise_factors"] = {k: [round(float(x), 3) for x in v]
+    sol.extras["noise_factors"] = {k: [round(float(x), 3) for x in v]
                                         for k, v in factors.items()}
     step("done", 1.0)
     return BatchTrack(vg, res.values, sol, factors)
@@ -491,30 +491,32 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
 
 def track_sigmas(vg: VehicleGraph, res: LMResult, factors: dict[str, np.ndarray]
                  ) -> pd.DataFrame:
-    """Return the trajectory with position sigmas at every keyframe, GNSS at its effective noise.
+    """Return the trajectory with position sigmas at every keyframe, at the effective noise.
 
-    The marginals come from the system linearised at the solution with each GNSS sensor's
-    sigmas times its factor (:func:`roamcal.vehicle.extract.effective_noise_graph`); the solve's
-    own undamped system when no factor exceeds 1.
+    The marginals come from the system linearised at the solution with each GNSS and odometry
+    sensor's sigmas times its factor (:func:`roamcal.vehicle.extract.effective_noise_graph`);
+    the solve's own undamped system when no factor exceeds 1.
     """
     if vg.n_keyframes > ex.MAX_SIGMA_KEYFRAMES:
         return ex.trajectory_table(vg, res.values, None)
     if not any(np.any(f > 1.0) for f in factors.values()):
         return ex.trajectory_table(vg, res.values, res.linear, None)
     cov = ex.effective_noise_graph(vg, factors)
-    res.linear = None  # one linear system alive at a time (about 0.4 GB per hour of log)
-    return ex.trajectory_table(cov, res.values, linear_system(cov, res.values), None)
+    traj = ex.trajectory_table(cov, res.values, linear_system(cov, res.values), None)
+    if "sigma_x" not in traj:  # degenerate at the effective noise: the solve's own sigmas
+        traj = ex.trajectory_table(vg, res.values, res.linear, None)
+    return traj
 
 
 def noise_notes(factors: dict[str, np.ndarray]) -> list[str]:
-    """Return a note per GNSS sensor whose effective noise the sigmas use (factor above 1.5)."""
+    """Return a note per sensor whose effective noise the sigmas use (a factor above 1.5)."""
     out = []
     for name, f in factors.items():
         if float(np.max(f)) > 1.5:
-            out.append(f"{name}: position sigmas count the fixes at {f[0]:.1f}x (horizontal) "
-                       f"and {f[2]:.1f}x (vertical) their sigma: their residuals are "
-                       f"correlated in time or larger than the noise setting, so the fixes "
-                       f"inform less than as many independent readings")
+            out.append(f"{name}: position sigmas take its noise at "
+                       f"{', '.join(f'{x:.1f}' for x in f)}x its sigmas: its residuals are "
+                       f"correlated in time or larger than the noise setting, so its readings "
+                       f"inform less than as many independent ones")
     return out
 
 
@@ -808,12 +810,14 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
     if options.mode == TrackMode.FIXED_LAG:
         from roamcal.vehicle import fixedlag
 
-        vg = bt.vg
+        # the tracker counts each sensor at its effective noise (the batch sigmas' factors)
+        vg = ex.effective_noise_graph(bt.vg, bt.noise_factors)
         if options.refine:  # the calibration moved in batch: replay with the refined values
             from roamcal.report.calibration import calibration_doc
 
             fixed, _ = tracking_config(config, calibration_doc(bt.solution, config=config))
-            vg = initial_graph(cut, fixed, lambda stage, frac: None)[0]
+            vg = ex.effective_noise_graph(initial_graph(cut, fixed, lambda stage, frac: None)[0],
+                                          bt.noise_factors)
         tic = time.perf_counter()
         fl = fixedlag.replay(vg, lag_s=options.lag_s, smoother=options.smoother,
                              batch=bt.solution.trajectory, progress=progress,

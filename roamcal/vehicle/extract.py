@@ -2,8 +2,8 @@
 
 Marginals of the calibration come from eliminating every keyframe node of the final linear
 system and inverting what is left (a small dense matrix); position sigmas per keyframe from one
-Bayes tree of the same system, or (a track) of the system with each GNSS sensor's noise at its
-effective value (:func:`gnss_noise_factors`, :func:`effective_noise_graph`).
+Bayes tree of the same system, or (a track) of the system with each GNSS and odometry sensor's
+noise at its effective value (:func:`noise_factors`, :func:`effective_noise_graph`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from gtsam.symbol_shorthand import B, X
 from roamcal import geometry as geo
 from roamcal.models import gnss as gnss_model
 from roamcal.models.sensor import GraphState, Marginals
+from roamcal.models.twist import TwistSensor
 from roamcal.solution import ParamEstimate, SensorResiduals
 from roamcal.vehicle.graph import C_KEY, VehicleGraph, block_ordering, poses_of
 
@@ -89,9 +90,9 @@ def noise_factor(w: np.ndarray, k: float) -> float:
     """Return how much a sensor's configured sigma understates its effective noise (>= 1).
 
     ``w`` are whitened residuals (time order) of one component, clipped at the robust kernel's
-    ``k`` sigmas (outliers would rule the variance). The factor is √(max(1, mean w²)·τ): the a
-    posteriori variance factor (noise set too tight) times the correlation length
-    (:func:`correlation_length`). Never below 1: a loose noise setting is kept; below
+    ``k`` sigmas (outliers would rule the variance). The factor is √(mean w² · τ): the a
+    posteriori variance factor (noise set too tight or too loose) times the correlation length
+    (:func:`correlation_length`). Never below 1 (a loose noise setting is kept); below
     :data:`NOISE_FACTOR_MIN` it is 1.
     """
     x = np.asarray(w, float)
@@ -100,43 +101,64 @@ def noise_factor(w: np.ndarray, k: float) -> float:
         return 1.0
     if k > 0:
         x = np.clip(x, -k, k)
-    f = float(np.sqrt(max(1.0, float(np.mean(x ** 2))) * correlation_length(x)))
+    f = float(np.sqrt(max(1.0, float(np.mean(x ** 2)) * correlation_length(x))))
     return f if f >= NOISE_FACTOR_MIN else 1.0
 
 
-def gnss_noise_factors(vg: VehicleGraph, residuals: dict[str, SensorResiduals]
-                       ) -> dict[str, np.ndarray]:
-    """Return GNSS sensor → (east, north, up) factors of its effective noise over its sigmas.
+#: Residual components in the order of each sensor type's sigma vector.
+GNSS_COMPONENTS = ("e", "n", "u")
+TWIST_COMPONENTS = ("speed", "lateral", "vertical", "yaw_rate")
+#: The odometry's measured components; lateral and vertical are the motion model's constraints,
+#: whose residuals are slopes and skid (the Husky's vertical: correlated over 100 s, a factor
+#: of 19 that left the log's last biases indeterminate), not reading noise.
+TWIST_MEASURED = ("speed", "yaw_rate")
 
-    From the sensor's whitened residuals (:func:`noise_factor`), horizontal axes sharing the
-    larger of their two. GNSS errors (multipath, atmosphere, SBAS corrections) drift over tens
-    of seconds: the Husky's fixes are correlated over about 40 fixes (16 s), so the graph that
-    counts them as independent claims a position about 6x better than the fixes give.
+
+def noise_factors(vg: VehicleGraph, residuals: dict[str, SensorResiduals]
+                  ) -> dict[str, np.ndarray]:
+    """Return sensor → factors of its effective noise over its sigmas, per sigma component.
+
+    GNSS (east, north, up; horizontal axes share the larger of their two) and odometry-type
+    sensors (speed, lateral, vertical, yaw rate; only :data:`TWIST_MEASURED` inflated), from
+    their whitened residuals (:func:`noise_factor`). GNSS errors (multipath, atmosphere, SBAS
+    corrections) drift over tens of seconds: the Husky's fixes are correlated over about 40
+    fixes (16 s), so the graph that counts them as independent claims a position about 6x
+    better than the fixes give.
     """
     out = {}
-    for s in vg.gnss:
+    for s in vg.sensors:
         r = residuals.get(s.name)
         if r is None or not len(r.table):
             continue
         tab = r.table
-        k = s.source.robust_k if s.source.robust != "none" else 0.0
-        fe, fn, fu = (noise_factor(tab[f"w_{c}"].to_numpy(float), k) for c in "enu")
-        out[s.name] = np.array([max(fe, fn), max(fe, fn), fu])
+        if isinstance(s, gnss_model.GnssSensor):
+            k = s.source.robust_k if s.source.robust != "none" else 0.0
+            fe, fn, fu = (noise_factor(tab[f"w_{c}"].to_numpy(float), k)
+                          for c in GNSS_COMPONENTS)
+            out[s.name] = np.array([max(fe, fn), max(fe, fn), fu])
+        elif isinstance(s, TwistSensor) and all(f"w_{c}" in tab for c in TWIST_COMPONENTS):
+            out[s.name] = np.array([noise_factor(tab[f"w_{c}"].to_numpy(float), 0.0)
+                                    if c in TWIST_MEASURED else 1.0 for c in TWIST_COMPONENTS])
     return out
 
 
 def effective_noise_graph(vg: VehicleGraph, factors: dict[str, np.ndarray]) -> VehicleGraph:
-    """Return a copy of the graph whose GNSS sensors' sigmas are multiplied by ``factors``.
+    """Return a copy of the graph whose sensors' sigmas are multiplied by ``factors``.
 
-    The copy shares everything else; its GPS factors (or the timed form's rows) are rebuilt
-    with the larger sigmas. Used for the covariance only: linearised at the solved values, its
-    marginals are those of the effective noise.
+    The copy shares everything else; its GPS factors (or the timed form's rows) and the
+    odometry's rows are rebuilt with the larger sigmas. Linearised at the solved values, its
+    marginals are those of the effective noise; its fixed-lag factors carry it too.
     """
     graph = vg.nonlinear.clone()
     sensors = list(vg.sensors)
     for i, s in enumerate(sensors):
         f = factors.get(s.name)
-        if not isinstance(s, gnss_model.GnssSensor) or f is None or np.all(f <= 1.0):
+        if f is None or np.all(f <= 1.0):
+            continue
+        if isinstance(s, TwistSensor):
+            sensors[i] = dataclasses.replace(s, sigma=s.sigma * f)
+            continue
+        if not isinstance(s, gnss_model.GnssSensor):
             continue
         src = dataclasses.replace(s.source, sigma=s.source.sigma * f)
         sensors[i] = dataclasses.replace(s, source=src)
