@@ -198,27 +198,24 @@ def test_linear_variance_derivative_matches_numerical() -> None:
     assert np.ptp(var[inner, 0]) > 0  # the cut's position changes the noise: why it is tracked
 
 
-@pytest.mark.parametrize("kind,noiseless,smooth_s,rtol", [
-    ("wheels", False, 0.0, 1e-4), ("diff", False, 0.0, 1e-4),
-    ("wheels", True, None, 0.02), ("diff", True, None, 0.02)])
+@pytest.mark.parametrize("kind,noiseless,information,rtol", [
+    ("wheels", False, False, 1e-4), ("diff", False, False, 1e-4),
+    ("wheels", True, True, 0.02), ("diff", True, True, 0.02)])
 def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(
-        kind: str, noiseless: bool, smooth_s: float | None, rtol: float, monkeypatch) -> None:
+        kind: str, noiseless: bool, information: bool, rtol: float) -> None:
     """The whitened rows' time-offset column is d(e)/d(offset) including the whitening's share.
 
     The interval variance Σcᵢ²σ² moves with the offset (the keyframes cut the moved readings
     elsewhere); its derivative is part of the column. Checked on a built graph, at a state off
-    the truth so the errors (and so the whitening's share) are not zero. Exactly with the
-    readings' smoothing of that column switched off (span 0); with it on, on noiseless
-    readings, where smoothing a smooth series changes it little.
+    the truth so the errors (and so the whitening's share) are not zero. Exactly for the
+    solve's rows; the covariance's rows (``information``: that column from smoothed readings)
+    on noiseless readings, where smoothing a smooth series changes it little.
     """
-    from roamcal.models import twist
     from roamcal.models.twist import TwistSensor
     from roamcal.vehicle.graph import build, poses_of
     from roamcal.vehicle.initial import start
     from roamcal.vehicle.inputs import prepare
 
-    if smooth_s is not None:
-        monkeypatch.setattr(twist, "SHIFT_SMOOTH_S", smooth_s)
     res = sim.simulate(sim.SimOptions(duration_s=25.0, seed=5, diff_drive=True,
                                       noiseless=noiseless))
     cfg = copy.deepcopy(res.config)
@@ -231,7 +228,7 @@ def test_odometry_rows_time_offset_column_matches_numerical_with_its_whitening(
     c = vg.cvec(vg.values).copy()
     col = next(e.start for e in vg.layout.entries if (e.sensor, e.param) == (kind, "time_offset"))
     c[col] = 0.021  # a little off the 0.03 s truth, between two readings' cuts
-    rows = odo.rows(rot, pos, c)
+    rows = odo.rows(rot, pos, c, information=information)
     h = 1e-6
     cp, cm = c.copy(), c.copy()
     cp[col] += h

@@ -239,6 +239,12 @@ class Sensor(Protocol):
         """Return a function giving its whitened rows of intervals [lo, hi), or None."""
         ...
 
+    def information_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
+                           ) -> Callable[[int, int], IntervalRows] | None:
+        """Return its rows for the covariance (the solve's, unless a column of them is better
+        taken noise-free for the information than the exact derivative of the cost)."""
+        ...
+
     def row_error(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray) -> float:
         """Return ½·Σ e² of its numpy rows (0 for a sensor with C++ factors only)."""
         ...
@@ -286,6 +292,11 @@ class SensorBase:
                    ) -> Callable[[int, int], IntervalRows] | None:
         """Return None: no numpy rows."""
         return None
+
+    def information_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
+                           ) -> Callable[[int, int], IntervalRows] | None:
+        """Return the solve's rows: the same rows serve the covariance."""
+        return self.row_source(rot, pos, c)
 
     def row_error(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray) -> float:
         """Return 0: no numpy rows."""

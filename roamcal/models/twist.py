@@ -257,15 +257,19 @@ class TwistSensor(SensorBase):
         v, w, dv, dw = self.twist(cvec)
         return fx.preintegrate_twist(self.pieces_at(self.time_offset(cvec)), v, w, dv, dw)[0]
 
-    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray) -> fx.IntervalRows:
+    def rows(self, rot: np.ndarray, pos: np.ndarray, cvec: np.ndarray,
+             information: bool = False) -> fx.IntervalRows:
         """Return whitened [x, y, z, yaw] rows per covered interval (see ``fx.twist_rows``).
 
         The calibration Jacobian's columns follow the SPEC; the last, the time offset's,
-        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``) of the readings
-        smoothed over :data:`SHIFT_SMOOTH_S`: that column is the readings' rate of change, and
-        from raw readings the noise of their differences (0.02 m/s per 50 Hz sample: 1.4 m/s²)
-        outweighed the vehicle's own accelerations, so J'J counted the noise as information
-        and the offset's sigma came out about half its true error (errors in variables).
+        comes from moving the pieces (``fx.preintegrate_twist(shift=True)``). That column is
+        the readings' rate of change: from raw readings the noise of their differences (0.02
+        m/s per 50 Hz sample: 1.4 m/s²) outweighs the vehicle's own accelerations, so J'J
+        counted the noise as information and the offset's sigma came out about half its true
+        error (errors in variables). With ``information`` (rows for the covariance) it comes
+        from the readings smoothed over :data:`SHIFT_SMOOTH_S`; the solve keeps the exact
+        derivative of its cost (smoothed, its steps stalled near the minimum: a 10-minute
+        drive stopped 1.3 above the optimum after 20 rejected dampings).
         With an offset (linear pieces) the whitening follows it: each interval's variance
         Σcᵢ²σ² depends on where the keyframes cut the moved readings (``fx.linear_variance``),
         and a whitening
@@ -276,7 +280,7 @@ class TwistSensor(SensorBase):
         v, w, dv, dw = self.twist(cvec)
         pieces = self.pieces_at(self.time_offset(cvec))
         delta, jd = fx.preintegrate_twist(pieces, v, w, dv, dw, shift=True)
-        if self.slots[self.n_model()] is not None:
+        if information and self.slots[self.n_model()] is not None:
             vs, ws = smoothed(self.t_s, v), smoothed(self.t_s, w)
             jd[:, :, -1] = fx.preintegrate_twist(pieces, vs, ws, dv, dw, shift=True)[1][:, :, -1]
         jfull = np.zeros((len(delta), 3, self.n_calib))
@@ -298,6 +302,12 @@ class TwistSensor(SensorBase):
                    ) -> Callable[[int, int], fx.IntervalRows]:
         """Return a slicer of its rows (integrated once over the whole log)."""
         whole = self.rows(rot, pos, c)
+        return lambda lo, hi: slice_rows(whole, lo, hi)
+
+    def information_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray
+                           ) -> Callable[[int, int], fx.IntervalRows]:
+        """Return a slicer of its rows for the covariance (time-offset column smoothed)."""
+        whole = self.rows(rot, pos, c, information=True)
         return lambda lo, hi: slice_rows(whole, lo, hi)
 
     def row_error(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray) -> float:

@@ -94,8 +94,12 @@ def _unit(m: int) -> gtsam.noiseModel.Unit:
     return _UNIT[m]
 
 
-def row_factors(vg: VehicleGraph, values: gtsam.Values, lam: float) -> gtsam.GaussianFactorGraph:
+def row_factors(vg: VehicleGraph, values: gtsam.Values, lam: float, information: bool = False
+                ) -> gtsam.GaussianFactorGraph:
     """Linearise the sensors' numpy rows (plus the damping) as GaussianFactors, one per interval.
+
+    ``information``: the sensors' rows for the covariance (``information_source``), not the
+    solve's.
 
     Built in chunks of :data:`CHUNK` intervals: large fresh arrays cost page faults that
     dominated the 1-hour solve, small ones are reused from the heap.
@@ -105,7 +109,9 @@ def row_factors(vg: VehicleGraph, values: gtsam.Values, lam: float) -> gtsam.Gau
     rot, pos = poses_of(values)
     c = vg.cvec(values)
     out = gtsam.GaussianFactorGraph()
-    sources = [src for s in vg.sensors if (src := s.row_source(rot, pos, c)) is not None]
+    sources = [src for s in vg.sensors
+               if (src := (s.information_source if information else s.row_source)(rot, pos, c))
+               is not None]
     diag = 1.0 / np.asarray(vg.layout.prior_sigma) ** 2 if nc else np.zeros(0)
     for lo in range(0, n - 1, CHUNK):
         hi = min(n - 1, lo + CHUNK)
@@ -149,10 +155,11 @@ def row_factors(vg: VehicleGraph, values: gtsam.Values, lam: float) -> gtsam.Gau
 
 def linear_system(vg: VehicleGraph, values: gtsam.Values, lam: float = 0.0
                   ) -> gtsam.GaussianFactorGraph:
-    """Return the whole graph linearised at the values (damped when ``lam`` > 0)."""
+    """Return the whole graph linearised at the values for its covariance (damped when ``lam``
+    > 0), with the sensors' information rows."""
     g = gtsam.GaussianFactorGraph()
     g.push_back(vg.nonlinear.linearize(values))
-    g.push_back(row_factors(vg, values, lam))
+    g.push_back(row_factors(vg, values, lam, information=True))
     return g
 
 
