@@ -231,6 +231,11 @@ def physical_ranges(solution: Solution, config: Config | None
             continue
         if spec.physical is None:
             continue
+        if spec.physical.relative and p.name not in sc.params:
+            # a gain in the log's own unit with no configured value: its default (1) is a
+            # placeholder, not a prior, so a ratio to it says nothing (a config-less CSV drive
+            # with k_speed 0.058 m/s per raw unit failed here)
+            continue
         seen.append(p.key)
         initial = sc.param(p.name) if spec.physical.relative else None
         out.extend(_range_failures(p, spec.physical, initial, solution.params))

@@ -82,3 +82,5 @@ def test_csv_drive_without_config_converges_to_physical_values(tmp_path: Path) -
     assert np.linalg.norm(lever.value - np.asarray(truth["gnss"]["lever_arm"]["value"])) < 0.5
     gnss = sol.residuals["gnss"]
     assert gnss.downweighted < 0.1 * len(gnss.table)
+    # no config: k_speed's default 1 is a placeholder, so no ratio check fires against it
+    assert result.checks.status == "passed", [f.message for f in result.checks.failed]
