@@ -1,0 +1,190 @@
+"""IMU + wheel odometry without a position source: the start, the gauge and what is held.
+
+Without GNSS or poses nothing fixes where the vehicle is or which way it points, so the graph
+gets a prior on the first keyframe's position and heading (:func:`add_gauge_prior`): the
+trajectory is then dead-reckoned from there, its sigmas growing with time and distance. The
+keyframes are a regular grid over the IMU span (:func:`roamcal.vehicle.inputs.keyframe_times`
+with no fixes), the start (:func:`initial_guess`) integrates the gyro's yaw rate and the
+odometry's speed with the config's parameters.
+
+What the data support: the gyro shows the yaw-rate scale and the track width (against the
+wheel radii); the scale of the speed (``speed_scale``, ``k_speed``, the mean wheel radius)
+needs a position source, the accelerometer alone constrains it only weakly through its bias
+and the pitch. So without a position source those parameters are held at their configured
+values unless the user forces them (:data:`SPEED_SCALE_PARAMS`, :func:`hold_speed_scales`),
+each with that reason in the notes; a diff-drive's track width is then relative to the
+held radii.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from roamcal import geometry as geo
+from roamcal.config import Config
+from roamcal.errors import SolveError
+from roamcal.kinds import SensorKind
+from roamcal.models import SENSORS, standstill
+from roamcal.models.twist import TwistSensor
+
+if TYPE_CHECKING:
+    from roamcal.vehicle.initial import InitialGuess
+    from roamcal.vehicle.inputs import Inputs
+
+#: Per odometry kind, the parameters that scale the speed (unobservable without positions).
+SPEED_SCALE_PARAMS: dict[SensorKind, tuple[str, ...]] = {
+    SensorKind.ODOMETRY: ("speed_scale",),
+    SensorKind.ACKERMANN: ("k_speed",),
+    SensorKind.DIFF_DRIVE: ("wheel_radius_left", "wheel_radius_right"),
+}
+#: Gauge prior sigmas on the first keyframe: heading (rad), position (m); roll/pitch are free
+#: (gravity observes them).
+GAUGE_YAW_SIGMA = 1e-4
+GAUGE_POS_SIGMA = 1e-3
+GAUGE_TILT_SIGMA = 10.0
+#: Name under which the gauge prior's factor is kept in the graph's handles.
+GAUGE = "gauge"
+
+
+def has_position_source(config: Config) -> bool:
+    """Return True when the config has a GNSS or pose sensor."""
+    return any(c.kind in (SensorKind.GNSS, SensorKind.POSE) for c in config.sensors.values())
+
+
+def has_odometry(config: Config) -> bool:
+    """Return True when the config has an odometry-type sensor (ackermann, diff_drive, ...)."""
+    return any(issubclass(SENSORS[c.kind], TwistSensor) for c in config.sensors.values()
+               if c.kind in SENSORS)
+
+
+def hold_speed_scales(config: Config, forced: frozenset[str] = frozenset()
+                      ) -> tuple[Config, list[str]]:
+    """Return the config with every speed-scale parameter held, and a note per parameter.
+
+    ``forced`` names ``sensor.param`` keys the user wants estimated anyway (kept as they are).
+    """
+    sensors = dict(config.sensors)
+    notes = []
+    for name, sc in config.sensors.items():
+        held = [p for p in SPEED_SCALE_PARAMS.get(sc.kind, ())
+                if p in sc.estimate and f"{name}.{p}" not in forced]
+        if not held:
+            continue
+        sensors[name] = replace(sc, estimate=tuple(p for p in sc.estimate if p not in held))
+        for p in held:
+            notes.append(f"{name}.{p} is not observable without a position source (GNSS or "
+                         f"poses); held at {float(sc.param(p)):g}: the speed and distances are "
+                         f"as its configured value says" +
+                         (", and track_width is relative to it"
+                          if sc.kind == SensorKind.DIFF_DRIVE else ""))
+    return replace(config, sensors=sensors), notes
+
+
+def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
+    """Return the mean of samples x within ±half seconds of each centre."""
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    lo = np.searchsorted(t, centres - half)
+    hi = np.searchsorted(t, centres + half)
+    cnt = np.maximum(hi - lo, 1)[:, None]
+    return (c[hi] - c[lo]) / cnt
+
+
+def wheel_twists(inp: Inputs) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Return (times s, speed, yaw rate) of every odometer at its config parameters."""
+    out = []
+    for src in inp.twist:
+        cls = SENSORS[src.config.kind]
+        ok, z = cls.finite_readings(src.data)
+        th = np.array([float(src.config.param(p)) for p in cls.SPEC.param_names])
+        v, w = cls.MODEL(*z, *th[:cls.n_model()])[:2]
+        ts = (src.data.t_ns[ok] - inp.t0_ns).astype(np.float64) * 1e-9
+        out.append((ts - float(src.config.param("time_offset")), v, w))
+    return out
+
+
+def odometry_speed(inp: Inputs, t: np.ndarray) -> np.ndarray:
+    """Return the first odometer's forward speed at times t (config parameters, m/s)."""
+    for ts, v, _ in wheel_twists(inp):
+        if len(ts) > 2:
+            return np.interp(t, ts, v, left=0.0, right=0.0)
+    raise SolveError("no odometry readings to dead-reckon with: a log without GNSS or poses "
+                     "needs wheel odometry (or calibrates attitude-only)")
+
+
+def initial_states(inp: Inputs, gyro_bias: np.ndarray, accel_bias: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return keyframe rotations, positions and velocities dead-reckoned by gyro and wheels.
+
+    Heading: the integrated yaw rate of the gyro (0 at the first keyframe); roll/pitch: the
+    accelerometer's gravity direction less the motion's acceleration (from the wheel speed);
+    position: the wheel speed integrated along that attitude.
+    """
+    im = inp.imu
+    t_key = inp.t_key
+    n = len(t_key)
+    w_b = (im.gyro - gyro_bias) @ im.r_bs.T
+    f_b = (im.accel - accel_bias) @ im.r_bs.T
+    dts = np.diff(im.t_s, append=im.t_s[-1])
+    yaw_imu = np.cumsum(w_b[:, 2] * dts)
+    yaw = np.interp(t_key, im.t_s, yaw_imu)
+    yaw = yaw - yaw[0]
+    speed = odometry_speed(inp, t_key)
+    dt_med = float(np.median(np.diff(t_key)))
+    w = max(5, round(1.0 / dt_med) | 1)
+    along = savgol_filter(speed, w, 2, deriv=1, delta=dt_med, mode="interp") if n > w else \
+        np.gradient(speed, t_key)
+    fk = _box_mean(im.t_s, f_b, t_key, 0.5)
+    wz = _box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
+    gb = fk - np.column_stack([along, speed * wz, np.zeros(n)])
+    roll = np.arctan2(gb[:, 1], gb[:, 2])
+    pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))
+    rot = geo.rpy_to_matrix(np.column_stack([roll, pitch, yaw]))
+    vel = rot[:, :, 0] * speed[:, None]
+    pos = np.zeros((n, 3))
+    pos[1:] = np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(t_key)[:, None], axis=0)
+    return rot, pos, vel
+
+
+def add_gauge_prior(sink: object, rot0: np.ndarray, pos0: np.ndarray) -> None:
+    """Fix the unobservable gauge: the first keyframe's position and heading.
+
+    A Pose3 prior whose rotation sigmas are tight about the base's z axis only (roll and pitch
+    stay free for gravity); near level that is the heading.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    sig = np.array([GAUGE_TILT_SIGMA, GAUGE_TILT_SIGMA, GAUGE_YAW_SIGMA, GAUGE_POS_SIGMA,
+                    GAUGE_POS_SIGMA, GAUGE_POS_SIGMA])
+    sink.to(GAUGE, "prior").add(gtsam.PriorFactorPose3(
+        X(0), gtsam.Pose3(gtsam.Rot3(rot0), pos0), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+
+
+GAUGE_NOTE = ("no position source (GNSS or poses): the absolute position and heading are not "
+              "observable; the first keyframe's position (0, 0, 0) and heading (0) are fixed by "
+              "a prior, and the trajectory is dead-reckoned from there (its sigmas grow with "
+              "time and distance)")
+
+
+def start(inp: Inputs) -> InitialGuess:
+    """Return the initial guess of a log without position source (inputs mounting-checked).
+
+    Gyro bias from the still spans when it is estimated (as with fixes), accelerometer bias
+    from the config; states from :func:`initial_states`. The inputs carry the gauge note.
+    """
+    from roamcal.vehicle.initial import InitialGuess
+
+    im = inp.imu
+    gyro_bias, accel_bias = im.gyro_bias.copy(), im.accel_bias.copy()
+    if "gyro_bias" in im.estimate:
+        still = standstill.detect(im.t_s, im.gyro, im.accel, float(im.noise["gyro"]),
+                                  float(im.noise["accel"]), wheel_twists(inp))
+        if np.count_nonzero(still) > 10:
+            gyro_bias = im.gyro[still].mean(axis=0)
+    rot, pos, vel = initial_states(inp, gyro_bias, accel_bias)
+    inp = replace(inp, notes=(*inp.notes, GAUGE_NOTE))
+    return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias)
