@@ -140,6 +140,9 @@ def choose_pipeline(stream: MeasurementStream) -> str:
                              "needs an IMU (kind: imu) to link the poses")
         return "vehicle"
     if stream.of_kind(SensorKind.IMU):
+        if any(stream.of_kind(k) for k in (SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE,
+                                           SensorKind.ODOMETRY)):
+            return "vehicle"  # IMU + wheels, no position source: vehicle/dead_reckoning.py
         return "attitude-only"
     kinds = ", ".join(sorted({d.kind.value for d in stream.values()})) or "none"
     raise SolveError(f"nothing to calibrate: the log holds no IMU and no GNSS/pose (sensors: "

@@ -20,6 +20,7 @@ from roamcal.attitude.gyro import add_gyro_factors, preintegrate
 from roamcal.attitude.initial import MagInit
 from roamcal.attitude.prepare import ImuInputs, Inputs, MagInputs
 from roamcal.models import magnetometer as mag
+from roamcal.models import standstill
 from roamcal.units import G0
 
 
@@ -115,6 +116,9 @@ def add_imu_factors(graph: gtsam.NonlinearFactorGraph, imu: ImuInputs, nominal: 
     if estimate_scale:
         graph.add(gtsam.PriorFactorVector(S(0), np.ones(3), gtsam.noiseModel.Diagonal.Sigmas(
             imu.scale_prior)))
+    still = standstill.detect(imu.t, imu.gyro, imu.accel, imu.sigma_gyro, imu.sigma_accel)
+    standstill.add_zaru_rot3(graph, [R(k) for k in range(imu.n_kf)], imu.t_kf,
+                             standstill.still_intervals(imu.t, still, imu.t_kf))  # ZARU
     up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
     for k in range(imu.n_kf):
         noise = gtsam.noiseModel.Robust.Create(

@@ -39,9 +39,11 @@ IMU_NOISE_FACTOR = 4.0
 #: Floors of the IMU test, so an under-stated config noise does not hide every stop.
 GYRO_STD_FLOOR = 2e-3  # rad/s
 ACCEL_STD_FLOOR = 2e-2  # m/s^2
+#: A window whose mean gyro exceeds this on an axis turns (a slow steady turn), rad/s.
+MAX_STILL_RATE = 0.05
 #: Looser IMU test when the wheels already say still (engine idle, a person stepping in).
 WHEEL_IMU_FACTOR = 5.0
-#: Wheel test: |speed| and |yaw rate| of every odometer below these over the window.
+#: Wheel test: every odometer's mean |speed| and |yaw rate| over the window below these.
 WHEEL_SPEED_MPS = 0.01
 WHEEL_RATE_RADPS = 0.01
 #: Constraint sigmas: residual velocity (m/s) and angular rate (rad/s) of a standing vehicle.
@@ -50,15 +52,15 @@ ZARU_SIGMA_RADPS = 5e-4
 NAME = "standstill"
 
 
-def _window_std(t: np.ndarray, x: np.ndarray, half: float) -> np.ndarray:
-    """Return each sample's standard deviation of x over ±half seconds, per column (n, d)."""
+def _window_stats(t: np.ndarray, x: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return each sample's standard deviation and mean of x over ±half seconds (n, d) each."""
     c1 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
     c2 = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
     lo = np.searchsorted(t, t - half)
     hi = np.searchsorted(t, t + half, side="right")
     n = np.maximum(hi - lo, 1)[:, None]
     m = (c1[hi] - c1[lo]) / n
-    return np.sqrt(np.maximum((c2[hi] - c2[lo]) / n - m * m, 0.0))
+    return np.sqrt(np.maximum((c2[hi] - c2[lo]) / n - m * m, 0.0)), m
 
 
 def imu_quiet(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gyro_density: float,
@@ -70,8 +72,10 @@ def imu_quiet(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gyro_density: 
     g_lim = max(factor * gyro_density * np.sqrt(rate), GYRO_STD_FLOOR)
     a_lim = max(factor * accel_density * np.sqrt(rate), ACCEL_STD_FLOOR)
     half = 0.5 * WINDOW_S
-    return ((_window_std(t, gyro, half) < g_lim).all(axis=1)
-            & (_window_std(t, accel, half) < a_lim).all(axis=1))
+    g_std, g_mean = _window_stats(t, gyro, half)
+    a_std, _ = _window_stats(t, accel, half)
+    return ((g_std < g_lim).all(axis=1) & (a_std < a_lim).all(axis=1)
+            & (np.abs(g_mean) < MAX_STILL_RATE).all(axis=1))
 
 
 def wheels_still(t: np.ndarray, wheels: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -89,11 +93,18 @@ def wheels_still(t: np.ndarray, wheels: Sequence[tuple[np.ndarray, np.ndarray, n
         tw, v, w = tw[ok], v[ok], w[ok]
         if len(tw) < 2:
             return None
-        moving = ((np.abs(v) > WHEEL_SPEED_MPS) | (np.abs(w) > WHEEL_RATE_RADPS)).astype(float)
-        c = np.concatenate([[0.0], np.cumsum(moving)])
+        # encoder noise at rest (a simulated one's) may flicker: a window mean near 0 and no
+        # reading above five times the limit
+        big = ((np.abs(v) > 5 * WHEEL_SPEED_MPS) | (np.abs(w) > 5 * WHEEL_RATE_RADPS))
+        c = np.concatenate([[0.0], np.cumsum(big)])
+        cv = np.concatenate([[0.0], np.cumsum(v)])
+        cw = np.concatenate([[0.0], np.cumsum(w)])
         lo = np.searchsorted(tw, t - half)
         hi = np.searchsorted(tw, t + half, side="right")
-        out &= (hi > lo) & (c[hi] - c[lo] == 0)
+        cnt = np.maximum(hi - lo, 1)
+        out &= ((hi > lo) & (c[hi] - c[lo] == 0)
+                & (np.abs(cv[hi] - cv[lo]) / cnt < WHEEL_SPEED_MPS)
+                & (np.abs(cw[hi] - cw[lo]) / cnt < WHEEL_RATE_RADPS))
     return out
 
 

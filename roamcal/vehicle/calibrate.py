@@ -62,6 +62,10 @@ def calibrate(stream: MeasurementStream, config: Config,
         notes.append(note)
     step("marginals", 0.0)
     sol = assemble(vg, res, Reporting(METHOD), started=tic, notes=notes)
+    if not vg.inputs.gnss and not vg.inputs.poses and vg.inputs.imu is not None:
+        from roamcal.vehicle import dead_reckoning  # what IMU + wheels alone support
+
+        sol = dead_reckoning.review(sol, config, lambda c: calibrate(stream, c, progress))
     step("done", 1.0)
     return sol
 

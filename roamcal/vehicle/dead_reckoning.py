@@ -18,6 +18,7 @@ held radii.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
@@ -32,6 +33,7 @@ from roamcal.models import SENSORS, standstill
 from roamcal.models.twist import TwistSensor
 
 if TYPE_CHECKING:
+    from roamcal.solution import Solution
     from roamcal.vehicle.initial import InitialGuess
     from roamcal.vehicle.inputs import Inputs
 
@@ -61,27 +63,62 @@ def has_odometry(config: Config) -> bool:
                if c.kind in SENSORS)
 
 
-def hold_speed_scales(config: Config, forced: frozenset[str] = frozenset()
-                      ) -> tuple[Config, list[str]]:
-    """Return the config with every speed-scale parameter held, and a note per parameter.
+def hold_speed_scales(config: Config, keys: frozenset[str] | None = None
+                      ) -> tuple[Config, dict[str, str]]:
+    """Return the config with speed-scale parameters held, and the reason per ``sensor.param``.
 
-    ``forced`` names ``sensor.param`` keys the user wants estimated anyway (kept as they are).
+    ``keys``: only these ``sensor.param`` (None: every estimated speed-scale parameter).
     """
     sensors = dict(config.sensors)
-    notes = []
+    notes = {}
     for name, sc in config.sensors.items():
         held = [p for p in SPEED_SCALE_PARAMS.get(sc.kind, ())
-                if p in sc.estimate and f"{name}.{p}" not in forced]
+                if p in sc.estimate and (keys is None or f"{name}.{p}" in keys)]
         if not held:
             continue
         sensors[name] = replace(sc, estimate=tuple(p for p in sc.estimate if p not in held))
         for p in held:
-            notes.append(f"{name}.{p} is not observable without a position source (GNSS or "
-                         f"poses); held at {float(sc.param(p)):g}: the speed and distances are "
+            notes[f"{name}.{p}"] = (
+                f"{name}.{p} is not observable without a position source (GNSS or "
+                f"poses); held at {float(sc.param(p)):g}: the speed and distances are "
                          f"as its configured value says" +
                          (", and track_width is relative to it"
                           if sc.kind == SensorKind.DIFF_DRIVE else ""))
     return replace(config, sensors=sensors), notes
+
+
+#: A speed-scale parameter is held when its posterior sigma is not below this share of its
+#: prior (the vehicle graph's observability test, roamcal.vehicle.extract).
+OBSERVABLE_RATIO = 0.5
+
+
+def review(sol: Solution, config: Config, resolve: Callable[[Config], Solution]) -> Solution:
+    """Decide from the solve what the data support about the speed scale; return the solution.
+
+    A speed-scale parameter the solve left unobservable (posterior sigma not below half its
+    prior) is held at its configured value and the log solved again (``resolve``), the reason
+    in the notes and on the parameter. One it did observe stays estimated, with a note that it
+    rests on the accelerometer and the stops alone (an accelerometer scale error, which the
+    graph does not model, passes into it one to one).
+    """
+    cands = [p for p in sol.params if p.estimated and p.name in
+             SPEED_SCALE_PARAMS.get(config.sensors[p.sensor].kind, ())]
+    weak = frozenset(p.key for p in cands if p.observable is False)
+    if weak:
+        held_cfg, reasons = hold_speed_scales(config, weak)
+        sol = resolve(held_cfg)
+        for p in sol.params:
+            if p.key in reasons:
+                p.note = (p.note + "; " if p.note else "") + reasons[p.key]
+        sol.notes[:0] = list(reasons.values())
+        return sol
+    for p in cands:
+        rel = float(np.max(np.asarray(p.sigma) / np.abs(np.asarray(p.value))))
+        sol.notes.append(
+            f"{p.key} estimated without a position source, from the accelerometer and the stops "
+            f"alone: sigma {rel:.2%} of its value; an accelerometer scale error (not modelled) "
+            f"passes into it one to one, so check it against a measured distance")
+    return sol
 
 
 def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:

@@ -22,11 +22,13 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from roamcal.errors import SolveError
-from roamcal.models import SENSORS
+from roamcal.models import SENSORS, standstill
 from roamcal.models.gnss import GnssSensor
 from roamcal.models.imu import ImuSensor
 from roamcal.models.sensor import CalibLayout, FactorSink, Frame, GraphState, Sensor
+from roamcal.models.twist import TwistSensor
 from roamcal.stream import SensorKind
+from roamcal.vehicle.dead_reckoning import add_gauge_prior
 from roamcal.vehicle.inputs import Inputs
 
 C_KEY = gtsam.Symbol("c", 0).key()
@@ -180,6 +182,10 @@ def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
                    if s.config.kind == SensorKind.MAGNETOMETER
                    else SENSORS[s.config.kind].create(s.data, s.config, frame)
                    for s in inp.readings)
+    still = standstill.for_vehicle(inp.imu, [s for s in sensors if isinstance(s, TwistSensor)],
+                                   inp.t_key)
+    if still is not None:
+        sensors.append(still)
     sensors.sort(key=lambda s: s.GROUP)
     return frame, imu, sensors
 
@@ -197,6 +203,8 @@ def build(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray, *,
     sink = FactorSink(g)
     for s in sensors:
         s.add_factors(sink, values)
+    if not inp.gnss and not inp.poses:
+        add_gauge_prior(sink, rot[0], pos[0])
     layout = CalibLayout()
     for s in sensors:
         for param, value, sigma in s.calibration():

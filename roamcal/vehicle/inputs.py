@@ -21,6 +21,7 @@ from roamcal.models.pose import PoseInput
 from roamcal.models.spec import TIME_OFFSET
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
+from roamcal.vehicle.dead_reckoning import has_odometry
 
 #: Kinds prepared here into their own input records (the motion model and the position sources
 #: that place the keyframes); a sensor of any other kind is built from its readings by its class.
@@ -116,7 +117,8 @@ def _check_sources(config: Config) -> str:
     """Return the IMU's name after checking the config has one IMU and a position source."""
     cfgs = config.sensors
     imus = [n for n, c in cfgs.items() if c.kind == SensorKind.IMU]
-    if not any(c.kind in (SensorKind.GNSS, SensorKind.POSE) for c in cfgs.values()):
+    if not any(c.kind in (SensorKind.GNSS, SensorKind.POSE) for c in cfgs.values()) \
+            and not (imus and has_odometry(config)):  # IMU + wheels: dead_reckoning.py
         raise SolveError("the config has no GNSS or pose sensor: the vehicle graph needs a "
                          "position source (an IMU+magnetometer log calibrates attitude-only)")
     if not imus:
