@@ -174,7 +174,8 @@ def initial_guess(inp: Inputs, *, align: bool = False) -> InitialGuess:
         raise SolveError(
             f"the vehicle barely moves in this log (position spread {np.hypot(*span):.1f} m, "
             f"{np.count_nonzero(moving)} keyframes above {MOVING_MPS} m/s): calibration needs "
-            f"driving with turns; for a hand-held IMU use the attitude-only mode")
+            f"driving with turns; for a hand-held IMU (not carried by a moving vehicle) leave "
+            f"the GNSS out of the config to calibrate it attitude-only")
     # still start: gyro bias guess
     gyro_bias, accel_bias = im.gyro_bias.copy(), im.accel_bias.copy()
     if "gyro_bias" in im.estimate:
