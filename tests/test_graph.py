@@ -42,8 +42,10 @@ def test_graph_has_one_imu_factor_per_interval_and_one_gps_factor_per_fix(short)
     inp = vg.inputs
     n = vg.n_keyframes
     n_fix = len(inp.gnss[0].t_s)
-    # IMU factors + bias prior + GPS factors + lever prior + calibration prior
-    assert vg.nonlinear.size() == (n - 1) + 1 + n_fix + 1 + 1
+    # IMU factors + bias prior + GPS factors + lever prior + calibration prior + standstill
+    still = sum(len(v) for v in vg.handles.get("standstill", {}).values())
+    assert still > 0  # the standing start: ZUPT/ZARU
+    assert vg.nonlinear.size() == (n - 1) + 1 + n_fix + 1 + 1 + still
     kidx = vg.gnss[0].kidx
     assert np.allclose(inp.t_key[kidx], inp.gnss[0].t_s, atol=2e-3)
     names = {f"{e.sensor}.{e.param}" for e in vg.layout.entries}
@@ -154,7 +156,8 @@ def test_factor_handles_name_each_sensors_own_factors(short) -> None:
     vg = _graph(short)
     kinds = {"preintegration": gtsam.CombinedImuFactor, "bias_prior": gtsam.PriorFactorConstantBias,
              "fixes": gtsam.GPSFactorArmCalib, "lever_prior": gtsam.PriorFactorPoint3,
-             "prior": gtsam.PriorFactorVector}
+             "prior": gtsam.PriorFactorVector, "zupt": gtsam.PriorFactorVector,
+             "zaru": gtsam.BetweenFactorPose3}
     seen: list[int] = []
     for sensor, roles in vg.handles.items():
         for role, idx in roles.items():

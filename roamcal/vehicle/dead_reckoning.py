@@ -225,3 +225,14 @@ def start(inp: Inputs) -> InitialGuess:
     rot, pos, vel = initial_states(inp, gyro_bias, accel_bias)
     inp = replace(inp, notes=(*inp.notes, GAUGE_NOTE))
     return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias)
+
+
+def wheel_span(readings: tuple[object, ...], t0_ns: int, t_lo: float, t_hi: float
+               ) -> tuple[float, float]:
+    """Return [t_lo, t_hi] cut to the span every odometer covers (keyframes of a log without
+    position source: an IMU-only tail past the last wheel reading leaves the graph singular)."""
+    for r in readings:
+        if issubclass(SENSORS[r.config.kind], TwistSensor):  # type: ignore[attr-defined]
+            t = (np.asarray(r.data.t_ns) - t0_ns).astype(np.float64) * 1e-9  # type: ignore[attr-defined]
+            t_lo, t_hi = max(t_lo, float(t[0])), min(t_hi, float(t[-1]))
+    return t_lo, t_hi

@@ -21,7 +21,7 @@ from roamcal.models.pose import PoseInput
 from roamcal.models.spec import TIME_OFFSET
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import MeasurementStream, SensorData, SensorKind
-from roamcal.vehicle.dead_reckoning import has_odometry
+from roamcal.vehicle.dead_reckoning import has_odometry, wheel_span
 
 #: Kinds prepared here into their own input records (the motion model and the position sources
 #: that place the keyframes); a sensor of any other kind is built from its readings by its class.
@@ -177,7 +177,10 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     notes.extend(note for _, note in started if note)
     fix_t = [g.t_s for g in gnss_in]
     fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
-    t_key = keyframe_times(fix_t, float(t_imu[0]), float(t_imu[-1]), config.keyframe_rate)
+    t_lo, t_hi = float(t_imu[0]), float(t_imu[-1])
+    if not fix_t:  # IMU + wheels only: keyframes where the wheels are
+        t_lo, t_hi = wheel_span(readings, t0, t_lo, t_hi)
+    t_key = keyframe_times(fix_t, t_lo, t_hi, config.keyframe_rate)
     return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, readings, tuple(notes))
 
 
