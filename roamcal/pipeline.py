@@ -132,12 +132,28 @@ def config_from_stream(stream: MeasurementStream) -> Config:
     return parse_config(doc, "<auto: sensors mapped by message type>")
 
 
+ODOMETRY_KINDS = (SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE, SensorKind.ODOMETRY)
+
+
+def motion_model(stream: MeasurementStream) -> str | None:
+    """Return what links the vehicle graph's keyframes: 'imu', 'odometry' (no IMU), or None."""
+    if stream.of_kind(SensorKind.IMU):
+        return "imu"
+    if any(stream.of_kind(k) for k in ODOMETRY_KINDS):
+        return "odometry"
+    return None
+
+
 def choose_pipeline(stream: MeasurementStream) -> str:
-    """Return 'vehicle' for a log with GNSS or poses, 'attitude-only' for IMU without them."""
+    """Return 'vehicle' for a log with GNSS or poses, 'attitude-only' for IMU without them.
+
+    The vehicle graph's keyframes are linked by the IMU, or without one by the wheel odometry.
+    """
     if stream.of_kind(SensorKind.GNSS) or stream.of_kind(SensorKind.POSE):
-        if not stream.of_kind(SensorKind.IMU):
-            raise SolveError("the log has a position source but no IMU; roamcal's vehicle graph "
-                             "needs an IMU (kind: imu) to link the poses")
+        if motion_model(stream) is None:
+            raise SolveError("the log has a position source but neither an IMU nor wheel "
+                             "odometry; roamcal's vehicle graph needs one of them (kind: imu, "
+                             "or ackermann, diff_drive, odometry) to link the poses")
         return "vehicle"
     if stream.of_kind(SensorKind.IMU):
         if any(stream.of_kind(k) for k in (SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE,
@@ -195,7 +211,13 @@ def check(stream: MeasurementStream, config: Config) -> Readiness:
             from roamcal.vehicle.initial import start
             from roamcal.vehicle.inputs import prepare
 
-            notes.extend(start(prepare(stream, config)).inputs.notes)
+            inp = prepare(stream, config)
+            if inp.imu is None:
+                from roamcal.vehicle.odometry_start import start as odometry_start
+
+                notes.extend(odometry_start(inp).inputs.notes)
+            else:
+                notes.extend(start(inp).inputs.notes)
         else:
             from roamcal.attitude import check_inputs
             from roamcal.checks import position_source

@@ -166,6 +166,17 @@ class SimOptions:
     speed_noise: float = 0.02  # m/s per sample (of v, before dividing by k_speed)
     steer_noise: float = 0.002  # rad per sample (of the steering angle)
     wheel_rate_noise: float = 0.02  # rad/s per sample
+    # an absolute pose source (a localisation such as amcl, mocap or SLAM output), written as
+    # geometry_msgs/PoseWithCovarianceStamped on /amcl_pose with its covariance; 0 Hz: none
+    pose_rate_hz: float = 0.0
+    pose_sigma_m: float = 0.05  # per axis
+    pose_sigma_rad: float = 0.02  # per axis (roll, pitch, yaw)
+    pose_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # its frame in the base frame
+    pose_yaw_rad: float = 0.0  # its frame's yaw in the base frame
+    # sensors left out of the log (and the config): any of "imu", "gnss", "mag", "wheels"
+    # (e.g. a differential-drive robot with odometry and poses: diff_drive=True,
+    # pose_rate_hz=5, leave_out=("imu", "gnss", "mag", "wheels"))
+    leave_out: tuple[str, ...] = ()
 
     @property
     def mag_rpy(self) -> tuple[float, float, float]:
@@ -181,6 +192,12 @@ class SimOptions:
             raise SimError(f"--gnss-sigma must be >= 0 m, got {self.gnss_sigma_m:g}")
         for name in ("imu", "gnss", "mag", "wheels", "diff"):
             _period_ms(getattr(self, f"{name}_rate_hz"), name)
+        if self.pose_rate_hz:
+            _period_ms(self.pose_rate_hz, "pose")
+        bad = [n for n in self.leave_out if n not in ("imu", "gnss", "mag", "wheels")]
+        if bad:
+            raise SimError(f"leave_out: {', '.join(map(repr, bad))} is not a sensor that can be "
+                           f"left out (imu, gnss, mag, wheels)")
         if self.imu_rate_hz % self.truth_rate_hz > 1e-9:
             raise SimError(f"truth rate {self.truth_rate_hz:g} Hz must divide the IMU rate "
                            f"{self.imu_rate_hz:g} Hz")
@@ -402,14 +419,15 @@ def _stamps(path: _Path, idx: np.ndarray, lag_s: float = 0.0) -> np.ndarray:
 # ---------------------------------------------------------------- sensors
 
 
-_OFFSETS_MS = {"imu": 0, "mag": 3, "wheels": 5, "diff": 7, "gnss": 37}
+_OFFSETS_MS = {"imu": 0, "mag": 3, "wheels": 5, "diff": 7, "gnss": 37, "pose": 11}
 _TOPICS = {"imu": "/imu/data", "gnss": "/gnss/fix", "mag": "/imu/mag",
-           "wheels": "/quadrivio/odometry", "diff": "/joint_states"}
+           "wheels": "/quadrivio/odometry", "diff": "/joint_states", "pose": "/amcl_pose"}
 _MSGTYPES = {"imu": "sensor_msgs/msg/Imu", "gnss": "sensor_msgs/msg/NavSatFix",
              "mag": "sensor_msgs/msg/MagneticField", "wheels": QUAD_ODOMETRY,
-             "diff": "sensor_msgs/msg/JointState"}
+             "diff": "sensor_msgs/msg/JointState",
+             "pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 FRAME_IDS = {"imu": "imu_link", "gnss": "gnss_link", "mag": "imu_link", "wheels": "base_link",
-             "diff": "base_link"}
+             "diff": "base_link", "pose": "map"}
 BASE_FRAME = "base_link"
 
 
@@ -572,6 +590,27 @@ def _diff(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData
     return SensorData("diff", SensorKind.DIFF_DRIVE, table, _source("diff"))
 
 
+def _pose(path: _Path, rng: np.random.Generator, opts: SimOptions) -> SensorData:
+    """Simulate an absolute pose source: the pose of its frame (at ``pose_position``, turned
+    by ``pose_yaw_rad`` in the base frame) in the world, with noise and its covariance."""
+    idx = _sample_idx(path, opts.pose_rate_hz, _OFFSETS_MS["pose"], "pose")
+    kin = _kinematics(path, idx)
+    n = len(idx)
+    sp = 0.0 if opts.noiseless else opts.pose_sigma_m
+    sr = 0.0 if opts.noiseless else opts.pose_sigma_rad
+    r_bs = geo.rpy_to_matrix(np.array([0.0, 0.0, opts.pose_yaw_rad]))
+    pos = kin.pos + np.einsum("nij,j->ni", kin.rot, np.asarray(opts.pose_position, float))
+    pos = pos + rng.standard_normal((n, 3)) * sp
+    rot = kin.rot @ r_bs @ geo.so3_exp(rng.standard_normal((n, 3)) * sr)
+    q = geo.matrix_to_quat(rot)
+    vp, vr = max(opts.pose_sigma_m, 1e-3) ** 2, max(opts.pose_sigma_rad, 1e-4) ** 2
+    table = pd.DataFrame({"t_ns": _stamps(path, idx), "x": pos[:, 0], "y": pos[:, 1],
+                          "z": pos[:, 2], "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2],
+                          "qz": q[:, 3], "var_x": vp, "var_y": vp, "var_z": vp,
+                          "var_roll": vr, "var_pitch": vr, "var_yaw": vr})
+    return SensorData("pose", SensorKind.POSE, table, _source("pose"))
+
+
 # ---------------------------------------------------------------- truth and config
 
 
@@ -615,6 +654,11 @@ def _truth_params(opts: SimOptions, bg_mean: np.ndarray, ba_mean: np.ndarray
                    "steer_offset": (opts.steer_offset, "rad"),
                    "wheelbase": (opts.wheelbase, "m"), "time_offset": (opts.wheel_lag_s, "s")},
     }
+    for name in opts.leave_out:
+        out.pop(name, None)
+    if opts.pose_rate_hz:
+        out["pose"] = {"lever_arm": (opts.pose_position, "m"),
+                       "yaw_offset": (opts.pose_yaw_rad, "rad")}
     if opts.diff_drive:
         out["diff"] = {"wheel_radius_left": (opts.wheel_radius_left, "m"),
                        "wheel_radius_right": (opts.wheel_radius_right, "m"),
@@ -655,7 +699,7 @@ def _round(arr: np.ndarray) -> Any:
 
 
 _KINDS = {"imu": SensorKind.IMU, "gnss": SensorKind.GNSS, "mag": SensorKind.MAGNETOMETER,
-          "wheels": SensorKind.ACKERMANN, "diff": SensorKind.DIFF_DRIVE}
+          "wheels": SensorKind.ACKERMANN, "diff": SensorKind.DIFF_DRIVE, "pose": SensorKind.POSE}
 #: Parameters the config gives their true value and holds fixed (the usual ones are estimated).
 _KNOWN = {"mag": ("field",)}
 #: The stamp lag option of each sensor that has one (time_offset: estimated when non-zero).
@@ -679,6 +723,8 @@ def _noise(opts: SimOptions) -> dict[str, dict[str, float]]:
         "diff": {"speed": round(max(r_mean * opts.wheel_rate_noise, 1e-3), 6),
                  "yaw_rate": round(max(2 * r_mean * opts.wheel_rate_noise / opts.track_width,
                                        1e-3), 6)},
+        "pose": {"position": round(max(opts.pose_sigma_m, 1e-3), 6),
+                 "rotation": round(max(opts.pose_sigma_rad, 1e-4), 6)},
     }
 
 
@@ -707,6 +753,8 @@ def build_config(opts: SimOptions, params: dict[str, dict[str, tuple[Any, str]]]
             entry["position"] = init["lever_arm"]
         elif name == "mag":
             entry["rotation_rpy"] = list(opts.mag_rpy)
+        elif name == "pose":
+            entry["position"] = list(opts.pose_position)
         entry["noise"] = noise[name]
         entry["params"] = {**init, **fixed}
         entry["estimate"] = list(estimate)
@@ -724,12 +772,18 @@ def simulate(opts: SimOptions) -> SimResult:
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(opts.seed).spawn(5)]
     imu, kin, t_ns, bg, ba = _imu(path, rngs[0], opts)
     stream = MeasurementStream()
-    stream.add(imu)
-    stream.add(_gnss(path, rngs[1], opts))
-    stream.add(_mag(path, rngs[2], opts))
-    stream.add(_wheels(path, rngs[3], opts))
+    made = {"imu": lambda: imu, "gnss": lambda: _gnss(path, rngs[1], opts),
+            "mag": lambda: _mag(path, rngs[2], opts),
+            "wheels": lambda: _wheels(path, rngs[3], opts)}
+    for name, make in made.items():
+        data = make()  # every generator runs, so leaving a sensor out keeps the others' noise
+        if name not in opts.leave_out:
+            stream.add(data)
     if opts.diff_drive:
         stream.add(_diff(path, rngs[4], opts))
+    if opts.pose_rate_hz:
+        pose_rng = np.random.default_rng(np.random.SeedSequence(opts.seed).spawn(6)[5])
+        stream.add(_pose(path, pose_rng, opts))
     step = round(opts.imu_rate_hz / opts.truth_rate_hz)
     truth = _truth_table(kin, t_ns, bg, ba, step)
     params = _truth_params(opts, bg.mean(axis=0), ba.mean(axis=0))

@@ -37,6 +37,7 @@ class SensorConfig:
     robust: str = "none"  # none | huber | cauchy
     delimiter: str | None = None  # CSV: "," or "whitespace"; None = sniff
     msgtype: str | None = None  # expected message type of the topic, if the user names one
+    planar: bool = False  # pose sources: only x, y and yaw of each pose are used
 
     def param(self, name: str) -> Any:
         """Return a parameter's initial value (config ``params:`` or the kind's default)."""
@@ -117,6 +118,8 @@ class Config:
             entry["estimate"] = list(s.estimate)
             entry["stamp"] = s.stamp
             entry["robust"] = s.robust
+            if s.planar:
+                entry["planar"] = True
             out["sensors"][name] = entry
         return out
 

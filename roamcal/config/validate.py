@@ -27,7 +27,7 @@ from roamcal.units import UNIT_TABLES
 TOP_KEYS = ("datum", "keyframe_rate", "sensors", "solver")
 SENSOR_KEYS = (
     "kind", "topic", "file", "columns", "units", "fields", "position", "rotation_rpy",
-    "noise", "params", "estimate", "stamp", "robust", "delimiter", "msgtype",
+    "noise", "params", "estimate", "stamp", "robust", "delimiter", "msgtype", "planar",
 )
 SOLVER_KEYS = ("max_iterations", "relative_tolerance", "verbose")
 ROBUST_KERNELS = ("none", "huber", "cauchy")
@@ -207,8 +207,12 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
                 if "rotation_rpy" in s else (0.0, 0.0, 0.0))
     if kind == SensorKind.IMU and "rotation_rpy" not in params:
         params["rotation_rpy"] = list(rotation)
-    if kind == SensorKind.GNSS and "lever_arm" not in params:
+    if kind in (SensorKind.GNSS, SensorKind.POSE) and "lever_arm" not in params:
         params["lever_arm"] = list(position)
+    planar = s.get("planar", False)
+    if not isinstance(planar, bool) or (planar and kind != SensorKind.POSE):
+        raise c.fail(f"{key}.planar", "expected true or false, on a sensor of kind: pose "
+                     "(true: use only x, y and yaw of its poses, for planar SLAM/amcl output)")
 
     stamp = s.get("stamp", "header")
     if stamp not in ("header", "log"):
@@ -227,6 +231,7 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
         name=name, kind=kind, topic=topic, file=file, columns=columns, units=units, fields=fields,
         position=position, rotation_rpy=rotation, noise=noise_f, params=params,
         estimate=estimate, stamp=stamp, robust=robust, delimiter=delimiter, msgtype=msgtype,
+        planar=planar,
     )
 
 

@@ -36,9 +36,15 @@ def initial_graph(stream: MeasurementStream, config: Config, step: Progress, *,
     guess's inputs still say it is).
     """
     step("prepare", 0.0)
-    guess = start(prepare(stream, config))
+    inp = prepare(stream, config)
+    if inp.imu is None:  # the odometry links the keyframes
+        from roamcal.vehicle.odometry_start import start as odometry_start
+
+        guess = odometry_start(inp)
+    else:
+        guess = start(inp)
     step("build", 0.0)
-    inp = held(guess.inputs) if hold_mounting else guess.inputs
+    inp = held(guess.inputs) if hold_mounting and inp.imu is not None else guess.inputs
     vg = build(inp, guess.rot, guess.pos, guess.vel, gyro_bias=guess.gyro_bias,
                accel_bias=guess.accel_bias)
     return vg, guess
@@ -57,7 +63,7 @@ def calibrate(stream: MeasurementStream, config: Config,
     res = solve_in_stages(vg, config.solver.max_iterations, config.solver.relative_tolerance,
                           step, verbose=config.solver.verbose)
     notes = []
-    if "rotation_rpy" in guess.inputs.imu.estimate:
+    if guess.inputs.imu is not None and "rotation_rpy" in guess.inputs.imu.estimate:
         vg, res, note = release(vg, res, step)
         notes.append(note)
     step("marginals", 0.0)

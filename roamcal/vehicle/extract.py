@@ -198,7 +198,7 @@ def trajectory_table(vg: VehicleGraph, values: gtsam.Values,
     degenerate.
     """
     rot, pos = poses_of(values)
-    vel = gtsam.utilities.extractVectors(values, "v")
+    vel = vg.velocities(values)
     sig = None
     if linear is not None and vg.n_keyframes <= MAX_SIGMA_KEYFRAMES:
         try:
@@ -222,7 +222,7 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
     mid = n // 2
     try:
         _, rem = linear.eliminatePartialMultifrontal(
-            gtsam.Ordering(block_ordering(n, skip=mid)))
+            gtsam.Ordering(block_ordering(n, skip=mid, imu=vg.has_imu)))
     except RuntimeError as e:
         raise vg.explain(e) from None
     keys, labels = [], []
@@ -239,9 +239,12 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
     if mkey is not None:
         keys.append(mkey)
         labels.extend(f"{im}.rotation_rpy[{i}]" for i in range(3))
-    keys.append(B(mid))
-    labels.extend(f"{im}.accel_bias[{i}]" for i in range(3))
-    labels.extend(f"{im}.gyro_bias[{i}]" for i in range(3))
+    if vg.has_imu:
+        keys.append(B(mid))
+        labels.extend(f"{im}.accel_bias[{i}]" for i in range(3))
+        labels.extend(f"{im}.gyro_bias[{i}]" for i in range(3))
+    if not keys:  # nothing estimated outside the trajectory
+        return Marginals(), labels, np.zeros((0, 0))
     aug = rem.augmentedHessian(gtsam.Ordering(keys))
     info = aug[:-1, :-1]
     scale = 1.0 / np.sqrt(np.maximum(np.diag(info), 1e-300))
@@ -260,7 +263,8 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
         lever[name] = joint[off:off + 3, off:off + 3]
         off += 3
     calib = joint[off:off + vg.layout.dim, off:off + vg.layout.dim] if vg.layout.dim else None
-    return Marginals(joint[-6:, -6:], lever, calib, mounting), labels, joint
+    bias = joint[-6:, -6:] if vg.has_imu else None
+    return Marginals(bias, lever, calib, mounting), labels, joint
 
 
 def param_estimates(vg: VehicleGraph, state: GraphState, marginals: Marginals

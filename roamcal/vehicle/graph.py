@@ -25,6 +25,7 @@ from roamcal.errors import SolveError
 from roamcal.models import SENSORS, standstill
 from roamcal.models.gnss import GnssSensor
 from roamcal.models.imu import ImuSensor
+from roamcal.models.planar import PlanarMotion, finite_velocity
 from roamcal.models.sensor import CalibLayout, FactorSink, Frame, GraphState, Sensor
 from roamcal.models.twist import TwistSensor
 from roamcal.stream import SensorKind
@@ -51,7 +52,7 @@ class VehicleGraph:
     nonlinear: gtsam.NonlinearFactorGraph
     values: gtsam.Values
     layout: CalibLayout
-    imu: ImuSensor
+    imu: ImuSensor | PlanarMotion  # the motion model: PlanarMotion in a log without IMU
     sensors: list[Sensor]  # graph order: IMU, GNSS, pose, odometry, magnetometers
     handles: dict[str, dict[str, list[int]]]
     ordering: gtsam.Ordering
@@ -83,11 +84,22 @@ class VehicleGraph:
         """Return the calibration vector c0 (empty when nothing numpy-side is estimated)."""
         return values.atVector(C_KEY) if self.layout.dim else np.zeros(0)
 
+    @property
+    def has_imu(self) -> bool:
+        """True when an IMU links the keyframes (V and B nodes); False: the odometry does."""
+        return not isinstance(self.imu, PlanarMotion)
+
+    def velocities(self, values: gtsam.Values) -> np.ndarray:
+        """Return keyframe world velocities: V(k), or (no IMU) the positions' differences."""
+        if self.has_imu:
+            return gtsam.utilities.extractVectors(values, "v")
+        return finite_velocity(self.inputs.t_key, poses_of(values)[1])
+
     def state(self, values: gtsam.Values) -> GraphState:
         """Return the graph at these values, as the sensors read it."""
         rot, pos = poses_of(values)
         return GraphState(self.frame, values, self.nonlinear, self.handles, rot, pos,
-                          gtsam.utilities.extractVectors(values, "v"), self.cvec(values))
+                          self.velocities(values), self.cvec(values))
 
     def lacking(self, t: float) -> list[tuple[str, float, float]]:
         """Return (sensor, from, to) for each sensor with no reading within a second of t.
@@ -97,7 +109,7 @@ class VehicleGraph:
         """
         inp = self.inputs
         t_lo, t_hi = float(inp.t_key[0]), float(inp.t_key[-1])
-        times = [(inp.imu.name, inp.imu.t_s)]
+        times = [] if inp.imu is None else [(inp.imu.name, inp.imu.t_s)]
         times.extend((g.name, g.t_s) for g in inp.gnss)
         times.extend((p.config.name, p.t_s) for p in inp.poses)
         times.extend((r.config.name, (r.data.t_ns - inp.t0_ns).astype(np.float64) * 1e-9)
@@ -145,34 +157,50 @@ class VehicleGraph:
                           f"fewer parameters or use a longer drive")
 
 
-def block_ordering(n: int, block: int = 200, skip: int | None = None) -> list[int]:
+def block_ordering(n: int, block: int = 200, skip: int | None = None, *,
+                   imu: bool = True) -> list[int]:
     """Return the keyframe keys in a two-level nested-dissection order (calibration not included).
 
     Each block of ``block`` keyframes is eliminated in time order, then the block boundaries.
     A plain time order makes GTSAM's elimination tree one long chain, whose cost grew faster
-    than linearly (30 min: 2.0 s per solve vs 0.7 s with blocks). ``skip`` leaves out B(skip).
+    than linearly (30 min: 2.0 s per solve vs 0.7 s with blocks). ``skip`` leaves out B(skip);
+    ``imu`` False: poses only (a graph without IMU has no V and B nodes).
     """
+    def keys(k: int) -> tuple[int, ...]:
+        if not imu:
+            return (X(k),)
+        return (X(k), V(k)) if k == skip else (X(k), V(k), B(k))
+
     inner: list[int] = []
     bounds: list[int] = []
     for s in range(0, n, block):
         e = min(n, s + block)
         last = e if e == n else e - 1
         for k in range(s, last):
-            inner.extend((X(k), V(k)) if k == skip else (X(k), V(k), B(k)))
+            inner.extend(keys(k))
         if e < n:
             bounds.append(e - 1)
     for k in bounds:
-        inner.extend((X(k), V(k)) if k == skip else (X(k), V(k), B(k)))
+        inner.extend(keys(k))
     return inner
 
 
 def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
-                 accel_bias: np.ndarray) -> tuple[Frame, ImuSensor, list[Sensor]]:
-    """Return the frame and every sensor object, in graph order (IMU first)."""
-    rates = (inp.imu.gyro - gyro_bias) @ inp.imu.r_bs.T  # base frame
-    frame = Frame(inp.t0_ns, inp.t_key, rot, inp.imu.t_s, rates)
-    imu = SENSORS[SensorKind.IMU].create(inp.imu, frame, gyro_bias=gyro_bias,
-                                         accel_bias=accel_bias)
+                 accel_bias: np.ndarray, z0: float = 0.0
+                 ) -> tuple[Frame, ImuSensor | PlanarMotion, list[Sensor]]:
+    """Return the frame and every sensor object, in graph order (the motion model first).
+
+    Without IMU the motion model is :class:`PlanarMotion` (z held near ``z0`` at the start).
+    """
+    imu: ImuSensor | PlanarMotion
+    if inp.imu is None:
+        frame = Frame(inp.t0_ns, inp.t_key, rot)
+        imu = PlanarMotion.create(frame, z0, tuple(r.config.name for r in inp.twist))
+    else:
+        rates = (inp.imu.gyro - gyro_bias) @ inp.imu.r_bs.T  # base frame
+        frame = Frame(inp.t0_ns, inp.t_key, rot, inp.imu.t_s, rates)
+        imu = SENSORS[SensorKind.IMU].create(inp.imu, frame, gyro_bias=gyro_bias,
+                                             accel_bias=accel_bias)
     sensors: list[Sensor] = [imu]
     sensors.extend(SENSORS[SensorKind.GNSS].create(g, frame, index=i)
                    for i, g in enumerate(inp.gnss))
@@ -194,12 +222,14 @@ def build(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray, *,
           gyro_bias: np.ndarray, accel_bias: np.ndarray) -> VehicleGraph:
     """Build the graph and initial values from an initial trajectory at the keyframes."""
     n = len(inp.t_key)
-    frame, imu, sensors = make_sensors(inp, rot, gyro_bias=gyro_bias, accel_bias=accel_bias)
+    frame, imu, sensors = make_sensors(inp, rot, gyro_bias=gyro_bias, accel_bias=accel_bias,
+                                       z0=float(pos[0, 2]))
     g = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for k in range(n):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(rot[k]), pos[k]))
-        values.insert(V(k), vel[k])
+        if inp.imu is not None:
+            values.insert(V(k), vel[k])
     sink = FactorSink(g)
     for s in sensors:
         s.add_factors(sink, values)
@@ -216,7 +246,7 @@ def build(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray, *,
         values.insert(C_KEY, c0)
         sink.to(CALIBRATION, "prior").add(gtsam.PriorFactorVector(
             C_KEY, c0, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(layout.prior_sigma))))
-    keys = block_ordering(n)
+    keys = block_ordering(n, imu=inp.imu is not None)
     keys.extend(s.lever_key for s in sensors
                 if isinstance(s, GnssSensor) and s.lever_key is not None)
     if imu.mounting_key is not None:

@@ -26,6 +26,8 @@ from roamcal.vehicle.dead_reckoning import has_odometry, wheel_span
 #: Kinds prepared here into their own input records (the motion model and the position sources
 #: that place the keyframes); a sensor of any other kind is built from its readings by its class.
 PREPARED_KINDS = frozenset({SensorKind.IMU, SensorKind.GNSS, SensorKind.POSE})
+#: Without IMU, the keyframes start and end this far inside the odometry's span (s).
+ODOMETRY_MARGIN_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class Inputs:
     t0_ns: int
     datum: Datum
     t_key: np.ndarray
-    imu: ImuInput
+    imu: ImuInput | None  # None: no IMU, the odometry links the keyframes (models.planar)
     gnss: tuple[GnssInput, ...]
     poses: tuple[PoseInput, ...]
     readings: tuple[StreamInput, ...]  # every other sensor, in config order
@@ -56,6 +58,7 @@ class Inputs:
 
     def with_imu_rotation(self, r_bs: np.ndarray, note: str | None = None) -> Inputs:
         """Return the inputs with another IMU rotation (and a note saying why)."""
+        assert self.imu is not None, "no IMU to turn"
         notes = self.notes if note is None else (*self.notes, note)
         return replace(self, imu=replace(self.imu, r_bs=r_bs), notes=notes)
 
@@ -113,8 +116,11 @@ def _decimate(ts: np.ndarray, rate: float) -> np.ndarray:
     return ts[first]
 
 
-def _check_sources(config: Config) -> str:
-    """Return the IMU's name after checking the config has one IMU and a position source."""
+def _check_sources(config: Config) -> str | None:
+    """Return the IMU's name after checking the config has a position source and one IMU.
+
+    None for a config without IMU that has wheel odometry: the odometry is the motion model.
+    """
     cfgs = config.sensors
     imus = [n for n, c in cfgs.items() if c.kind == SensorKind.IMU]
     if not any(c.kind in (SensorKind.GNSS, SensorKind.POSE) for c in cfgs.values()) \
@@ -122,7 +128,11 @@ def _check_sources(config: Config) -> str:
         raise SolveError("the config has no GNSS or pose sensor: the vehicle graph needs a "
                          "position source (an IMU+magnetometer log calibrates attitude-only)")
     if not imus:
-        raise SolveError("the config has no IMU: the vehicle graph needs one between keyframes")
+        if any(issubclass(SENSORS[c.kind], TwistSensor) for c in cfgs.values()):
+            return None
+        raise SolveError("the config has no IMU and no wheel odometry: the vehicle graph needs "
+                         "one of them between keyframes (kind: imu, or ackermann, diff_drive "
+                         "or odometry)")
     if len(imus) > 1:
         raise SolveError(f"the config has {len(imus)} IMUs ({', '.join(imus)}); "
                          f"the vehicle graph uses one: remove the others")
@@ -157,6 +167,8 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
     """Check the log can be solved and collect the graph's inputs (SolveError if it cannot)."""
     cfgs = config.sensors
     imu_name = _check_sources(config)
+    if imu_name is None:
+        return _prepare_odometry(stream, config)
     imu_data = _sensor(stream, imu_name, cfgs[imu_name])
     t0 = int(imu_data.t_ns[0])
     t_imu = (imu_data.t_ns - t0).astype(np.float64) * 1e-9
@@ -182,6 +194,40 @@ def prepare(stream: MeasurementStream, config: Config) -> Inputs:
         t_lo, t_hi = wheel_span(readings, t0, t_lo, t_hi)
     t_key = keyframe_times(fix_t, t_lo, t_hi, config.keyframe_rate)
     return Inputs(t0, datum, t_key, imu_in, gnss_in, poses, readings, tuple(notes))
+
+
+def _prepare_odometry(stream: MeasurementStream, config: Config) -> Inputs:
+    """Collect the inputs of a log without IMU: keyframes over the odometry's span.
+
+    The first odometry-type sensor's span sets the time base (t0 its first reading) and the
+    keyframes (every position fix in it, filled to the keyframe rate).
+    """
+    cfgs = config.sensors
+    odo = [n for n, c in cfgs.items() if issubclass(SENSORS[c.kind], TwistSensor)]
+    first = _sensor(stream, odo[0], cfgs[odo[0]])
+    t0 = int(first.t_ns[0])
+    t_odo = (first.t_ns - t0).astype(np.float64) * 1e-9
+    span = float(t_odo[-1] - t_odo[0])
+    if span < 10.0:
+        raise SolveError(f"the odometry {odo[0]!r} covers only {span:.1f} s: a calibration "
+                         f"needs at least 10 s of driving (a few minutes is better)")
+    gnss_data = _gnss_data(stream, config)
+    datum = _datum(config, gnss_data)
+    gnss_in = tuple(gnss.prepare_input(d, cfgs[d.name], t0, t_odo, datum) for d in gnss_data)
+    poses = tuple(pose.prepare_input(_sensor(stream, n, c), c, t0, t_odo)
+                  for n, c in cfgs.items() if c.kind == SensorKind.POSE)
+    readings = tuple(StreamInput(_sensor(stream, n, c), c) for n, c in cfgs.items()
+                     if c.kind not in PREPARED_KINDS)
+    fix_t = [g.t_s for g in gnss_in]
+    fix_t.extend(_decimate(p.t_s, config.keyframe_rate) for p in poses)
+    if not any(len(t) for t in fix_t):
+        raise SolveError(f"no position fix or pose lies within the odometry's span "
+                         f"({odo[0]!r}): nothing anchors the trajectory")
+    # the ends kept clear of the odometry's, so a time offset moving its readings still covers
+    # the first and last interval (an uncovered one leaves its keyframe without motion model)
+    t_key = keyframe_times(fix_t, float(t_odo[0]) + ODOMETRY_MARGIN_S,
+                           float(t_odo[-1]) - ODOMETRY_MARGIN_S, config.keyframe_rate)
+    return Inputs(t0, datum, t_key, None, gnss_in, poses, readings)
 
 
 def _gyro_yaw_rate(im: ImuInput) -> np.ndarray:
