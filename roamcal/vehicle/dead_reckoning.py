@@ -34,7 +34,6 @@ from roamcal.models.twist import TwistSensor
 
 if TYPE_CHECKING:
     from roamcal.solution import Solution
-    from roamcal.vehicle.initial import InitialGuess
     from roamcal.vehicle.inputs import Inputs
 
 #: Per odometry kind, the parameters that scale the speed (unobservable without positions).
@@ -207,14 +206,14 @@ GAUGE_NOTE = ("no position source (GNSS or poses): the absolute position and hea
               "time and distance)")
 
 
-def start(inp: Inputs) -> InitialGuess:
-    """Return the initial guess of a log without position source (inputs mounting-checked).
+def start(inp: Inputs) -> tuple[Inputs, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                 np.ndarray]:
+    """Return the initial guess's fields (inputs, rot, pos, vel, gyro and accel bias) of a log
+    without position source (inputs mounting-checked); initial.start makes the InitialGuess.
 
     Gyro bias from the still spans when it is estimated (as with fixes), accelerometer bias
     from the config; states from :func:`initial_states`. The inputs carry the gauge note.
     """
-    from roamcal.vehicle.initial import InitialGuess
-
     im = inp.imu
     gyro_bias, accel_bias = im.gyro_bias.copy(), im.accel_bias.copy()
     if "gyro_bias" in im.estimate:
@@ -224,7 +223,7 @@ def start(inp: Inputs) -> InitialGuess:
             gyro_bias = im.gyro[still].mean(axis=0)
     rot, pos, vel = initial_states(inp, gyro_bias, accel_bias)
     inp = replace(inp, notes=(*inp.notes, GAUGE_NOTE))
-    return InitialGuess(inp, rot, pos, vel, gyro_bias, accel_bias)
+    return inp, rot, pos, vel, gyro_bias, accel_bias
 
 
 def wheel_span(readings: tuple[object, ...], t0_ns: int, t_lo: float, t_hi: float

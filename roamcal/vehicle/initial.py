@@ -54,7 +54,7 @@ def start(inp: Inputs) -> InitialGuess:
     if not inp.gnss and not inp.poses:  # IMU + wheels only: gyro and odometry dead-reckoned
         from roamcal.vehicle.dead_reckoning import start as dead_reckoned
 
-        return dead_reckoned(checked)
+        return InitialGuess(*dead_reckoned(checked))
     return initial_guess(checked, align=checked is not inp)
 
 
