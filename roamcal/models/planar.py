@@ -34,9 +34,14 @@ if TYPE_CHECKING:
 TILT_SIGMA_RAD = 0.01
 #: Sigma of the first keyframe's z about its start (m): only the gauge of z.
 Z_SIGMA_M = 1.0
+#: Across an interval no odometry covers (a gap in its readings), a loose link keeps the graph
+#: regular: the relative x, y, z (m) and yaw (rad) are zero with these sigmas per second.
+GAP_SIGMA_MPS = 2.0
+GAP_SIGMA_RADPS = 1.0
 #: Rows per keyframe interval: roll_k, pitch_k, z_0 (interval 0 only), roll/pitch of the last
-#: keyframe (last interval only); unused rows are zero.
-ROWS = 5
+#: keyframe (last interval only), the gap link x, y, z, yaw (uncovered intervals only); unused
+#: rows are zero.
+ROWS = 9
 
 
 def tilt_rows(rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,15 +72,21 @@ class PlanarMotion(SensorBase):
     frame: Frame
     z0: float
     odometry: tuple[str, ...]
+    uncovered: np.ndarray  # (N−1,) bool: intervals no odometry covers
     tilt_sigma: float = TILT_SIGMA_RAD
     z_sigma: float = Z_SIGMA_M
     mounting_key: int | None = None
     pim: None = None
 
     @classmethod
-    def create(cls, frame: Frame, z0: float, odometry: tuple[str, ...]) -> PlanarMotion:
-        """Return the model over the frame's keyframes, z held near ``z0`` at the first."""
-        return cls("planar", SensorKind.ODOMETRY, frame, float(z0), odometry)
+    def create(cls, frame: Frame, z0: float, odometry: tuple[str, ...],
+               covered: np.ndarray) -> PlanarMotion:
+        """Return the model over the frame's keyframes, z held near ``z0`` at the first.
+
+        ``covered`` (N−1,) tells the intervals some odometry covers; the others get the gap link.
+        """
+        return cls("planar", SensorKind.ODOMETRY, frame, float(z0), odometry,
+                   ~np.asarray(covered, bool))
 
     def rows(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray) -> IntervalRows:
         """Return the level and z-gauge rows (see :data:`ROWS`), whitened."""
@@ -92,6 +103,17 @@ class PlanarMotion(SensorBase):
         jx0[0, 2, 3:] = rot[0, 2, :] / self.z_sigma
         e[-1, 3:5] = e_t[-1] * w
         jx1[-1, 3:5, :3] = j_t[-1] * w
+        gap = np.flatnonzero(self.uncovered[:m])
+        if len(gap):
+            from roamcal.models.factors import relative_sensor_motion
+
+            t, phi, jt0, jt1, jp0, jp1 = relative_sensor_motion(rot, pos, np.eye(3), np.zeros(3))
+            dt = np.diff(self.frame.t_key)[gap]
+            sig = np.array([GAP_SIGMA_MPS] * 3 + [GAP_SIGMA_RADPS])
+            wg = 1.0 / (sig[None, :] * np.maximum(dt, 1e-3)[:, None])
+            e[gap, 5:9] = np.column_stack([t[gap], phi[gap, 2]]) * wg
+            jx0[gap, 5:9] = np.concatenate([jt0[gap], jp0[gap, 2:3]], axis=1) * wg[:, :, None]
+            jx1[gap, 5:9] = np.concatenate([jt1[gap], jp1[gap, 2:3]], axis=1) * wg[:, :, None]
         return IntervalRows(np.arange(m), e, jx0, jx1, np.zeros((m, ROWS, len(c))))
 
     def row_source(self, rot: np.ndarray, pos: np.ndarray, c: np.ndarray

@@ -195,7 +195,11 @@ def make_sensors(inp: Inputs, rot: np.ndarray, *, gyro_bias: np.ndarray,
     imu: ImuSensor | PlanarMotion
     if inp.imu is None:
         frame = Frame(inp.t0_ns, inp.t_key, rot)
-        imu = PlanarMotion.create(frame, z0, tuple(r.config.name for r in inp.twist))
+        odo = [SENSORS[r.config.kind].create(r.data, r.config, frame) for r in inp.twist]
+        covered = np.zeros(len(inp.t_key) - 1, bool)
+        for o in odo:
+            covered |= o.pieces.covered
+        imu = PlanarMotion.create(frame, z0, tuple(r.config.name for r in inp.twist), covered)
     else:
         rates = (inp.imu.gyro - gyro_bias) @ inp.imu.r_bs.T  # base frame
         frame = Frame(inp.t0_ns, inp.t_key, rot, inp.imu.t_s, rates)
