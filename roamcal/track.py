@@ -800,6 +800,11 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
     if options.mode == TrackMode.FIXED_LAG:  # before the batch solve: the rate bounds spacing
         from roamcal.vehicle.fixedlag import check_lag
 
+        if not cut.of_kind(SensorKind.IMU):
+            raise TrackError("--mode fixed-lag needs an IMU: its replay predicts each keyframe "
+                             "with the IMU preintegration, and this log has none (its "
+                             "odometry links the keyframes); use --mode batch")
+
         check_lag(options.lag_s, 1.0 / config.keyframe_rate)
     tic = time.perf_counter()
     bt = batch_track(cut, config, sigmas=options.sigmas, progress=progress)
