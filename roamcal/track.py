@@ -468,7 +468,8 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
     tic = time.perf_counter()
     step = progress or (lambda stage, frac: None)
     vg, _ = initial_graph(stream, config, step)
-    bridge_gaps(vg)
+    if vg.has_imu:  # without IMU the start is the odometry's from the nearest pose already
+        bridge_gaps(vg)
     step("solve", 0.0)
     res = levenberg_marquardt(vg, config.solver.max_iterations,
                               config.solver.relative_tolerance, step,
