@@ -231,15 +231,36 @@ def readiness_warnings(kinds: set[SensorKind], custom: Sequence[str]) -> list[st
     out = []
     position = kinds & {SensorKind.GNSS, SensorKind.POSE}
     wheels = kinds & {SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE, SensorKind.ODOMETRY}
-    if SensorKind.IMU not in kinds:
-        out.append("no IMU: roamcal's motion model is the IMU; add a sensor_msgs/Imu topic (or a "
-                   "CSV with gyro_x..accel_z) as kind: imu, or nothing can be calibrated")
+    if SensorKind.IMU not in kinds and not (wheels and position):
+        out.append("no IMU: roamcal's motion model is the IMU, or without one the wheel "
+                   "odometry with a position source; add a sensor_msgs/Imu topic (or a CSV with "
+                   "gyro_x..accel_z) as kind: imu, or nothing can be calibrated")
     if not position and (wheels or custom):
         out.append("no position source (GNSS or pose): the vehicle graph cannot run, so wheel "
                    "odometry is not calibrated, and a moving vehicle's IMU cannot be either (the "
                    "attitude-only graph holds only for a hand-held sensor: it takes every "
                    "accelerometer reading for gravity); add a NavSatFix or pose topic")
     return out
+
+
+def motion_lines(kinds: set[SensorKind]) -> list[str]:
+    """Say which motion model calibrate will use for these sensor kinds, and what it observes."""
+    position = kinds & {SensorKind.GNSS, SensorKind.POSE}
+    wheels = kinds & {SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE, SensorKind.ODOMETRY}
+    if SensorKind.IMU in kinds:
+        if position:
+            return ["motion model: the IMU (preintegrated between keyframes); the position "
+                    "source makes its biases, the GNSS lever arm and the odometry observable"]
+        return []
+    if wheels and position:
+        src = "GNSS fixes" if SensorKind.GNSS in kinds else "poses"
+        return ["motion model: the wheel odometry (no IMU): its preintegrated twist links the "
+                "keyframes, roll and pitch held level; the " + src + " make its scales "
+                "(speed/yaw-rate scales, wheel radii and track, or k_speed/k_steer/"
+                "steer_offset) and time_offset observable, and the pose source's lever_arm/"
+                "yaw_offset if estimated (its heading offset needs turns, its lever arm needs "
+                "turns at speed); nothing observes roll, pitch or an IMU"]
+    return []
 
 
 def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames],
@@ -297,6 +318,14 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
         if kind == SensorKind.GNSS:
             entry.comments["estimate"] = ("lever_arm starts at position: (the antenna in the "
                                           "base frame)")
+        if kind == SensorKind.POSE:
+            entry.comments["estimate"] = (
+                "a pose of the tracked frame in the world (amcl/SLAM: the base itself, leave "
+                "position at 0); add lever_arm, yaw_offset to estimate its offset to the base")
+            if "amcl" in r.topic.lower():
+                entry.doc["planar"] = True
+                entry.comments["planar"] = ("2-D localisation: only x, y and yaw of its poses "
+                                            "are used")
         entries.append(entry)
     return entries, stubs
 
@@ -343,6 +372,7 @@ def starter_text(reports: Sequence[TopicReport], frames: dict[str, LogFrames] | 
     lines = [f"# roamcal starter config for {files}",
              "# Check each sensor's position/rotation_rpy (base frame: FLU, metres, rad), add",
              "# noise: and params:, and what to estimate:. Comments say where values came from.",
+             *(f"# {m}" for m in motion_lines({SensorKind(e.doc["kind"]) for e in entries})),
              *(f"# WARNING: {w}" for w in warnings),
              "datum: auto", "keyframe_rate: 10", "sensors:"]
     doc: dict[str, Any] = {"datum": "auto", "keyframe_rate": 10, "sensors": {}}
