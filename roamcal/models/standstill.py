@@ -39,6 +39,10 @@ IMU_NOISE_FACTOR = 4.0
 #: Floors of the IMU test, so an under-stated config noise does not hide every stop.
 GYRO_STD_FLOOR = 2e-3  # rad/s
 ACCEL_STD_FLOOR = 2e-2  # m/s^2
+#: Caps of the IMU test: a config's default noise (accel 0.01 m/s^2/sqrt(Hz) at 100 Hz) would
+#: otherwise take a smoothly cruising vehicle for a stop.
+GYRO_STD_CAP = 5e-3  # rad/s
+ACCEL_STD_CAP = 5e-2  # m/s^2
 #: A window whose mean gyro exceeds this on an axis turns (a slow steady turn), rad/s.
 MAX_STILL_RATE = 0.05
 #: Looser IMU test when the wheels already say still (engine idle, a person stepping in).
@@ -69,8 +73,8 @@ def imu_quiet(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gyro_density: 
     if len(t) < 3:
         return np.zeros(len(t), bool)
     rate = 1.0 / max(float(np.median(np.diff(t))), 1e-6)
-    g_lim = max(factor * gyro_density * np.sqrt(rate), GYRO_STD_FLOOR)
-    a_lim = max(factor * accel_density * np.sqrt(rate), ACCEL_STD_FLOOR)
+    g_lim = min(max(factor * gyro_density * np.sqrt(rate), GYRO_STD_FLOOR), GYRO_STD_CAP)
+    a_lim = min(max(factor * accel_density * np.sqrt(rate), ACCEL_STD_FLOOR), ACCEL_STD_CAP)
     half = 0.5 * WINDOW_S
     g_std, g_mean = _window_stats(t, gyro, half)
     a_std, _ = _window_stats(t, accel, half)
@@ -227,8 +231,8 @@ def for_vehicle(imu: object, twists: Sequence[object], t_key: np.ndarray
     ``imu`` an :class:`~roamcal.models.imu.ImuInput`, ``twists`` the graph's odometry sensors
     (their speed and yaw rate at the configured parameters decide with the IMU).
     """
-    if imu is None or len(t_key) < 2:
-        return None
+    if imu is None or len(t_key) < 2 or not twists:
+        return None  # the IMU alone can take smooth cruising for a stop: wheels decide here
     wheels = []
     for s in twists:
         n = s.n_model()  # type: ignore[attr-defined]
