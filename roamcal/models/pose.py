@@ -209,7 +209,7 @@ class PoseSensor(SensorBase):
         if lev is not None:
             jc[:, 3:, lev.start:lev.start + 3] = rk
         if yaw is not None:
-            jc[:, :3, yaw.start] = jl @ rk[:, :, 2]
+            jc[:, :3, yaw.start] = np.einsum("nij,nj->ni", jl, rk[:, :, 2])
         comp = list(self.components)
         w = 1.0 / self.source.sigma[sel][:, comp]
         e, jx, jc = e[:, comp] * w, jx[:, comp] * w[:, :, None], jc[:, comp] * w[:, :, None]

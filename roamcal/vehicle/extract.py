@@ -220,11 +220,16 @@ def calibration_covariances(vg: VehicleGraph, linear: gtsam.GaussianFactorGraph,
     """
     n = vg.n_keyframes
     mid = n // 2
+    order = gtsam.Ordering(block_ordering(n, skip=mid, imu=vg.has_imu))
     try:
-        _, rem = linear.eliminatePartialMultifrontal(
-            gtsam.Ordering(block_ordering(n, skip=mid, imu=vg.has_imu)))
+        _, rem = linear.eliminatePartialMultifrontal(order)
     except RuntimeError as e:
-        raise vg.explain(e) from None
+        if vg.has_imu:
+            raise vg.explain(e) from None
+        try:  # without IMU z hangs on weak rows: Cholesky's pivot test may refuse, QR takes it
+            _, rem = linear.eliminatePartialMultifrontal(order, gtsam.EliminateQR)
+        except RuntimeError:
+            raise vg.explain(e) from None
     keys, labels = [], []
     for name, lk in vg.lever_keys.items():
         keys.append(lk)

@@ -63,6 +63,8 @@ def _anchors(inp: Inputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         yaw = np.unwrap(yaw_s - float(geo.matrix_to_rpy(r_bs)[2]))
         rot = geo.rpy_to_matrix(np.column_stack([np.zeros((len(yaw), 2)), yaw]))
         pos = p.values[:, :3] - rot @ t_bs
+        if p.config.planar:  # a 2-D source's z says nothing: the plane is z = 0
+            pos[:, 2] = 0.0
         return p.t_s, pos, yaw
     t = np.unique(np.concatenate([g.t_s for g in inp.gnss]))
     g = inp.gnss[0]

@@ -1,0 +1,76 @@
+"""The vehicle graph without IMU: wheel odometry links the keyframes, poses anchor them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roamcal.config import parse_config
+from roamcal.pipeline import choose_pipeline, motion_model
+from roamcal.sim import SimOptions, simulate
+from roamcal.vehicle.calibrate import calibrate
+
+NO_IMU = ("imu", "gnss", "mag", "wheels")
+TURTLEBOT = Path("/work/shared/data/real/turtlebot_odom_ros2.mcap")
+
+
+def robot(duration: float = 60.0, seed: int = 1, **kw: object) -> SimOptions:
+    """A differential-drive robot on flat ground with odometry and 5 Hz poses, no IMU."""
+    return SimOptions(duration_s=duration, seed=seed, diff_drive=True, pose_rate_hz=5.0,
+                      leave_out=NO_IMU, terrain_scale=0.0, bump_scale=0.0, **kw)  # type: ignore[arg-type]
+
+
+def test_diff_drive_without_imu_matches_the_truth_within_sigmas() -> None:
+    sim = simulate(robot())
+    assert motion_model(sim.stream) == "odometry"
+    assert choose_pipeline(sim.stream) == "vehicle"
+    sol = calibrate(sim.stream, parse_config(sim.config, "<sim>"))
+    assert sol.solver.converged
+    truth = sim.calibration["sensors"]["diff"]
+    for name in ("wheel_radius_left", "wheel_radius_right", "track_width", "time_offset"):
+        p = sol.param("diff", name)
+        err = float(p.value) - truth[name]["value"]
+        assert abs(err) < 3.0 * float(p.sigma), (name, err, p.sigma)
+    for name in ("wheel_radius_left", "wheel_radius_right"):
+        assert abs(float(sol.param("diff", name).value) / truth[name]["value"] - 1) < 1e-3
+    assert abs(float(sol.param("diff", "track_width").value) / 0.55 - 1) < 3e-3
+    assert any("no IMU" in n for n in sol.notes)
+    traj = sol.trajectory
+    t_ns = sim.truth["t_ns"].to_numpy()
+    for ax in "xy":
+        ref = np.interp(traj["t_ns"].to_numpy(), t_ns, sim.truth[ax].to_numpy())
+        assert np.sqrt(np.mean((traj[ax].to_numpy() - ref) ** 2)) < 0.03
+    z_true = np.interp(traj["t_ns"].to_numpy(), t_ns, sim.truth["z"].to_numpy())
+    assert np.all(np.abs(traj["z"].to_numpy() - z_true) < 0.05)
+    assert "pose" in sol.residuals
+
+
+def test_ackermann_without_imu_calibrates_k_speed() -> None:
+    opts = SimOptions(duration_s=60.0, seed=2, pose_rate_hz=5.0,
+                      leave_out=("imu", "gnss", "mag"), terrain_scale=0.0, bump_scale=0.0)
+    sim = simulate(opts)
+    sol = calibrate(sim.stream, parse_config(sim.config, "<sim>"))
+    assert sol.solver.converged
+    p = sol.param("wheels", "k_speed")
+    assert abs(float(p.value) - 0.0584) < max(3 * float(p.sigma), 1e-4)
+    s = sol.param("wheels", "k_steer")
+    assert abs(float(s.value) + 0.5622) < max(3 * float(s.sigma), 5e-3)
+
+
+@pytest.mark.skipif(not TURTLEBOT.exists(), reason="turtlebot MCAP not present")
+def test_turtlebot_odometry_and_amcl_calibrate(tmp_path: Path) -> None:
+    from roamcal.pipeline import calibrate as run
+
+    res = run([TURTLEBOT], None, tmp_path / "out")
+    sol = res.solution
+    assert res.pipeline == "vehicle" and sol.solver.converged
+    assert not res.checks.blocking
+    for name in ("speed_scale", "yaw_rate_scale"):
+        p = sol.param("odom", name)
+        assert p.sigma is not None and 0 < float(p.sigma) < 0.05
+        assert abs(float(p.value) - 1.0) < 0.05
+    tab = sol.residuals["amcl_pose"].table
+    assert np.sqrt(np.mean(tab["x"] ** 2)) < 0.15 and np.sqrt(np.mean(tab["y"] ** 2)) < 0.15
+    assert (tmp_path / "out" / "calibration.yaml").exists()
