@@ -16,12 +16,13 @@ import time
 import numpy as np
 
 from roamcal.config import parse_config
+from roamcal.errors import SolveError
 from roamcal.sim import SimOptions, simulate
 from roamcal.stream import MeasurementStream
 from roamcal.vehicle.calibrate import calibrate
 
 
-def run(seed: int, minutes: float) -> dict[str, float]:
+def run(seed: int, minutes: float) -> dict[str, float] | None:
     """Return the errors and sigmas of one seed's drive."""
     sim = simulate(SimOptions(duration_s=60.0 * minutes, seed=seed, diff_drive=True))
     stream = MeasurementStream()
@@ -30,8 +31,12 @@ def run(seed: int, minutes: float) -> dict[str, float]:
     doc = copy.deepcopy(sim.config)
     doc["sensors"] = {k: v for k, v in doc["sensors"].items() if k in ("imu", "diff")}
     tic = time.perf_counter()
-    sol = calibrate(stream, parse_config(doc, "<bench>"))
-    out = {"seconds": time.perf_counter() - tic, "converged": float(sol.converged)}
+    try:
+        sol = calibrate(stream, parse_config(doc, "<bench>"))
+    except SolveError as e:  # reported, not hidden: the 5 min drives hit this today
+        print(f"seed {seed}: {e}", flush=True)
+        return None
+    out = {"seconds": time.perf_counter() - tic, "converged": float(sol.solver.converged)}
     true = sim.calibration["sensors"]["diff"]
     for name in ("track_width", "wheel_radius_left", "wheel_radius_right"):
         p = sol.param("diff", name)
@@ -52,11 +57,15 @@ def main() -> None:
     rows = []
     for seed in range(args.seeds):
         r = run(seed, args.minutes)
+        if r is None:
+            continue
         rows.append(r)
         print(f"{seed:4d} {100 * r['track_width']:11.3f} {100 * r['track_width_sigma']:8.3f} "
               f"{100 * r['wheel_radius_left']:10.3f} {100 * r['wheel_radius_left_sigma']:8.3f} "
               f"{100 * r['wheel_radius_right']:10.3f} {100 * r['wheel_radius_right_sigma']:8.3f} "
               f"{int(r['converged']):4d} {r['seconds']:6.1f}", flush=True)
+    if not rows:
+        return
     tw = np.array([r["track_width"] for r in rows])
     z = tw / np.array([r["track_width_sigma"] for r in rows])
     print(f"track width: max |err| {100 * np.abs(tw).max():.3f} %, max |err|/sigma "
