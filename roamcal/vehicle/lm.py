@@ -20,6 +20,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from roamcal.models import factors as fx
+from roamcal.models.sensor import SensorBase
 from roamcal.vehicle.graph import C_KEY, VehicleGraph, poses_of
 
 Progress = Callable[[str, float], None]
@@ -182,14 +183,20 @@ def decrease_of(old: float, new: float) -> float:
 
 
 def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: float = 1e-6,
-                        progress: Progress | None = None, *, verbose: bool = False) -> LMResult:
+                        progress: Progress | None = None, *, verbose: bool = False,
+                        polish: bool = True) -> LMResult:
     """Minimise the graph's cost from ``vg.values`` (see the module docstring).
 
     Stops when a step lowers the cost by less than ``rel_tol`` (relative), after three steps
     in a row below ten times that, or when no damping finds a lower cost. ``verbose`` (the
-    config's ``solver.verbose``) prints one line per iteration to stderr.
+    config's ``solver.verbose``) prints one line per iteration to stderr. ``polish``: once
+    converged, take the instrumental-variable steps of :func:`instrument_polish`.
     """
     values = vg.values
+    # without a position source the dead-reckoned track is ill-conditioned along its heading
+    # and distance drift (5 min drive: smallest eigenvalue 1e-3 of the whitened system):
+    # Cholesky's pivot test refuses it, QR solves it (0.2 s a step)
+    qr = not vg.inputs.gnss and not vg.inputs.poses
     err = total_error(vg, values)
     err0 = err
     lam = 1e-4
@@ -205,7 +212,8 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
             g.push_back(lin)
             g.push_back(row_factors(vg, values, lam))
             try:
-                delta = g.optimize(vg.ordering)
+                delta = g.optimize(vg.ordering, gtsam.EliminateQR) if qr else \
+                    g.optimize(vg.ordering)
             except RuntimeError as e:
                 if "ndeterminant" in str(e) and lam < 1e6:
                     lam *= 10.0
@@ -247,5 +255,45 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
     # (reused here before) made weakly observed sigmas up to 17x too small (hard iron on a
     # 60 s drive: 4.6e-9 T against 7.7e-8 T undamped), and path-dependent
     lin = g = None  # one linear system alive at a time (about 0.4 GB per hour of log)
+    if converged and polish:
+        values, err = instrument_polish(vg, values, err, verbose)
     final = linear_system(vg, values)
     return LMResult(values, it, err0, err, converged, final, trace)
+
+
+#: Gauss-Newton steps on the information rows after convergence, and the cost rise a step may
+#: bring (½χ² units: a move well inside the estimate's own sigmas) before it is refused.
+POLISH_STEPS = 2
+POLISH_MAX_RISE = 2.0
+
+
+def instrument_polish(vg: VehicleGraph, values: gtsam.Values, err: float, verbose: bool = False
+                      ) -> tuple[gtsam.Values, float]:
+    """Return the converged values moved to where the information rows' gradient vanishes.
+
+    Where a sensor's information rows differ from its solve rows (the odometry time-offset
+    column from smoothed readings: ``TwistSensor.rows``), the exact cost's minimum carries the
+    errors-in-variables bias of differentiating noisy readings (on 60 s drives about 1 ms, 1σ,
+    towards early). Steps with the smoothed column are the instrumental-variable estimate
+    (Jᵢᵀ·r = 0): near the minimum they raise the cost a little, so they are taken outside LM's
+    descent test (and kept out of LM's trace), up to :data:`POLISH_MAX_RISE` each; nothing
+    moves when no sensor has such rows.
+    """
+    if not any(type(s).information_source is not SensorBase.information_source
+               for s in vg.sensors):
+        return values, err
+    for _ in range(POLISH_STEPS):
+        try:
+            delta = linear_system(vg, values).optimize(vg.ordering)
+        except RuntimeError:
+            break
+        new = values.retract(delta)
+        new_err = total_error(vg, new)
+        ok = bool(np.isfinite(new_err) and new_err - err <= POLISH_MAX_RISE)
+        if verbose:
+            print(f"roamcal: instrument step: error {err:.6g} -> {new_err:.6g} "
+                  f"({'taken' if ok else 'refused'})", file=sys.stderr, flush=True)
+        if not ok:
+            break
+        values, err = new, new_err
+    return values, err
