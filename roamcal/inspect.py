@@ -235,7 +235,14 @@ def readiness_warnings(kinds: set[SensorKind], custom: Sequence[str]) -> list[st
         out.append("no IMU: roamcal's motion model is the IMU, or without one the wheel "
                    "odometry with a position source; add a sensor_msgs/Imu topic (or a CSV with "
                    "gyro_x..accel_z) as kind: imu, or nothing can be calibrated")
-    if not position and (wheels or custom):
+    if not position and wheels and SensorKind.IMU in kinds:
+        out.append("no position source (GNSS or pose): the IMU and the wheel odometry are "
+                   "dead-reckoned from the first keyframe, whose position and heading are fixed "
+                   "(the gauge); the gyro shows the yaw-rate scale and the track width, the speed "
+                   "scale rests on the accelerometer and the stops alone (held at its config "
+                   "value when the solve finds it unobservable); add a NavSatFix or pose topic "
+                   "for the speed scale and an absolute track")
+    elif not position and (wheels or custom):
         out.append("no position source (GNSS or pose): the vehicle graph cannot run, so wheel "
                    "odometry is not calibrated, and a moving vehicle's IMU cannot be either (the "
                    "attitude-only graph holds only for a hand-held sensor: it takes every "
@@ -251,6 +258,10 @@ def motion_lines(kinds: set[SensorKind]) -> list[str]:
         if position:
             return ["motion model: the IMU (preintegrated between keyframes); the position "
                     "source makes its biases, the GNSS lever arm and the odometry observable"]
+        if wheels:
+            return ["motion model: the IMU, with the wheel odometry, no position source: a "
+                    "dead-reckoned track from a fixed start and heading; the gyro observes the "
+                    "yaw-rate scale and track width, standstill (ZUPT/ZARU) the gyro bias"]
         return []
     if wheels and position:
         src = "GNSS fixes" if SensorKind.GNSS in kinds else "poses"
@@ -270,7 +281,9 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
     from roamcal.models import SPECS
 
     kinds = _pipeline_kinds(reports)
-    attitude_only = not kinds & {SensorKind.GNSS, SensorKind.POSE}
+    attitude_only = not kinds & {SensorKind.GNSS, SensorKind.POSE} and not (
+        SensorKind.IMU in kinds and kinds & {SensorKind.ACKERMANN, SensorKind.DIFF_DRIVE,
+                                             SensorKind.ODOMETRY})  # IMU + wheels: vehicle
     entries: list[_Entry] = []
     stubs: list[str] = []
     seen: set[str] = set()
