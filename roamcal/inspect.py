@@ -335,10 +335,9 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
             entry.comments["estimate"] = (
                 "a pose of the tracked frame in the world (amcl/SLAM: the base itself, leave "
                 "position at 0); add lever_arm, yaw_offset to estimate its offset to the base")
-            if "amcl" in r.topic.lower():
-                entry.doc["planar"] = True
-                entry.comments["planar"] = ("2-D localisation: only x, y and yaw of its poses "
-                                            "are used")
+            # not ``planar: true`` by default: on a simulated 60 s drive it ended 1.2 % off in
+            # track width, not converged (tests/test_pose_source.py, xfail); a 2-D source's
+            # level z, roll and pitch suit the full pose model on level floors
         entries.append(entry)
     return entries, stubs
 
