@@ -125,8 +125,9 @@ def _check_sources(config: Config) -> str | None:
     imus = [n for n, c in cfgs.items() if c.kind == SensorKind.IMU]
     if not any(c.kind in (SensorKind.GNSS, SensorKind.POSE) for c in cfgs.values()) \
             and not (imus and has_odometry(config)):  # IMU + wheels: dead_reckoning.py
-        raise SolveError("the config has no GNSS or pose sensor: the vehicle graph needs a "
-                         "position source (an IMU+magnetometer log calibrates attitude-only)")
+        raise SolveError("the config has no GNSS, pose or wheel-odometry sensor: the vehicle "
+                         "graph needs a position source or an IMU with wheels (only a hand-held "
+                         "IMU, not carried by a vehicle, calibrates without one)")
     if not imus:
         if any(issubclass(SENSORS[c.kind], TwistSensor) for c in cfgs.values()):
             return None
