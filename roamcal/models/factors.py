@@ -342,8 +342,9 @@ def twist_rows(rot: np.ndarray, pos: np.ndarray, r_bs: np.ndarray, t_bs: np.ndar
 
 
 def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray,
-                         turn: np.ndarray | None = None, turn_end: np.ndarray | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                         turn: np.ndarray | None = None, turn_end: np.ndarray | None = None,
+                         jacobians: bool = True
+                         ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Return R(t) at readings and dε/dθ_k, dε/dθ_k+1 (right perturbations).
 
     ``interval`` gives k and ``frac`` s ∈ [0, 1] per reading. Without ``turn``, R(t) is the
@@ -352,6 +353,7 @@ def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray
     follows the gyro between keyframes and shares out its mismatch with the keyframes evenly:
     R(t) = R_k·D(t)·Exp(s·ψ), ψ = Log(D_kᵀ R_kᵀ R_k+1). The chord is the case D = Exp(s·φ_k).
     A chord cuts the corners of a vehicle rocking on bumps faster than the keyframe rate.
+    Without ``jacobians`` (a cost, not a linearisation) the derivatives are None.
     """
     r0, r1 = rot[interval], rot[interval + 1]
     rrel = np.swapaxes(r0, 1, 2) @ r1
@@ -362,6 +364,8 @@ def interpolate_rotation(rot: np.ndarray, interval: np.ndarray, frac: np.ndarray
     sphi = frac[:, None] * phi
     es = so3_exp(sphi)
     rt = r0 @ es
+    if not jacobians:
+        return rt, None, None
     jri = so3_jr_inv(phi)
     d1 = so3_jr(sphi) * frac[:, None, None] @ jri
     if turn is None or turn_end is None:

@@ -870,14 +870,15 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
             out[name] = cvec[e.start:e.start + e.size].reshape(val.shape) if e else val
         return out
 
-    def predict_at(self, rot: np.ndarray, cvec: np.ndarray,
-                   sel: slice = slice(None)) -> tuple[np.ndarray, ...]:
-        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading of ``sel``."""
+    def predict_at(self, rot: np.ndarray, cvec: np.ndarray, sel: slice = slice(None),
+                   jacobians: bool = True) -> tuple[np.ndarray, ...]:
+        """Return (prediction, R(t), dε/dθ_k, dε/dθ_k+1, u = R_Sᵀh) per reading of ``sel``
+        (the two derivatives None without ``jacobians``)."""
         p = self.params(cvec)
         turn = None if self.turn is None else self.turn[sel]
         turn_end = None if self.turn_end is None else self.turn_end[sel]
         rt, d0, d1 = fx.interpolate_rotation(rot, self.interval[sel], self.frac[sel], turn,
-                                             turn_end)
+                                             turn_end, jacobians)
         u = np.einsum("ji,nkj,k->ni", self.r_bs, rt, p["field"])
         return u @ p["soft_iron"].T + p["hard_iron"], rt, d0, d1, u
 
@@ -887,7 +888,7 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
         total = 0.0
         for a in range(0, len(self.z), chunk):
             sel = slice(a, a + chunk)
-            e = (self.predict_at(rot, c, sel)[0] - self.z[sel]) / self.sigma
+            e = (self.predict_at(rot, c, sel, jacobians=False)[0] - self.z[sel]) / self.sigma
             total += 0.5 * float(np.sum(e * e))
         model = self.field_model_rows(c)
         return total + (0.5 * float(np.sum(model.e ** 2)) if model is not None else 0.0)
@@ -951,7 +952,7 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
 
         from roamcal.solution import SensorResiduals
 
-        r = self.predict_at(state.rot, state.c)[0] - self.z
+        r = self.predict_at(state.rot, state.c, jacobians=False)[0] - self.z
         wr = r / self.sigma
         tab = pd.DataFrame({"t_ns": state.frame.stamps(self.t_s),
                             "x": r[:, 0], "y": r[:, 1], "z": r[:, 2], "w_x": wr[:, 0],
@@ -978,7 +979,7 @@ between keyframes: on bumps that rock the vehicle at 0.3-1 Hz the chord biased h
                 sig = np.where(self.excited.held(), 0.0, sig)
                 note = held_note(self.excited)
             if p.name == "hard_iron" and self.diagonal and slot is not None:
-                u = self.predict_at(state.rot, state.c)[4]
+                u = self.predict_at(state.rot, state.c, jacobians=False)[4]
                 axis = int(np.argmax(np.abs(self.excited.axis)))
                 note = hard_iron_axis_note(self.excited, mp["soft_iron"],
                                            float(np.mean(u[:, axis])), self.unit)

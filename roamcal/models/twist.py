@@ -328,7 +328,7 @@ class TwistSensor(SensorBase):
         ok = (t_imu >= t_key[0]) & (t_imu < t_key[-1])
         t = t_imu[ok]
         k, frac = state.frame.interval_of(t)
-        rt, _, _ = fx.interpolate_rotation(rot, k, frac)
+        rt, _, _ = fx.interpolate_rotation(rot, k, frac, jacobians=False)
         w_int = geo.so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) / np.diff(t_key)[:, None]
         w_b = w_int[k]
         v_w = vel[k] * (1 - frac[:, None]) + vel[k + 1] * frac[:, None]

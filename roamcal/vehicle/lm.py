@@ -263,7 +263,7 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
 
 #: Gauss-Newton steps on the information rows after convergence, and the cost rise a step may
 #: bring (½χ² units: a move well inside the estimate's own sigmas) before it is refused.
-POLISH_STEPS = 2
+POLISH_STEPS = 1
 POLISH_MAX_RISE = 2.0
 
 
