@@ -52,7 +52,8 @@ def test_outage_calibrates_as_the_drive_without_it() -> None:
     _, base = _calibrated(None)
     _, gap = _calibrated((135.0, 165.0))
     assert gap.solver.converged and base.solver.converged
-    assert [s.name for s in LAST_STAGES] == ["calibration", "all"]
+    # the config starts every gain from a value (10 % off): no c0 stage before the joint solve
+    assert [s.name for s in LAST_STAGES] == ["all"]
     for p in base.params:
         if not p.estimated or p.sigma is None:
             continue
@@ -68,6 +69,7 @@ def test_csv_drive_without_config_converges_to_physical_values(tmp_path: Path) -
     csvs = [p for p in tmp_path.rglob("*.csv") if p.parent != tmp_path]
     assert {p.stem for p in csvs} == {"imu", "gnss", "mag", "wheels"}
     result = pipeline.calibrate(sorted(csvs), None)
+    assert [s.name for s in LAST_STAGES] == ["calibration", "all"]  # k_speed starts at 1
     sol = result.solution
     assert sol.solver.converged and sol.solver.iterations < 30
     truth = sim.simulate(SimOptions(duration_s=120.0)).calibration["sensors"]

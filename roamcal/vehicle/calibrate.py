@@ -140,6 +140,31 @@ def motion_graph(vg: VehicleGraph) -> VehicleGraph | None:
     return replace(vg, nonlinear=g, sensors=keep_sensors)
 
 
+def placeholder_start(vg: VehicleGraph) -> bool:
+    """True when an estimated gain in the log's own units has no configured start.
+
+    Such a gain (``Physical.relative``: Ackermann k_speed/k_steer, wheel radii and track)
+    starts from its spec default, a placeholder that can be orders of magnitude off (k_speed
+    1 against 0.058 m/s per raw unit), and the c0 stage brings it near. From configured
+    values it cost the joint solve iterations: 11 instead of 7 on a 10-minute drive whose
+    config starts 10 % off, the c0 fit having fitted the initial trajectory's errors.
+    """
+    from roamcal.models import SPECS
+
+    for s in vg.sensors:
+        cfg = getattr(s, "config", None)
+        if cfg is None or s is vg.imu:
+            continue
+        for name in cfg.estimate:
+            try:
+                phys = SPECS[cfg.kind].param(name).physical
+            except KeyError:
+                continue
+            if phys is not None and phys.relative and name not in cfg.params:
+                return True
+    return False
+
+
 def fit_calibration(vg: VehicleGraph, values: gtsam.Values,
                     iterations: int = CALIB_ITERATIONS) -> tuple[gtsam.Values, int]:
     """Return the values with c0 fitted to the rows at the held trajectory (Gauss–Newton).
@@ -201,7 +226,8 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
     1. IMU + position fixes, no robust kernel (:func:`motion_graph`): the trajectory and
        biases. A robust kernel applied far from the optimum rejects good fixes (962 of 1351
        on a 300 s drive whose start was 50 m off in a 30 s outage).
-    2. c0 alone at that trajectory (:func:`fit_calibration`): odometry and magnetometer.
+    2. c0 alone at that trajectory (:func:`fit_calibration`): odometry and magnetometer,
+       when a gain starts from a placeholder (:func:`placeholder_start`).
     3. Everything, with the configured kernels, to convergence.
     The result's iterations count every stage's; :data:`LAST_STAGES` says what each did.
     """
@@ -216,7 +242,7 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
             LAST_STAGES.append(StageReport("imu+fixes", one.iterations, one.initial_error,
                                            one.final_error, one.converged))
             values, used = one.values, one.iterations
-        if vg.layout.dim:
+        if vg.layout.dim and placeholder_start(vg):
             before = row_error(vg, values)
             values, n = fit_calibration(vg, values)
             LAST_STAGES.append(StageReport("calibration", n, before, row_error(vg, values),
