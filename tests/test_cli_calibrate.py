@@ -185,6 +185,9 @@ def test_ros_bag_without_config_is_auto_mapped(tmp_path, monkeypatch, capsys) ->
     mag_name = next(n for n, s in sensors.items() if s.get("kind") == "magnetometer")
     assert sensors[mag_name]["hard_iron"]["unit"] == "T"  # MagneticField stays in tesla
     spread = doc["extras"]["field_norm_spread"][mag_name]
-    assert spread["after"] < spread["before"] / 3
+    # turned about z only: hard iron plus per-axis scale (the z scale held) takes the spread
+    # from 14 % to 5.6 %; the factor 3 asked before was met only by a soft iron with det < 0
+    assert spread["after"] < spread["before"] / 2
+    assert np.linalg.det(np.asarray(sensors[mag_name]["soft_iron"]["value"], float)) > 0
     imu_name = next(n for n, s in sensors.items() if s.get("kind") == "imu")
     assert "held at 1" in sensors[imu_name]["gyro_scale"]["note"]  # barely turned about x, y

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from roamcal.config import parse_config
 from roamcal.inspect import motion_lines, readiness_warnings
@@ -62,9 +61,8 @@ def test_planar_switch_ignores_z_roll_and_pitch() -> None:
     assert w["w_z"].isna().all() and w["w_x"].notna().all()
 
 
-@pytest.mark.xfail(strict=True, reason="planar pose source: the solve creeps (100 iterations) "
-                   "and ends with the track width 1.2 % off; the full-pose source gives 0.01 %")
 def test_planar_source_calibrates_the_track_width() -> None:
+    """It crept to 100 iterations and 1.2 % off while the c0 stage ran from configured gains."""
     sim = simulate(robot())
     doc = sim.config
     doc["sensors"]["pose"]["planar"] = True
