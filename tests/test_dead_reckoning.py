@@ -81,6 +81,7 @@ def test_dead_reckoned_trajectory_with_growing_sigmas(drive) -> None:
     assert abs(dist - dist_true) < max(1.0, 3 * sig[-1])
 
 
+@pytest.mark.slow
 def test_unobservable_speed_scale_is_held_with_the_reason(drive) -> None:
     """A speed scale the solve leaves unobservable is held at its config value, saying why."""
     _, stream, config, sol = drive
@@ -114,6 +115,7 @@ def test_standstill_adds_zupt_in_the_vehicle_graph(drive) -> None:
     assert any(n.startswith("standstill (wheels and IMU)") for n in sol.notes)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not JACKAL.exists(), reason="the Jackal bag is not in ../shared/data/real")
 def test_jackal_without_config(tmp_path: Path) -> None:
     """The Jackal's IMU + odometry: vehicle graph, dead-reckoned track, no position_source check."""

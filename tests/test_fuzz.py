@@ -42,6 +42,7 @@ def _assert_clean(out: fuzz.Outcome) -> None:
     assert out.clean, f"{out.case.label}: {'; '.join(out.problems)}: {out.stderr_tail}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", list(fuzz.LOG_NAMES))
 @pytest.mark.parametrize("mutation", fuzz.MUTATIONS)
 def test_damaged_logs_in_process(fuzz_logs, tmp_path, fmt, mutation) -> None:
@@ -50,6 +51,7 @@ def test_damaged_logs_in_process(fuzz_logs, tmp_path, fmt, mutation) -> None:
                                     tmp_path, timeout_s=60))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt, mutation, command", [
     ("mcap", "truncate", "calibrate-force"), ("ros1", "flip", "calibrate"),
     ("ros2", "zero", "inspect"), ("ros2", "truncate", "calibrate-force"),
