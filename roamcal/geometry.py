@@ -211,6 +211,18 @@ def integrate_gyro(t_s: np.ndarray, gyro: np.ndarray, bias: np.ndarray,
     return quat_mul(prefix[j], partial_step)
 
 
+def gyro_turns(t_gyro: np.ndarray, rates: np.ndarray, t_from: np.ndarray,
+               t_to: np.ndarray) -> np.ndarray:
+    """Return the body's rotations (n, 3, 3) from each t_from to its t_to, from the rates.
+
+    One :func:`integrate_gyro` scan serves every pair: R = Q(t_from)⁻¹·Q(t_to).
+    """
+    n = len(t_from)
+    q = integrate_gyro(t_gyro, rates, np.zeros(3), np.concatenate([t_from, t_to]))
+    inv = q[:n] * np.array([1.0, -1.0, -1.0, -1.0])
+    return quat_to_matrix(quat_mul(inv, q[n:]))
+
+
 def rpy_to_quat(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     """Return the quaternion(s) (..., 4), w ≥ 0, of roll/pitch/yaw (..., 3)."""
     rpy = np.asarray(rpy, dtype=float)

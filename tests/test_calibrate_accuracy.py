@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
 import pytest
+from husky_log import HUSKY_CONFIG
 
 from roamcal.config import parse_config
 from roamcal.sim import SimOptions, simulate
@@ -135,16 +137,10 @@ def test_pose_source_instead_of_gnss(sim_drive) -> None:
 
 
 def _husky_config(estimate_lever: bool = True):
-    return parse_config({"datum": "auto", "sensors": {
-        "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
-                "rotation_rpy": [-1.5707963, 0, 1.5707963],
-                "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
-                "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
-                          "accel_bias_walk": 1e-3}},
-        "gps": {"kind": "gnss", "topic": "/fix",
-                "estimate": ["lever_arm"] if estimate_lever else []},
-        "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
-                 "estimate": ["speed_scale", "yaw_rate_scale"]}}})
+    doc = copy.deepcopy(HUSKY_CONFIG)
+    if not estimate_lever:
+        doc["sensors"]["gps"]["estimate"] = []
+    return parse_config(doc)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ import pytest
 import yaml
 from cliutil import run_cli
 from handheld import handheld_stream
+from husky_log import HUSKY_CONFIG
 
 from roamcal import checks, sim
 from roamcal.attitude.motion import horizontal_motion
@@ -175,15 +176,6 @@ def test_hand_held_sensor_is_not_taken_for_a_vehicle() -> None:
 
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
-HUSKY_CONFIG = {"datum": "auto", "sensors": {  # bench/husky.py's starter config
-    "imu": {"kind": "imu", "topic": "/imu/data", "position": [0, -0.3, 0.52],
-            "rotation_rpy": [-1.5707963, 0, 1.5707963],
-            "estimate": ["gyro_bias", "accel_bias", "rotation_rpy"],
-            "noise": {"gyro": 0.005, "accel": 0.05, "gyro_bias_walk": 1e-4,
-                      "accel_bias_walk": 1e-3}},
-    "gps": {"kind": "gnss", "topic": "/fix", "estimate": ["lever_arm"]},
-    "odom": {"kind": "odometry", "topic": "/husky_velocity_controller/odom",
-             "estimate": ["speed_scale", "yaw_rate_scale"]}}}
 
 
 @pytest.mark.slow

@@ -31,15 +31,12 @@ def test_relative_sensor_motion_jacobians_match_numerical() -> None:
         assert np.allclose(jp1[k - 1], num[k - 1, 3:], atol=1e-6)
 
 
-def test_interpolated_rotation_jacobians_match_numerical() -> None:
-    rot, pos = random_poses(RNG, 3)
-    k = np.array([0, 0, 1, 1])
-    s = np.array([0.0, 0.3, 0.6, 1.0])
-    v = RNG.normal(size=3)
-    rt, d0, d1 = fx.interpolate_rotation(rot, k, s)
+def _assert_interpolation_jacobians(rot, pos, k, s, v, *turns) -> None:
+    """d(R(t)ᵀv)/dθ_k, dθ_k+1 of interpolate_rotation against numerical differences."""
+    rt, d0, d1 = fx.interpolate_rotation(rot, k, s, *turns)
 
     def f(r, p):
-        return np.einsum("nji,j->ni", fx.interpolate_rotation(r, k, s)[0], v)
+        return np.einsum("nji,j->ni", fx.interpolate_rotation(r, k, s, *turns)[0], v)
 
     # analytic: d(R(t)ᵀv)/dε = [R(t)ᵀv]×
     base = geo.hat(np.einsum("nji,j->ni", rt, v))
@@ -48,6 +45,14 @@ def test_interpolated_rotation_jacobians_match_numerical() -> None:
         ana = np.where((k == key)[:, None, None], base @ d0, 0.0) + \
             np.where((k + 1 == key)[:, None, None], base @ d1, 0.0)
         assert np.allclose(ana, num, atol=1e-6)
+
+
+def test_interpolated_rotation_jacobians_match_numerical() -> None:
+    rot, pos = random_poses(RNG, 3)
+    k = np.array([0, 0, 1, 1])
+    s = np.array([0.0, 0.3, 0.6, 1.0])
+    v = RNG.normal(size=3)
+    _assert_interpolation_jacobians(rot, pos, k, s, v)
 
 
 def test_gyro_interpolated_rotation_jacobians_match_numerical() -> None:
@@ -59,18 +64,9 @@ def test_gyro_interpolated_rotation_jacobians_match_numerical() -> None:
     turn[0] = np.eye(3)  # at the keyframe itself the gyro has not turned
     turn[3] = turn_end[3]  # ... and at the next one it has turned by the whole interval
     v = RNG.normal(size=3)
-    rt, d0, d1 = fx.interpolate_rotation(rot, k, s, turn, turn_end)
+    rt = fx.interpolate_rotation(rot, k, s, turn, turn_end)[0]
     assert np.allclose(rt[0], rot[0]) and np.allclose(rt[3], rot[2])  # the ends are keyframes
-
-    def f(r, p):
-        return np.einsum("nji,j->ni", fx.interpolate_rotation(r, k, s, turn, turn_end)[0], v)
-
-    base = geo.hat(np.einsum("nji,j->ni", rt, v))
-    for key in range(3):
-        num = numeric_pose_jac(f, rot, pos, key)[:, :, :3]
-        ana = np.where((k == key)[:, None, None], base @ d0, 0.0) + \
-            np.where((k + 1 == key)[:, None, None], base @ d1, 0.0)
-        assert np.allclose(ana, num, atol=1e-6)
+    _assert_interpolation_jacobians(rot, pos, k, s, v, turn, turn_end)
 
 
 def test_gyro_interpolation_follows_rocking_between_keyframes() -> None:

@@ -272,6 +272,15 @@ def angular_acceleration(t_s: np.ndarray, gyro: np.ndarray, window_s: float = AL
     return out
 
 
+def box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
+    """Return the mean of samples x within ±half seconds of each centre."""
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    lo = np.searchsorted(t, centres - half)
+    hi = np.searchsorted(t, centres + half)
+    cnt = np.maximum(hi - lo, 1)[:, None]
+    return (c[hi] - c[lo]) / cnt
+
+
 def lever_arm_acceleration(omega: np.ndarray, alpha: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Return α×r + ω×(ω×r): how much more a body point at r accelerates than the origin."""
     return np.cross(alpha, r) + np.cross(omega, np.cross(omega, r))

@@ -516,10 +516,9 @@ def gyro_delta_rotations(t_kf: np.ndarray, t_gyro: np.ndarray, gyro: np.ndarray,
     Times in seconds on one clock (subtract a common origin before converting from ns).
     """
     idx = keyframe_index(t_kf, t_read)
-    q_kf = geo.integrate_gyro(t_gyro, gyro, bias, np.asarray(t_kf, float))
-    q_rd = geo.integrate_gyro(t_gyro, gyro, bias, np.asarray(t_read, float))
-    conj = q_kf[idx] * np.array([1.0, -1.0, -1.0, -1.0])
-    return idx, geo.quat_to_matrix(geo.quat_mul(conj, q_rd))
+    rates = np.asarray(gyro, float) - np.asarray(bias, float)
+    return idx, geo.gyro_turns(t_gyro, rates, np.asarray(t_kf, float)[idx],
+                               np.asarray(t_read, float))
 
 
 def fresh_mask(readings: np.ndarray) -> np.ndarray:

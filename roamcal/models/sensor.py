@@ -112,14 +112,11 @@ class Frame:
         """
         if self.gyro_t is None or self.gyro_base is None:
             return None, None
-        n_key = len(self.t_key)
-        q = geo.integrate_gyro(self.gyro_t, self.gyro_base, np.zeros(3),
-                               np.concatenate([self.t_key, t_s]))  # one scan for both
-        q_key, q_t = q[:n_key], q[n_key:]
-        inv = q_key * np.array([1.0, -1.0, -1.0, -1.0])
-        turn = geo.quat_to_matrix(geo.quat_mul(inv[k], q_t))
-        turn_end = geo.quat_to_matrix(geo.quat_mul(inv[k], q_key[k + 1]))
-        return turn, turn_end
+        n = len(t_s)
+        start = self.t_key[k]
+        both = geo.gyro_turns(self.gyro_t, self.gyro_base, np.concatenate([start, start]),
+                              np.concatenate([t_s, self.t_key[k + 1]]))
+        return both[:n], both[n:]
 
 
 def reading_sigmas(data: Any, var_columns: tuple[str, ...], default: list[float]) -> np.ndarray:

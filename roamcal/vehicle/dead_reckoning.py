@@ -30,6 +30,7 @@ from roamcal.config import Config
 from roamcal.errors import SolveError
 from roamcal.kinds import SensorKind
 from roamcal.models import SENSORS, standstill
+from roamcal.models import imu as imu_model
 from roamcal.models.twist import TwistSensor
 
 if TYPE_CHECKING:
@@ -120,15 +121,6 @@ def review(sol: Solution, config: Config, resolve: Callable[[Config], Solution])
     return sol
 
 
-def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
-    """Return the mean of samples x within ±half seconds of each centre."""
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    lo = np.searchsorted(t, centres - half)
-    hi = np.searchsorted(t, centres + half)
-    cnt = np.maximum(hi - lo, 1)[:, None]
-    return (c[hi] - c[lo]) / cnt
-
-
 def wheel_twists(inp: Inputs) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Return (times s, speed, yaw rate) of every odometer at its config parameters."""
     out = []
@@ -173,8 +165,8 @@ def initial_states(inp: Inputs, gyro_bias: np.ndarray, accel_bias: np.ndarray
     w = max(5, round(1.0 / dt_med) | 1)
     along = savgol_filter(speed, w, 2, deriv=1, delta=dt_med, mode="interp") if n > w else \
         np.gradient(speed, t_key)
-    fk = _box_mean(im.t_s, f_b, t_key, 0.5)
-    wz = _box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
+    fk = imu_model.box_mean(im.t_s, f_b, t_key, 0.5)
+    wz = imu_model.box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
     gb = fk - np.column_stack([along, speed * wz, np.zeros(n)])
     roll = np.arctan2(gb[:, 1], gb[:, 2])
     pitch = np.arctan2(-gb[:, 0], np.hypot(gb[:, 1], gb[:, 2]))

@@ -136,15 +136,6 @@ def _agree(t: np.ndarray, enu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return dev < np.maximum(np.maximum(5.0, 10.0 * np.linalg.norm(sigma, axis=1)), 4.0 * spread)
 
 
-def _box_mean(t: np.ndarray, x: np.ndarray, centres: np.ndarray, half: float) -> np.ndarray:
-    """Return the mean of samples x within ±half seconds of each centre."""
-    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    lo = np.searchsorted(t, centres - half)
-    hi = np.searchsorted(t, centres + half)
-    cnt = np.maximum(hi - lo, 1)[:, None]
-    return (c[hi] - c[lo]) / cnt
-
-
 def initial_guess(inp: Inputs, *, align: bool = False) -> InitialGuess:
     """Return the initial keyframe states (SolveError when the log shows no motion).
 
@@ -224,8 +215,8 @@ def initial_guess(inp: Inputs, *, align: bool = False) -> InitialGuess:
         im = inp.imu
         w_b = (im.gyro - gyro_bias) @ im.r_bs.T
     # roll/pitch from gravity: accel averaged ±0.5 s, minus the motion's acceleration
-    f_b = _box_mean(im.t_s, (im.accel - accel_bias) @ im.r_bs.T, t_key, 0.5)
-    wz = _box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
+    f_b = imu_model.box_mean(im.t_s, (im.accel - accel_bias) @ im.r_bs.T, t_key, 0.5)
+    wz = imu_model.box_mean(im.t_s, w_b[:, 2:3], t_key, 0.5)[:, 0]
     along = savgol_filter(hspeed * sign, w, 2, deriv=1, delta=dt_med, mode="interp")
     gb = f_b - np.column_stack([along, hspeed * sign * wz, np.zeros(n)])
     roll = np.arctan2(gb[:, 1], gb[:, 2])
@@ -471,8 +462,8 @@ def _align_mounting(inp: Inputs, rot: np.ndarray, vel: np.ndarray, gyro_bias: np
     acc_w = np.diff(vel, axis=0) / dt[:, None] + np.array([0.0, 0.0, G0])
     f_geo = np.einsum("nji,nj->ni", 0.5 * (rot[:-1] + rot[1:]), acc_w)
     half = 0.5 * dt
-    w_s = _box_mean(im.t_s, im.gyro - gyro_bias, mid, float(np.median(half)))
-    f_s = _box_mean(im.t_s, im.accel - accel_bias, mid, float(np.median(half)))
+    w_s = imu_model.box_mean(im.t_s, im.gyro - gyro_bias, mid, float(np.median(half)))
+    f_s = imu_model.box_mean(im.t_s, im.accel - accel_bias, mid, float(np.median(half)))
     mv = moving[:-1] & moving[1:]
     from scipy.signal import medfilt
 
