@@ -38,6 +38,8 @@ class SensorConfig:
     delimiter: str | None = None  # CSV: "," or "whitespace"; None = sniff
     msgtype: str | None = None  # expected message type of the topic, if the user names one
     planar: bool = False  # pose sources: only x, y and yaw of each pose are used
+    parent_frame: str | None = None  # pose from a tf topic: the world frame (e.g. map)
+    child_frame: str | None = None  # pose from a tf topic: the tracked frame (e.g. base_link)
 
     def param(self, name: str) -> Any:
         """Return a parameter's initial value (config ``params:`` or the kind's default)."""
@@ -105,7 +107,7 @@ class Config:
         for name, s in self.sensors.items():
             spec = SPECS[s.kind]
             entry: dict[str, Any] = {"kind": s.kind.value}
-            for key in ("topic", "file", "msgtype"):
+            for key in ("topic", "file", "msgtype", "parent_frame", "child_frame"):
                 if getattr(s, key) is not None:
                     entry[key] = getattr(s, key)
             for key in ("columns", "units", "fields"):

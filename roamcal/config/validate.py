@@ -28,6 +28,7 @@ TOP_KEYS = ("datum", "keyframe_rate", "sensors", "solver")
 SENSOR_KEYS = (
     "kind", "topic", "file", "columns", "units", "fields", "position", "rotation_rpy",
     "noise", "params", "estimate", "stamp", "robust", "delimiter", "msgtype", "planar",
+    "parent_frame", "child_frame",
 )
 SOLVER_KEYS = ("max_iterations", "relative_tolerance", "verbose")
 ROBUST_KERNELS = ("none", "huber", "cauchy")
@@ -226,13 +227,63 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
         raise c.fail(f"{key}.delimiter",
                      f"expected ',', ';', a tab or 'whitespace', got {quote(delimiter)}")
     msgtype = c.string(s["msgtype"], f"{key}.msgtype") if "msgtype" in s else None
+    parent_frame, child_frame = _tf_frames(c, s, key, kind, topic, msgtype)
 
     return SensorConfig(
         name=name, kind=kind, topic=topic, file=file, columns=columns, units=units, fields=fields,
         position=position, rotation_rpy=rotation, noise=noise_f, params=params,
         estimate=estimate, stamp=stamp, robust=robust, delimiter=delimiter, msgtype=msgtype,
-        planar=planar,
+        planar=planar, parent_frame=parent_frame, child_frame=child_frame,
     )
+
+
+def is_tf_topic(topic: str | None, msgtype: str | None = None) -> bool:
+    """Tell whether a topic is a tf topic by its name (``/tf``, ``/ns/tf``) or message type."""
+    if msgtype is not None:
+        parts = msgtype.strip().split("/")
+        return (parts[0], parts[-1]) == ("tf2_msgs", "TFMessage")
+    return topic is not None and topic.rstrip("/").rsplit("/", 1)[-1] in ("tf", "tf_static")
+
+
+def _tf_frames(c: _Checker, s: dict[str, Any], key: str, kind: SensorKind, topic: str | None,
+               msgtype: str | None) -> tuple[str | None, str | None]:
+    """Validate ``parent_frame:``/``child_frame:``: both, on a pose sensor of a tf topic.
+
+    tf's optional leading slash is dropped. A pose sensor on a tf topic needs both keys; a
+    sensor on any other topic takes neither (its poses come from the message itself).
+    """
+    given = [k for k in ("parent_frame", "child_frame") if k in s]
+    tf = is_tf_topic(topic, msgtype)
+    if not given:
+        if kind == SensorKind.POSE and tf:
+            raise c.fail(f"{key}.parent_frame", f"missing: a pose from tf topic {topic} needs "
+                                                f"parent_frame: and child_frame: (the chain "
+                                                f"whose poses it reads, e.g. map and base_link)")
+        return None, None
+    first = f"{key}.{given[0]}"
+    if kind != SensorKind.POSE:
+        raise c.fail(first, f"only a sensor of kind: pose reads its poses from tf, not kind "
+                            f"{kind.value}; remove {given[0]}:")
+    if topic is None:
+        raise c.fail(first, "tf frames need topic: (a tf2_msgs/TFMessage topic such as /tf), "
+                            "not file:")
+    if not tf:
+        raise c.fail(first, f"topic {topic} is not a tf topic (tf2_msgs/TFMessage); "
+                            f"parent_frame:/child_frame: apply to tf topics only: remove them, "
+                            f"set topic: /tf, or give msgtype: tf2_msgs/msg/TFMessage for a "
+                            f"tf topic of another name")
+    frames = {k: c.string(s[k], f"{key}.{k}").strip().lstrip("/") for k in given}
+    for k, v in frames.items():
+        if not v:
+            raise c.fail(f"{key}.{k}", f"expected a frame name, got {quote(s[k])}")
+    missing = [k for k in ("parent_frame", "child_frame") if k not in frames]
+    if missing:
+        raise c.fail(f"{key}.{missing[0]}", "missing: a pose from tf needs both parent_frame: "
+                                            "and child_frame: (e.g. map and base_link)")
+    if frames["parent_frame"] == frames["child_frame"]:
+        raise c.fail(f"{key}.child_frame", f"is parent_frame ({frames['parent_frame']}) "
+                                           f"itself; name the tracked frame, e.g. base_link")
+    return frames["parent_frame"], frames["child_frame"]
 
 
 def _kind(c: _Checker, s: dict[str, Any], key: str) -> SensorKind:

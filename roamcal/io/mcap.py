@@ -22,7 +22,7 @@ import numpy as np
 from roamcal.config import Config
 from roamcal.io.errors import McapReadError
 from roamcal.io.ros.build import BlockDecoder, build_all
-from roamcal.io.ros.mapping import prepare, select_topics, topic_paths
+from roamcal.io.ros.mapping import is_tf_pose, prepare, read_topics, select_topics, topic_paths
 from roamcal.io.ros.types import (
     Block,
     Part,
@@ -438,11 +438,15 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
                     raise McapReadError(spath, f"messages are encoded as {ch.encoding!r}; roamcal "
                                                f"reads ROS 2 (cdr) and ROS 1 messages", ch.topic)
         topics = _topics(spath, channels, defs_needed=False)
-        wanted = select_topics(spath, {t: info for t, (info, _) in topics.items()}, config)
-        ids = {cid for w in wanted for cid in topics[w.topic][1]}
+        infos = {t: info for t, (info, _) in topics.items()}
+        wanted = select_topics(spath, infos, config)
+        ids = {cid for t in read_topics(infos, wanted) for cid in topics[t][1]}
         full = _topics(spath, {cid: channels[cid] for cid in ids}, defs_needed=True)
-        preps = [prepare(spath, full[w.topic][0], w) for w in wanted]
+        preps = [prepare(spath, full[w.topic][0], w) for w in wanted
+                 if not is_tf_pose(full[w.topic][0], w)]
         for topic, (info, cids) in full.items():
+            if not any(p.want.topic == topic for p in preps):
+                continue  # tf: kept as messages, composed into poses by build_all
             plan = next(p.plan for p in preps if p.want.topic == topic)
             decoder = BlockDecoder(spath, info, plan, topic_paths(preps, topic))
             for cid in cids:

@@ -22,7 +22,7 @@ import numpy as np
 from roamcal.config import Config
 from roamcal.io.errors import BagIndexDamaged, Ros1ReadError
 from roamcal.io.ros.build import build_all
-from roamcal.io.ros.mapping import select_topics
+from roamcal.io.ros.mapping import read_topics, select_topics
 from roamcal.io.ros.reader import read_bag, scan_bag
 from roamcal.io.ros.types import (
     RawTopic,
@@ -140,9 +140,10 @@ def _read_recovered(path: Path, config: Config | None) -> list[SensorData]:
                                        f"could be recovered ({got.reason or 'no chunks'})")
     spath = str(path)
     topics = _recovered_topics(spath, got, defs=True)
-    wanted = select_topics(spath, {t: i for t, (i, _) in topics.items()}, config)
+    infos = {t: i for t, (i, _) in topics.items()}
+    wanted = select_topics(spath, infos, config)
     raws = {}
-    for topic in dict.fromkeys(w.topic for w in wanted):
+    for topic in read_topics(infos, wanted):
         info, conns = topics[topic]
         pairs = sorted(((t, d) for c in conns for d, t in zip(*got.data.get(c, ([], [])),
                                                                   strict=True)),

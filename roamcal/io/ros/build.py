@@ -26,6 +26,7 @@ from roamcal.io.ros.mapping import (
     Group,
     Prepared,
     Wanted,
+    is_tf_pose,
     prepare,
     topic_paths,
 )
@@ -250,12 +251,23 @@ def _apply_units(table: dict[str, np.ndarray], info: TopicInfo, want: Wanted,
 
 def build_all(path: str, raws: dict[str, RawTopic], wanted: list[Wanted],
               preps: list[Prepared] | None = None) -> list[SensorData]:
-    """Build every selected sensor of one log, decoding each topic once."""
+    """Build every selected sensor of one log, decoding each topic once.
+
+    ``preps`` covers the column-wise sensors; a pose sensor on a tf topic is composed from the
+    tf chain instead (:mod:`roamcal.io.tf_poses`), from its topic and the tf_static topics.
+    """
+    from roamcal.io.tf_poses import read_tf_pose
+
     if preps is None:
-        preps = [prepare(path, raws[w.topic].info, w) for w in wanted]
+        preps = [prepare(path, raws[w.topic].info, w) for w in wanted
+                 if not is_tf_pose(raws[w.topic].info, w)]
     decoded = {}
-    for topic, raw in raws.items():
+    for topic in dict.fromkeys(p.want.topic for p in preps):
         plan = next(p.plan for p in preps if p.want.topic == topic)
-        decoded[topic] = decode(path, raw, topic_paths(preps, topic), plan)
-    return [build_sensor(path, raws[p.want.topic].info, p, *decoded[p.want.topic])
-            for p in preps]
+        decoded[topic] = decode(path, raws[topic], topic_paths(preps, topic), plan)
+    built = {p.want.name: build_sensor(path, raws[p.want.topic].info, p, *decoded[p.want.topic])
+             for p in preps}
+    for w in wanted:
+        if w.name not in built and w.sensor is not None:
+            built[w.name] = read_tf_pose(path, w.name, w.sensor, raws)
+    return [built[w.name] for w in wanted if w.name in built]

@@ -18,6 +18,7 @@ from roamcal.config import Config, SensorConfig
 from roamcal.io import cdr
 from roamcal.io.errors import RosReadError
 from roamcal.io.ros.types import TopicInfo, normalize_msgtype, plan_for
+from roamcal.io.tf_poses import TF_MESSAGE, is_static_topic
 from roamcal.stream import KIND_COLUMNS, SensorKind
 
 K = SensorKind
@@ -199,8 +200,36 @@ def select_topics(path: str, topics: dict[str, TopicInfo], config: Config | None
             raise RosReadError(path, f"sensors.{name}.msgtype in the config is "
                                      f"{sensor.msgtype}{what}, but the topic carries "
                                      f"{info.msgtype}; fix or remove msgtype:", sensor.topic)
+        _check_tf(path, info, name, sensor)
         out.append(Wanted(sensor.topic, name, sensor.kind, sensor))
     return out
+
+
+def _check_tf(path: str, info: TopicInfo, name: str, sensor: SensorConfig) -> None:
+    """Refuse tf frames on a topic that is not tf, and a tf pose sensor without its frames."""
+    tf = info.msgtype == TF_MESSAGE
+    if sensor.parent_frame is not None and not tf:
+        raise RosReadError(path, f"sensors.{name}.parent_frame: the topic carries {info.msgtype}, "
+                                 f"not {TF_MESSAGE}; parent_frame:/child_frame: apply to tf "
+                                 f"topics only: remove them", info.topic)
+    if tf and sensor.kind == K.POSE and sensor.parent_frame is None:
+        raise RosReadError(path, f"sensors.{name}.parent_frame: missing: a pose from tf topic "
+                                 f"{info.topic} needs parent_frame: and child_frame: (the chain "
+                                 f"whose poses it reads, e.g. map and base_link)", info.topic)
+
+
+def is_tf_pose(info: TopicInfo, want: Wanted) -> bool:
+    """Tell whether a sensor reads its poses from a tf chain (not a column per field)."""
+    return want.kind == K.POSE and info.msgtype == TF_MESSAGE
+
+
+def read_topics(topics: dict[str, TopicInfo], wanted: list[Wanted]) -> list[str]:
+    """Return the topics to read for these sensors: theirs, and tf_static for a tf pose sensor."""
+    chosen = list(dict.fromkeys(w.topic for w in wanted))
+    if any(is_tf_pose(topics[w.topic], w) for w in wanted):
+        chosen += [t for t in sorted(topics) if topics[t].msgtype == TF_MESSAGE
+                   and is_static_topic(t) and t not in chosen]
+    return chosen
 
 
 def _extractor(path: str, info: TopicInfo, want: Wanted, plan: cdr.Plan) -> tuple[Extractor, bool]:

@@ -19,7 +19,7 @@ from roamcal.config import Config
 from roamcal.errors import LogReadError
 from roamcal.io.errors import BagIndexDamaged, Ros1ReadError, Ros2ReadError
 from roamcal.io.ros.build import build_all
-from roamcal.io.ros.mapping import select_topics
+from roamcal.io.ros.mapping import read_topics, select_topics
 from roamcal.io.ros.types import (
     RawTopic,
     TopicInfo,
@@ -92,7 +92,7 @@ def read_bag(path: str, config: Config | None, *, ros1: bool) -> list[SensorData
             topics = _topics(reader, ros1)
             infos = {t: info for t, (info, _) in topics.items()}
             wanted = select_topics(path, infos, config)
-            chosen = list(dict.fromkeys(w.topic for w in wanted))
+            chosen = read_topics(infos, wanted)
             got: dict[str, tuple[list[bytes], list[int]]] = {t: ([], []) for t in chosen}
             conns = [c for t in chosen for c in topics[t][1]]
             n = 0
