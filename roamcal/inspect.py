@@ -48,6 +48,7 @@ class TopicReport:
     gaps: int  # periods longer than 3x the median period
     kind: str | None  # role roamcal gives it without a config (None: not read)
     sensor: str | None  # sensor name it gets without a config
+    tf_pose: str | None = None  # a tf topic's candidate pose chain, "map -> odom -> base_link"
 
 
 def _report(file: str, scan: TopicScan, name: str | None,
@@ -113,8 +114,10 @@ def inspect_logs(paths: Sequence[str | Path], warnings: list[str] | None = None
             reports.extend(_csv_reports(Path(log)))
             continue
         scans = sorted(scan_log(Path(log), warnings), key=lambda s: s.info.topic)
-        for scan in scans:
-            reports.append(_report(str(log), scan, sensor_name(scan.info.topic)))
+        mine = [_report(str(log), scan, sensor_name(scan.info.topic)) for scan in scans]
+        cand = tf_candidate(log_tf(str(log), mine), mine) if _has_tf(mine) else None
+        reports.extend(replace(r, tf_pose=cand.chain) if cand and r.topic == cand.topic else r
+                       for r in mine)
     return reports
 
 
@@ -134,7 +137,8 @@ def topic_tables(reports: Sequence[TopicReport]) -> list[Table]:
             table.add_column(col, justify="right" if right else "left", overflow="fold",
                              no_wrap=right)
         for r in (r for r in reports if r.file == file):
-            role = escape(f"{r.kind} ({r.sensor})") if r.kind else "-"
+            role = (escape(f"{r.kind} ({r.sensor})") if r.kind
+                    else escape(f"pose candidate: {r.tf_pose}") if r.tf_pose else "-")
             table.add_row(escape(r.topic), r.msgtype.rsplit("/", 1)[-1], str(r.count),
                           f"{r.rate_hz:.2f}",
                           f"{r.span_s:.1f}", f"{r.largest_gap_s:.3f}", str(r.gaps), role)
@@ -212,6 +216,135 @@ def _round(v: np.ndarray) -> list[float]:
     return [float(round(float(x), 9)) + 0.0 for x in v]
 
 
+#: World-like frames a tf pose candidate starts from, in order; ``odom`` only when none has one.
+WORLD_FRAMES = ("map", "world", "earth")
+#: /tf messages read to find the links of a candidate (a slow map -> odom among fast joints).
+TF_SCAN_MESSAGES = 500
+
+
+@dataclass(frozen=True)
+class TfCandidate:
+    """A tf chain from a world-like frame to the base with a dynamic link: a pose source."""
+
+    file: str
+    topic: str  # the dynamic tf topic (/tf)
+    parent_frame: str
+    child_frame: str
+    chain: str  # "map -> odom -> base_link"
+    covered_by: str | None  # a pose topic given in the same world frame (amcl_pose in map)
+
+
+def _has_tf(reports: Sequence[TopicReport]) -> bool:
+    """True when a log's topics include a dynamic tf topic with messages."""
+    from roamcal.io.tf_poses import TF_MESSAGE, is_static_topic
+
+    return any(r.msgtype == TF_MESSAGE and not is_static_topic(r.topic) and r.count
+               for r in reports)
+
+
+def log_tf(file: str, reports: Sequence[TopicReport]) -> LogFrames:
+    """Read a log's tf links and the frame ids of its pose and odometry topics."""
+    from roamcal.io.tf import read_frames
+
+    topics = [r.topic for r in reports if r.file == file and r.kind in ("pose", "odometry")]
+    return read_frames(file, topics, tf_messages=TF_SCAN_MESSAGES)
+
+
+def tf_candidate(frames: LogFrames, reports: Sequence[TopicReport]) -> TfCandidate | None:
+    """Find a pose source in a log's tf: a dynamic chain from map/world/earth (else odom) to
+    the base frame.
+
+    ``odom`` is skipped when an odometry topic is given in it: its ``odom -> base_link`` is
+    that topic's own dead reckoning, nothing a calibration of it can learn from.
+    """
+    from roamcal.errors import LogReadError as ChainError
+    from roamcal.io.tf_poses import Link, chain_text, find_chain, is_static_topic
+
+    dynamic = sorted({t.topic for t in frames.transforms if not is_static_topic(t.topic)})
+    if not dynamic:
+        return None
+    topic = "/tf" if "/tf" in dynamic else dynamic[0]
+    links: dict[tuple[str, str], Link] = {}
+    for t in frames.transforms:
+        static = is_static_topic(t.topic)
+        if (t.topic != topic and not static) or ((t.parent, t.child) in links and static):
+            continue
+        links[(t.parent, t.child)] = Link(t.parent, t.child, static, np.zeros(1, np.int64),
+                                          np.zeros((1, 3)), np.eye(3)[None])
+    known = {f for key in links for f in key}
+    base = next((b for b in BASE_FRAMES if b in known), None)
+    odom_topics = [r.topic for r in reports if r.kind == "odometry"
+                   and frames.frame_ids.get(r.topic) == "odom"]
+    worlds = [*WORLD_FRAMES, *(() if odom_topics else ("odom",))]
+    for world in (w for w in worlds if base is not None and w in known):
+        try:
+            chain = find_chain(links, world, base, "", "", topic)
+        except ChainError:
+            continue
+        if all(link.static for link, _ in chain):
+            continue
+        covered = [r.topic for r in reports if r.kind == "pose"
+                   and frames.frame_ids.get(r.topic) == world]
+        return TfCandidate(reports[0].file if reports else "", topic, world, str(base),
+                           chain_text(chain, world), covered[0] if covered else None)
+    return None
+
+
+#: A pose source is planar (2-D SLAM, amcl) when its z spans less than this over the log...
+PLANAR_Z_M = 0.02
+#: ...and its roll and pitch stay within this.
+PLANAR_TILT_RAD = float(np.radians(0.5))
+
+
+def planar_reason(z: np.ndarray, quat: np.ndarray) -> str | None:
+    """Say why a pose series looks planar (z flat, roll and pitch level), or None."""
+    ok = np.isfinite(z) & np.isfinite(quat).all(axis=1)
+    if ok.sum() < 2:
+        return None
+    from roamcal.geometry import matrix_to_rpy, quat_to_matrix
+
+    z_span = float(np.ptp(z[ok]))
+    tilt = float(np.abs(matrix_to_rpy(quat_to_matrix(quat[ok]))[:, :2]).max())
+    if z_span >= PLANAR_Z_M or tilt >= PLANAR_TILT_RAD:
+        return None
+    return (f"planar: over the log z spans {z_span * 100:.2g} cm and |roll|, |pitch| stay "
+            f"within {np.degrees(tilt):.2g} deg (a 2-D source: amcl or 2-D SLAM), so only x, y "
+            f"and yaw are used; set false for a source that measures height and tilt")
+
+
+def _planar_sources(file: str, topics: dict[str, str], cand: TfCandidate | None
+                    ) -> dict[str, str]:
+    """Read a log's pose sources (topic -> sensor name, and the tf candidate); the planar ones.
+
+    Returns sensor name -> the reason; a source that cannot be read is just not planar.
+    """
+    from roamcal.config import parse_config
+    from roamcal.io import load_stream
+
+    sensors: dict[str, dict[str, Any]] = {n: {"kind": "pose", "topic": t}
+                                          for t, n in topics.items()}
+    if cand is not None:
+        sensors[TF_SENSOR] = {"kind": "pose", "topic": cand.topic,
+                              "parent_frame": cand.parent_frame, "child_frame": cand.child_frame}
+    if not sensors:
+        return {}
+    out = {}
+    try:
+        stream = load_stream([file], parse_config({"sensors": sensors}, "<pose sources>"))
+    except RoamcalError:
+        return {}
+    for name, data in stream.items():
+        if len(data):
+            why = planar_reason(data.table["z"].to_numpy(dtype=float),
+                                data.values("qw", "qx", "qy", "qz"))
+            if why:
+                out[name] = why
+    return out
+
+
+TF_SENSOR = "tf_pose"  # the starter config's name for a tf pose candidate
+
+
 @dataclass
 class _Entry:
     """One sensor of the starter config, with the comments written above its keys."""
@@ -275,8 +408,12 @@ def motion_lines(kinds: set[SensorKind]) -> list[str]:
 
 
 def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames],
-                    fields: dict[str, dict[str, list[str]]]) -> tuple[list[_Entry], list[str]]:
-    """Build the starter entries of every readable topic, and stub lines for the others."""
+                    fields: dict[str, dict[str, list[str]]], planar: dict[str, str]
+                    ) -> tuple[list[_Entry], list[str]]:
+    """Build the starter entries of every readable topic, and stub lines for the others.
+
+    ``planar`` gives the pose sensors that look planar, with the reason (their comment).
+    """
     from roamcal.config import default_estimate
     from roamcal.models import SPECS
 
@@ -319,6 +456,13 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
             entry.doc["topic"] = r.topic
             entry.doc["msgtype"] = r.msgtype
             place = placement(frames.get(r.file, LogFrames()), r.topic)
+            frame = frames.get(r.file, LogFrames()).frame_ids.get(r.topic)
+            if kind in (SensorKind.POSE, SensorKind.ODOMETRY) and frame and not place.known:
+                what = "poses are given in" if kind == SensorKind.POSE else "pose is given in"
+                place = replace(place, comment=(
+                    f"header.frame_id {frame} is the world frame its {what}, not the sensor's: "
+                    f"position/rotation_rpy place the tracked frame in the base frame (amcl, "
+                    f"SLAM, wheel odometry: the base itself, 0)"))
         if kind != SensorKind.MAGNETOMETER or place.known:
             entry.doc["position"] = list(place.position)
         entry.doc["rotation_rpy"] = list(place.rotation_rpy)
@@ -332,12 +476,10 @@ def _sensor_entries(reports: Sequence[TopicReport], frames: dict[str, LogFrames]
             entry.comments["estimate"] = ("lever_arm starts at position: (the antenna in the "
                                           "base frame)")
         if kind == SensorKind.POSE:
-            entry.comments["estimate"] = (
-                "a pose of the tracked frame in the world (amcl/SLAM: the base itself, leave "
-                "position at 0); add lever_arm, yaw_offset to estimate its offset to the base")
-            # not ``planar: true`` by default: on a simulated 60 s drive it ended 1.2 % off in
-            # track width, not converged (tests/test_pose_source.py, xfail); a 2-D source's
-            # level z, roll and pitch suit the full pose model on level floors
+            entry.comments["estimate"] = POSE_ESTIMATE_NOTE
+            if r.sensor in planar:
+                entry.doc["planar"] = True
+                entry.comments["planar"] = planar[r.sensor]
         entries.append(entry)
     return entries, stubs
 
@@ -373,11 +515,76 @@ def _flow(value: Any) -> str:
         .removesuffix("...").strip()
 
 
+POSE_ESTIMATE_NOTE = ("a pose of the tracked frame in the world (amcl/SLAM: the base itself, "
+                      "leave position at 0); add lever_arm, yaw_offset to estimate its offset to "
+                      "the base")
+
+
+def _tf_entry(cand: TfCandidate, planar: str | None) -> _Entry:
+    """The starter entry of a tf pose candidate (parent_frame/child_frame filled in)."""
+    from roamcal.io.tf_poses import TF_MESSAGE
+
+    e = _Entry(TF_SENSOR, {"kind": "pose", "topic": cand.topic, "msgtype": TF_MESSAGE,
+                           "parent_frame": cand.parent_frame, "child_frame": cand.child_frame,
+                           "position": [0.0, 0.0, 0.0], "rotation_rpy": [0.0, 0.0, 0.0],
+                           "estimate": []})
+    e.comments["parent_frame"] = (f"poses of {cand.chain} composed from tf, at the stamps where "
+                                  f"the chain's first {cand.topic} link changes, the others "
+                                  f"interpolated")
+    e.comments["position"] = (f"the tracked frame is child_frame ({cand.child_frame}), the base "
+                              f"itself")
+    e.comments["estimate"] = POSE_ESTIMATE_NOTE
+    if planar:
+        e.doc["planar"] = True
+        e.comments["planar"] = planar
+    return e
+
+
+def _entry_lines(e: _Entry, prefix: str = "  ") -> list[str]:
+    """The YAML lines of one starter entry, its comments above their keys."""
+    lines = [f"{prefix}# {h}" for h in e.header]
+    lines.append(f"{prefix}{e.name}:")
+    for key, value in e.doc.items():
+        if e.comments.get(key):
+            lines.append(f"{prefix}  # {e.comments[key]}")
+        lines.append(f"{prefix}  {key}: {_flow(value)}")
+    return lines
+
+
+def _tf_entries(candidates: Sequence[TfCandidate], entries: list[_Entry],
+                planar: dict[str, str]) -> list[str]:
+    """Add the tf pose candidates: active when the log has no other position source.
+
+    Otherwise they are commented out: the same localisation read twice (amcl_pose and amcl's
+    map -> odom) would count one estimate as two independent measurements.
+    """
+    others = [e.name for e in entries if e.doc["kind"] in ("gnss", "pose")]
+    lines: list[str] = []
+    for cand in {(c.topic, c.parent_frame, c.child_frame): c for c in candidates}.values():
+        e = _tf_entry(cand, planar.get(TF_SENSOR))
+        if not others:
+            e.header = [f"pose source from {cand.topic}: {cand.chain} (the log has no other "
+                        f"position source)"]
+            entries.append(e)
+            others.append(e.name)
+            continue
+        same = (f"{cand.covered_by} gives the same estimate (frame {cand.parent_frame})"
+                if cand.covered_by else f"the log has another position source "
+                                        f"({', '.join(others)})")
+        e.header = [f"a pose source from {cand.topic}: {cand.chain}; {same}: use one, not both "
+                    f"(uncomment this and remove the other)"]
+        lines.extend(f"  # {h}" for h in e.header)
+        lines.extend(_entry_lines(replace(e, header=[]), prefix="  # "))
+    return lines
+
+
 def starter_text(reports: Sequence[TopicReport], frames: dict[str, LogFrames] | None = None,
-                 fields: dict[str, dict[str, list[str]]] | None = None
+                 fields: dict[str, dict[str, list[str]]] | None = None,
+                 candidates: Sequence[TfCandidate] = (), planar: dict[str, str] | None = None
                  ) -> tuple[str, dict[str, Any], list[str]]:
     """Return the starter config's text, its document and the warnings it carries."""
-    entries, stubs = _sensor_entries(reports, frames or {}, fields or {})
+    entries, stubs = _sensor_entries(reports, frames or {}, fields or {}, planar or {})
+    commented = _tf_entries(candidates, entries, planar or {})
     custom = [line for line in stubs if line.startswith("  # ") and line.endswith(";")]
     warnings = readiness_warnings({SensorKind(e.doc["kind"]) for e in entries}, custom)
     files = ", ".join(dict.fromkeys(Path(r.file).name for r in reports))
@@ -390,13 +597,10 @@ def starter_text(reports: Sequence[TopicReport], frames: dict[str, LogFrames] | 
     doc: dict[str, Any] = {"datum": "auto", "keyframe_rate": 10, "sensors": {}}
     for e in entries:
         doc["sensors"][e.name] = e.doc
-        lines.append(f"  {e.name}:")
-        for key, value in e.doc.items():
-            if e.comments.get(key):
-                lines.append(f"    # {e.comments[key]}")
-            lines.append(f"    {key}: {_flow(value)}")
+        lines.extend(_entry_lines(e))
     if not entries:
         lines[-1] = "sensors: {}"
+    lines.extend(commented)
     lines.extend(stubs)
     return "\n".join(lines) + "\n", doc, warnings
 
@@ -406,12 +610,13 @@ def write_starter_config(reports: Sequence[TopicReport], path: str | Path, *,
     """Validate and write the starter config atomically; return its warnings.
 
     Sensor placements come from each log's /tf_static and /tf; custom topics become commented
-    stubs listing their fields. LogReadError if nothing is readable, ConfigExists if ``path``
-    exists and not ``force``.
+    stubs listing their fields; a pose chain in /tf becomes a pose sensor (commented out beside
+    another position source); pose sources that look planar get ``planar: true``. LogReadError
+    if nothing is readable, ConfigExists if ``path`` exists and not ``force``.
     """
     from roamcal.config import parse_config
     from roamcal.fsutil import atomic_write_text
-    from roamcal.io.tf import message_fields, read_frames
+    from roamcal.io.tf import message_fields
 
     target = Path(path)
     if target.exists() and not force:
@@ -423,16 +628,30 @@ def write_starter_config(reports: Sequence[TopicReport], path: str | Path, *,
                                   "MagneticField, Odometry, Twist*, Pose*, AckermannDrive); "
                                   "write the config by hand with fields:")
     frames, fields = {}, {}
+    candidates: list[TfCandidate] = []
+    planar: dict[str, str] = {}
     for file in dict.fromkeys(r.file for r in reports if r.msgtype != "csv"):
         mine = [r for r in reports if r.file == file]
-        frames[file] = read_frames(file, [r.topic for r in mine if r.kind])
+        frames[file], cand = _frames_and_candidate(file, mine)
         fields[file] = message_fields(file, [r.topic for r in mine if not r.kind])
-    text, doc, warnings = starter_text(reports, frames, fields)
+        candidates.extend([cand] if cand else [])
+        poses = {r.topic: str(r.sensor) for r in mine if r.kind == "pose"}
+        planar.update(_planar_sources(file, poses, cand))
+    text, doc, warnings = starter_text(reports, frames, fields, candidates, planar)
     parse_config(doc, str(path))
     if yaml.safe_load(text) != doc:  # the comments must not change what the file says
         raise AssertionError("starter config text and document differ")
     atomic_write_text(target, text)
     return warnings
+
+
+def _frames_and_candidate(file: str, reports: Sequence[TopicReport]
+                          ) -> tuple[LogFrames, TfCandidate | None]:
+    """Read a log's frames (for placements) and find its tf pose candidate."""
+    from roamcal.io.tf import read_frames
+
+    frames = read_frames(file, [r.topic for r in reports if r.kind], TF_SCAN_MESSAGES)
+    return frames, tf_candidate(frames, reports) if _has_tf(reports) else None
 
 
 def check_config(stream: MeasurementStream, config: Config) -> Readiness:

@@ -80,7 +80,7 @@ def starts_with_header(msgdef: str) -> bool:
     return False
 
 
-def _mcap_frames(path: Path, topics: set[str]) -> LogFrames:
+def _mcap_frames(path: Path, topics: set[str], tf_messages: int = MAX_TF_MESSAGES) -> LogFrames:
     from mcap.reader import make_reader
 
     from roamcal.io.writer import typestore
@@ -114,18 +114,19 @@ def _mcap_frames(path: Path, topics: set[str]) -> LogFrames:
         for _, channel, message in reader.iter_messages(topics=sorted(wanted)) if wanted else ():
             if channel.topic in dynamic:
                 n_tf += 1
-                if n_tf <= MAX_TF_MESSAGES:
+                if n_tf <= tf_messages:
                     got.transforms.extend(tf_of(channel, message.data))
             elif channel.topic not in got.frame_ids:
                 frame = _header_frame(message.data, channel.message_encoding == "ros1")
                 if frame is not None:
                     got.frame_ids[channel.topic] = frame
-            if headed <= set(got.frame_ids) and (not dynamic or n_tf >= MAX_TF_MESSAGES):
+            if headed <= set(got.frame_ids) and (not dynamic or n_tf >= tf_messages):
                 break
     return got
 
 
-def _rosbags_frames(path: Path, topics: set[str], ros1: bool) -> LogFrames:
+def _rosbags_frames(path: Path, topics: set[str], ros1: bool,
+                    tf_messages: int = MAX_TF_MESSAGES) -> LogFrames:
     from roamcal.io.ros.reader import open_bag
 
     got = LogFrames()
@@ -136,7 +137,7 @@ def _rosbags_frames(path: Path, topics: set[str], ros1: bool) -> LogFrames:
             got.transforms.extend(_transforms(reader.deserialize(data, conn.msgtype), conn.topic))
         dynamic = [c for c in tf if not c.topic.endswith("tf_static")]
         for n, (conn, _, data) in enumerate(reader.messages(dynamic) if dynamic else ()):
-            if n >= MAX_TF_MESSAGES:
+            if n >= tf_messages:
                 break
             got.transforms.extend(_transforms(reader.deserialize(data, conn.msgtype), conn.topic))
         for topic in sorted(topics):
@@ -149,8 +150,11 @@ def _rosbags_frames(path: Path, topics: set[str], ros1: bool) -> LogFrames:
     return got
 
 
-def read_frames(path: str | Path, topics: Iterable[str]) -> LogFrames:
+def read_frames(path: str | Path, topics: Iterable[str], tf_messages: int = MAX_TF_MESSAGES
+                ) -> LogFrames:
     """Read a bag/MCAP's transforms and the header frame id of each of ``topics``.
+
+    Of ``/tf`` only the first ``tf_messages`` messages are read (its links repeat).
 
     CSV logs have neither (empty result). A log whose frames cannot be decoded gives what was
     read before the failure: frames only help to place sensors, they never stop an inspect.
@@ -160,18 +164,19 @@ def read_frames(path: str | Path, topics: Iterable[str]) -> LogFrames:
     wanted = set(topics)
     try:
         if fmt == "mcap":
-            return _mcap_frames(p, wanted)
+            return _mcap_frames(p, wanted, tf_messages)
         if fmt == "ros1":
-            return _rosbags_frames(p, wanted, ros1=True)
+            return _rosbags_frames(p, wanted, ros1=True, tf_messages=tf_messages)
         if fmt == "ros2":
             from roamcal.io.ros2 import bag_folder, mcap_files
 
             files = mcap_files(bag_folder(p))
             if files is None:
-                return _rosbags_frames(bag_folder(p), wanted, ros1=False)
+                return _rosbags_frames(bag_folder(p), wanted, ros1=False,
+                                       tf_messages=tf_messages)
             out = LogFrames()
             for f in files:
-                part = _mcap_frames(f, wanted)
+                part = _mcap_frames(f, wanted, tf_messages)
                 out.transforms.extend(part.transforms)
                 for k, v in part.frame_ids.items():
                     out.frame_ids.setdefault(k, v)
