@@ -49,6 +49,7 @@ from roamcal.units import parse_window
 from roamcal.vehicle import extract as ex
 from roamcal.vehicle.assemble import Reporting, assemble
 from roamcal.vehicle.calibrate import initial_graph
+from roamcal.vehicle.dead_reckoning import has_odometry
 from roamcal.vehicle.graph import VehicleGraph, poses_of
 from roamcal.vehicle.inputs import Inputs
 from roamcal.vehicle.lm import LMResult, levenberg_marquardt, linear_system
@@ -790,8 +791,13 @@ def _write_track(stage: Path, result: TrackResult) -> list[str]:
 def track_stream(stream: MeasurementStream, config: Config, options: TrackOptions = TrackOptions(),
                  progress: Progress | None = None) -> TrackResult:
     """Track a stream whose config already holds the calibration (see :func:`tracking_config`)."""
-    if not stream.of_kind(SensorKind.GNSS) and not stream.of_kind(SensorKind.POSE):
-        raise SolveError("the log has no GNSS or pose sensor: tracking needs a position source")
+    if not stream.of_kind(SensorKind.GNSS) and not stream.of_kind(SensorKind.POSE) and not (
+            stream.of_kind(SensorKind.IMU) and has_odometry(config)):
+        raise SolveError("the log has no GNSS or pose sensor, and no IMU and wheel odometry to "
+                         "dead-reckon with: tracking needs a position source or both")
+    if options.drop_gnss and not stream.of_kind(SensorKind.GNSS):
+        raise TrackError("--drop-gnss cuts GNSS fixes and this log has no GNSS sensor (its "
+                         "position comes from poses or dead reckoning); leave --drop-gnss out")
     seconds: dict[str, float] = {}
     cut, held = drop_gnss(stream, options.drop_gnss)
     for name, d in cut.items():
@@ -800,11 +806,6 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
                              f"keep some fixes before and after the cut")
     if options.mode == TrackMode.FIXED_LAG:  # before the batch solve: the rate bounds spacing
         from roamcal.vehicle.fixedlag import check_lag
-
-        if not cut.of_kind(SensorKind.IMU):
-            raise TrackError("--mode fixed-lag needs an IMU: its replay predicts each keyframe "
-                             "with the IMU preintegration, and this log has none (its "
-                             "odometry links the keyframes); use --mode batch")
 
         check_lag(options.lag_s, 1.0 / config.keyframe_rate)
     tic = time.perf_counter()

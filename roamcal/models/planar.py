@@ -139,7 +139,8 @@ class PlanarMotion(SensorBase):
                 f"z follows the odometry's no-vertical-motion constraint"]
 
     def fixed_lag_factors(self, state: GraphState) -> LagFactors:
-        """Return keyframe k → a prior holding it level (roll, pitch), the rest loose."""
+        """Return keyframe k → a prior holding it level (roll, pitch), the rest loose, and the
+        loose gap link of an interval k−1 → k that no odometry covers (as the batch rows)."""
         import gtsam
         from gtsam.symbol_shorthand import X
 
@@ -152,6 +153,12 @@ class PlanarMotion(SensorBase):
             sig = np.array([self.tilt_sigma, self.tilt_sigma, loose, loose, loose, z_sig])
             out[k] = [gtsam.PriorFactorPose3(X(k), level,
                                              gtsam.noiseModel.Diagonal.Sigmas(sig))]
+        dt = np.diff(self.frame.t_key)
+        for k in np.flatnonzero(self.uncovered[:len(dt)]).tolist():
+            d = max(float(dt[k]), 1e-3)
+            sig = np.array([loose, loose, GAP_SIGMA_RADPS * d, *([GAP_SIGMA_MPS * d] * 3)])
+            out[k + 1].append(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(),
+                                                       gtsam.noiseModel.Diagonal.Sigmas(sig)))
         return out
 
 

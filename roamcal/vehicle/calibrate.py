@@ -165,6 +165,17 @@ def placeholder_start(vg: VehicleGraph) -> bool:
     return False
 
 
+def dead_reckoned(vg: VehicleGraph) -> bool:
+    """True when no GNSS or pose source anchors the graph (IMU + wheels, dead-reckoned).
+
+    Then the start is the gyro's heading and the configured odometry's speed, and the gains
+    must first agree with that trajectory: on a 120 s diff-drive (IMU 0.96 m ahead of the
+    axle) from a config 10 % off, the joint solve crept for 100 iterations without this
+    stage and left gyro bias z 30 sigma off; with it, 4 + 8 iterations and 0.6 sigma.
+    """
+    return not vg.inputs.gnss and not vg.inputs.poses
+
+
 def fit_calibration(vg: VehicleGraph, values: gtsam.Values,
                     iterations: int = CALIB_ITERATIONS) -> tuple[gtsam.Values, int]:
     """Return the values with c0 fitted to the rows at the held trajectory (Gauss–Newton).
@@ -227,7 +238,8 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
        biases. A robust kernel applied far from the optimum rejects good fixes (962 of 1351
        on a 300 s drive whose start was 50 m off in a 30 s outage).
     2. c0 alone at that trajectory (:func:`fit_calibration`): odometry and magnetometer,
-       when a gain starts from a placeholder (:func:`placeholder_start`).
+       when a gain starts from a placeholder (:func:`placeholder_start`) or the log has no
+       position source (:func:`dead_reckoned`).
     3. Everything, with the configured kernels, to convergence.
     The result's iterations count every stage's; :data:`LAST_STAGES` says what each did.
     """
@@ -242,7 +254,7 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
             LAST_STAGES.append(StageReport("imu+fixes", one.iterations, one.initial_error,
                                            one.final_error, one.converged))
             values, used = one.values, one.iterations
-        if vg.layout.dim and placeholder_start(vg):
+        if vg.layout.dim and (placeholder_start(vg) or dead_reckoned(vg)):
             before = row_error(vg, values)
             values, n = fit_calibration(vg, values)
             LAST_STAGES.append(StageReport("calibration", n, before, row_error(vg, values),

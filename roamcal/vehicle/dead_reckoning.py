@@ -177,6 +177,12 @@ def initial_states(inp: Inputs, gyro_bias: np.ndarray, accel_bias: np.ndarray
     return rot, pos, vel
 
 
+def gauge_sigmas() -> np.ndarray:
+    """Return the gauge prior's Pose3 sigmas (rotation, rad; position, m) on the first pose."""
+    return np.array([GAUGE_TILT_SIGMA, GAUGE_TILT_SIGMA, GAUGE_YAW_SIGMA, GAUGE_POS_SIGMA,
+                     GAUGE_POS_SIGMA, GAUGE_POS_SIGMA])
+
+
 def add_gauge_prior(sink: object, rot0: np.ndarray, pos0: np.ndarray) -> None:
     """Fix the unobservable gauge: the first keyframe's position and heading.
 
@@ -186,8 +192,7 @@ def add_gauge_prior(sink: object, rot0: np.ndarray, pos0: np.ndarray) -> None:
     import gtsam
     from gtsam.symbol_shorthand import X
 
-    sig = np.array([GAUGE_TILT_SIGMA, GAUGE_TILT_SIGMA, GAUGE_YAW_SIGMA, GAUGE_POS_SIGMA,
-                    GAUGE_POS_SIGMA, GAUGE_POS_SIGMA])
+    sig = gauge_sigmas()
     sink.to(GAUGE, "prior").add(gtsam.PriorFactorPose3(
         X(0), gtsam.Pose3(gtsam.Rot3(rot0), pos0), gtsam.noiseModel.Diagonal.Sigmas(sig)))
 

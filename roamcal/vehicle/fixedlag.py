@@ -13,6 +13,12 @@ callbacks in the smoother), what each sensor object gives for it:
 * the magnetometer readings of interval k-1, corrected with the calibration and averaged onto
   the nearer of its two keyframes (MagPoseFactorPose3).
 
+Without an IMU (odometry as the motion model, :class:`~roamcal.models.planar.PlanarMotion`)
+the keyframes hold only poses X(k): the interval's odometry BetweenFactorPose3 links them, the
+level-ground prior holds roll and pitch, a loose link spans intervals no odometry covers, and
+each new keyframe is predicted by composing the last estimate with its odometry motion.
+Velocities are the smoothed positions' differences.
+
 GTSAM's IncrementalFixedLagSmoother (iSAM2) or BatchFixedLagSmoother keeps ``lag_s`` seconds
 of keyframes and marginalises older ones. The *causal* estimate of keyframe k is the one right
 after update k; the *smoothed* one is a keyframe's last estimate before it leaves the window.
@@ -24,6 +30,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -31,8 +38,10 @@ import pandas as pd
 from gtsam.symbol_shorthand import B, V, X
 
 from roamcal.errors import RoamcalError
+from roamcal.models.planar import finite_velocity
 from roamcal.solution import Solution, SolverSummary
 from roamcal.vehicle import extract as ex
+from roamcal.vehicle.dead_reckoning import gauge_sigmas
 from roamcal.vehicle.graph import VehicleGraph
 
 Progress = Callable[[str, float | None], None]
@@ -94,6 +103,8 @@ def start_state(vg: VehicleGraph, settle_s: float = 2.0) -> tuple[gtsam.Pose3, n
     antenna position with the corrected rotation. This is the tracker's initialisation: it
     uses the first two seconds of data once (the guess smooths the fixes over 2 s).
     """
+    if not vg.has_imu:  # the odometry start already takes each keyframe's nearest pose
+        return vg.values.atPose3(X(0)), np.zeros(3)
     t_key = vg.inputs.t_key
     k1 = int(min(np.searchsorted(t_key, t_key[0] + settle_s), vg.n_keyframes - 1))
     rot = vg.values.atPose3(X(k1)).rotation()
@@ -122,11 +133,22 @@ def _smoother(kind: str, lag_s: float) -> gtsam.FixedLagSmoother:
     raise RoamcalError(f"unknown smoother {kind!r}; expected one of {', '.join(SMOOTHERS)}")
 
 
-def _estimate(sm: gtsam.FixedLagSmoother, k: int) -> tuple[gtsam.Pose3, np.ndarray,
-                                                           gtsam.imuBias.ConstantBias]:
-    """Return the smoother's current pose, velocity and bias of keyframe k."""
+def _estimate(sm: gtsam.FixedLagSmoother, k: int, imu: bool = True
+              ) -> tuple[gtsam.Pose3, np.ndarray, gtsam.imuBias.ConstantBias | None]:
+    """Return the smoother's current pose, velocity and bias of keyframe k (no IMU: pose)."""
+    if not imu:
+        return sm.calculateEstimatePose3(X(k)), np.zeros(3), None
     return (sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k)),
             sm.calculateEstimateConstantBias(B(k)))
+
+
+def _odometry_prediction(pose: gtsam.Pose3, factors: list[gtsam.NonlinearFactor], k: int
+                         ) -> gtsam.Pose3:
+    """Return keyframe k's pose predicted from k−1's by its odometry link (else k−1's pose)."""
+    for f in factors:
+        if isinstance(f, gtsam.BetweenFactorPose3) and list(f.keys()) == [X(k - 1), X(k)]:
+            return pose.compose(f.measured())
+    return pose
 
 
 def check_lag(lag_s: float, spacing: float) -> None:
@@ -171,8 +193,8 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
     latency = np.empty(max(n - 1, 1))
     lo = 0  # oldest keyframe whose smoothed estimate is not final yet
 
-    def keep(k: int, pose: gtsam.Pose3, vel: np.ndarray, bias: gtsam.imuBias.ConstantBias
-             ) -> None:
+    def keep(k: int, pose: gtsam.Pose3, vel: np.ndarray,
+             bias: gtsam.imuBias.ConstantBias | None) -> None:
         rot_s[k] = pose.rotation().matrix()
         pos_s[k] = pose.translation()
         if with_sigma:
@@ -180,39 +202,54 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
         vel_s[k] = vel
         bias_s[k] = bias
 
+    imu = vg.has_imu
+
+    def new_states(k: int, pose: gtsam.Pose3, vel: np.ndarray,
+                   bias: gtsam.imuBias.ConstantBias | None) -> tuple[gtsam.Values, Any]:
+        v = gtsam.Values()
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        states: list[tuple[int, Any]] = [(X(k), pose)]
+        if imu:
+            states += [(V(k), vel), (B(k), bias)]
+        for key, val in states:
+            v.insert(key, val)
+            ts.insert((key, float(t_key[k])))
+        return v, ts
+
     # keyframe 0: priors from the initial guess
     g = gtsam.NonlinearFactorGraph()
-    v = gtsam.Values()
-    ts = gtsam.FixedLagSmootherKeyTimestampMap()
     if start is not None:
-        p0, v0 = init.atPose3(X(0)), init.atVector(V(0))
+        p0 = init.atPose3(X(0))
+        v0 = init.atVector(V(0)) if imu else np.zeros(3)
     else:
         p0, v0 = start_state(vg)
-    b0 = init.atConstantBias(B(0))
-    g.add(gtsam.PriorFactorPose3(X(0), p0, gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)))
-    g.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_VEL_MPS)))
+    b0 = init.atConstantBias(B(0)) if imu else None
+    inp = vg.inputs
+    # without a position source the first pose is the gauge, held as the batch graph holds it
+    prior = PRIOR_SIGMAS if inp.gnss or inp.poses else gauge_sigmas()
+    g.add(gtsam.PriorFactorPose3(X(0), p0, gtsam.noiseModel.Diagonal.Sigmas(prior)))
+    if imu:
+        g.add(gtsam.PriorFactorVector(V(0), v0,
+                                      gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_VEL_MPS)))
     for f in factors.get(0, []):
         g.add(f)
-    for key, val in ((X(0), p0), (V(0), v0), (B(0), b0)):
-        v.insert(key, val)
-        ts.insert((key, float(t_key[0])))
-    sm.update(g, v, ts)
-    pose, vel, bias = _estimate(sm, 0)
+    sm.update(g, *new_states(0, p0, v0, b0))
+    pose, vel, bias = _estimate(sm, 0, imu)
     rot_c[0], pos_c[0], vel_c[0] = pose.rotation().matrix(), pose.translation(), vel
     keep(0, pose, vel, bias)
     for k in range(1, n):
         tic = time.perf_counter()
         g = gtsam.NonlinearFactorGraph()
-        v = gtsam.Values()
-        ts = gtsam.FixedLagSmootherKeyTimestampMap()
-        for f in factors.get(k, []):
+        new = factors.get(k, [])
+        for f in new:
             g.add(f)
-        pred = vg.imu.pim[k - 1].predict(gtsam.NavState(pose, vel), bias)
-        for key, val in ((X(k), pred.pose()), (V(k), pred.velocity()), (B(k), bias)):
-            v.insert(key, val)
-            ts.insert((key, float(t_key[k])))
-        sm.update(g, v, ts)
-        pose, vel, bias = _estimate(sm, k)
+        if imu:
+            pred = vg.imu.pim[k - 1].predict(gtsam.NavState(pose, vel), bias)
+            guess = (pred.pose(), pred.velocity(), bias)
+        else:
+            guess = (_odometry_prediction(pose, new, k), vel, None)
+        sm.update(g, *new_states(k, *guess))
+        pose, vel, bias = _estimate(sm, k, imu)
         latency[k - 1] = (time.perf_counter() - tic) * 1e3
         rot_c[k], pos_c[k], vel_c[k] = pose.rotation().matrix(), pose.translation(), vel
         if with_sigma:
@@ -220,17 +257,22 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
         # keyframes that leave the window at the next update: their estimate is final now
         t_next = t_key[k + 1] if k + 1 < n else np.inf
         while lo <= k and t_key[lo] < t_next - lag_s:
-            keep(lo, *_estimate(sm, lo))
+            keep(lo, *_estimate(sm, lo, imu))
             lo += 1
         if progress is not None and k % 500 == 0:
             progress("fixed-lag", k / n)
     for j in range(lo, n):
-        keep(j, *_estimate(sm, j))
+        keep(j, *_estimate(sm, j, imu))
+    if not imu:  # velocities: the positions' differences (causal: backward ones only)
+        vel_s[:] = finite_velocity(t_key, pos_s)
+        vel_c[1:] = np.diff(pos_c, axis=0) / np.diff(t_key)[:, None]
+        vel_c[0] = vel_s[0]
     values = gtsam.Values()
     for k in range(n):
         values.insert(X(k), gtsam.Pose3(gtsam.Rot3(rot_s[k]), pos_s[k]))
-        values.insert(V(k), vel_s[k])
-        values.insert(B(k), bias_s[k])
+        if imu:
+            values.insert(V(k), vel_s[k])
+            values.insert(B(k), bias_s[k])
     if with_sigma:
         sig_c[0] = sig_s[0]
     res = FixedLagResult(causal=ex.trajectory_frame(vg, rot_c, pos_c, vel_c,
