@@ -10,6 +10,8 @@ Run after every calibrate and track solve (and so in every batch), with no ``--f
   bias beyond any MEMS part's, a soft iron that reflects);
 * ``position_source``: a log sent to the attitude-only graph whose accelerometer shows a
   moving vehicle (:mod:`roamcal.attitude.motion`): that graph takes every reading for gravity.
+* ``calibration``: ``track`` given a calibration.yaml whose own checks failed and were not
+  accepted: the trajectory rests on that calibration, so it inherits the failure.
 
 A failed check does not stop the run: every output is written, the failures listed first
 (calibration.yaml / track.json ``checks:``, the terminal, the report) and the command exits 1,
@@ -47,6 +49,7 @@ class Check(StrEnum):
     DOWNWEIGHTED = "downweighted"
     PHYSICAL = "physical_range"
     POSITION_SOURCE = "position_source"
+    CALIBRATION = "calibration"
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ class CheckFailure:
     def subject(self) -> str:
         """Return what failed, e.g. ``imu.gyro_bias[1]``, ``gnss`` or ``solver``."""
         if self.sensor is None:
-            return "solver"
+            return "file" if self.check == Check.CALIBRATION else "solver"
         return f"{self.sensor}.{self.parameter}" if self.parameter else self.sensor
 
     @property
@@ -240,6 +243,25 @@ def physical_ranges(solution: Solution, config: Config | None
         initial = sc.param(p.name) if spec.physical.relative else None
         out.extend(_range_failures(p, spec.physical, initial, solution.params))
     return out, seen
+
+
+def calibration_failures(doc: Any, where: str) -> list[CheckFailure]:
+    """Fail a track whose calibration file (``doc``, read from ``where``) failed its checks.
+
+    A calibration whose failures were accepted (``--accept-checks`` at calibrate) passes: the
+    user took it as it is once already.
+    """
+    checks = doc.get("checks") if isinstance(doc, dict) else None
+    if not isinstance(checks, dict) or checks.get("status") != "failed":
+        return []
+    names = [f"{f.get('check')} {f.get('sensor') or 'solver'}"
+             + (f".{f['parameter']}" if f.get("parameter") else "")
+             for f in failures_from_doc(checks)]
+    listed = "; ".join(names[:5]) + ("; ..." if len(names) > 5 else "")
+    return [CheckFailure(Check.CALIBRATION, None, None, None, "its checks passed",
+                         f"the calibration {where} failed its own built-in checks ({listed}), "
+                         f"and this trajectory rests on it: fix the calibration and re-run "
+                         f"calibrate, or pass --accept-checks to track with it as it is")]
 
 
 def position_source(stream: MeasurementStream) -> tuple[list[CheckFailure], list[str]]:

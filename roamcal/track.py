@@ -28,7 +28,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import geometry as geo
 from roamcal import report as rp
-from roamcal.checks import run_checks
+from roamcal.checks import Check, calibration_failures, run_checks
 from roamcal.config import (
     Config,
     calibration_datum,
@@ -887,6 +887,10 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
     cfg, skipped = tracking_config(config, doc, refine=options.refine, where=str(calibration))
     load_s = time.perf_counter() - tic
     result = track_stream(stream, cfg, options, progress)
+    checks = result.solution.checks  # the calibration's own failures carry over
+    result.solution.checks = replace(
+        checks, failed=(*calibration_failures(doc, str(calibration)), *checks.failed),
+        checked={**checks.checked, Check.CALIBRATION.value: [str(calibration)]})
     result.skipped = skipped
     result.seconds["load"] = load_s
     result.calibration_path = Path(calibration)

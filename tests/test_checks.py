@@ -102,6 +102,36 @@ def test_gain_far_from_its_initial_value_fails_physical_range(tmp_path, monkeypa
     assert "initial value" in failed[0]["limit"]
 
 
+def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypatch,
+                                                             capsys) -> None:
+    """A calibration that failed physical_range gives track exit 1 (`calibration file`)."""
+    def slip(config: dict) -> None:
+        config["sensors"]["wheels"]["params"]["k_speed"] *= 3.0
+
+    log, config = _drive(tmp_path, slip)
+    cal = tmp_path / "cal"
+    code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "-c", config, "--out", cal)
+    assert code == 1, err
+    out = tmp_path / "track"
+    code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
+                           cal / "calibration.yaml", "--out", out)
+    assert code == 1, err
+    assert "calibration file" in err and "physical_range wheels.k_speed" in err
+    doc = json.loads((out / "track.json").read_text())
+    assert [f["check"] for f in doc["checks"]["failed"]] == ["calibration"]
+    assert (out / "trajectory.csv").exists()
+    code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
+                           cal / "calibration.yaml", "--out", out, "--force", "--accept-checks")
+    assert code == 0, err
+    # a calibration whose failures were accepted at calibrate carries nothing over
+    code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "-c", config, "--out", cal,
+                           "--force", "--accept-checks")
+    assert code == 0, err
+    code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
+                           cal / "calibration.yaml", "--out", out, "--force")
+    assert code == 0, err
+
+
 def _param(name: str, value, sensor: str = "mag") -> ParamEstimate:
     value = np.asarray(value, float)
     return ParamEstimate(sensor, name, value, np.full(value.shape, 0.01), "uT", True)
