@@ -13,6 +13,7 @@ from typing import Any
 import logfactory as lf
 import numpy as np
 import pytest
+import tflog
 import yaml
 from cliutil import run_cli
 from tflog import SEC, TURTLEBOT, tf_config, truth, write_tf_log
@@ -202,3 +203,12 @@ def test_turtlebot_calibrates_from_the_tf_chain(tmp_path: Path, monkeypatch: pyt
     for name in ("speed_scale", "yaw_rate_scale"):
         value, sigma = float(got[name]["value"]), float(got[name]["sigma"])
         assert 0 < sigma < 0.02 and abs(value - 1.0) < 0.05, (name, value, sigma)
+
+
+def test_split_ros2_bag_reads_the_chain_across_its_files(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    bag = tflog.write_split_bag(tmp_path / "bag", monkeypatch)
+    data = load_stream([bag], parse_config(tf_config()))["tf_pose"]
+    t, pos, _ = truth(False)
+    assert np.array_equal(data.t_ns, t)
+    assert np.abs(data.values("x", "y", "z") - pos).max() < 1e-9

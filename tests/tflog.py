@@ -13,6 +13,7 @@ from typing import Any
 import logfactory as lf
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from roamcal import geometry as geo
@@ -121,3 +122,25 @@ def tf_config(**frames: str) -> dict[str, Any]:
     sensor = {"kind": "pose", "topic": "/tf", "parent_frame": "map",
               "child_frame": "base_footprint", **frames}
     return {"sensors": {"tf_pose": sensor}}
+
+
+def write_split_bag(folder: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Write the tf log as a ROS 2 bag of two MCAP files, /tf_static in the first only."""
+    bag = write_tf_log(folder, "ros2-mcap", monkeypatch)
+    dyn, static = _tf_specs(False)
+    half = dyn.count // 2
+
+    def later(ts: Any, i: int, ros1: bool) -> tuple[int, Any]:
+        return dyn.build(ts, i + half, ros1)
+
+    (bag / "bag.mcap").unlink()
+    lf.write(bag / "a.mcap", "mcap", (lf.Spec(dyn.topic, dyn.msgtype, half, dyn.build), static))
+    lf.write(bag / "b.mcap", "mcap", (lf.Spec(dyn.topic, dyn.msgtype, dyn.count - half, later),))
+    meta_path = bag / "metadata.yaml"
+    meta = yaml.safe_load(meta_path.read_text())
+    info = meta["rosbag2_bagfile_information"]
+    info["relative_file_paths"] = ["a.mcap", "b.mcap"]
+    info["files"] = [{**info["files"][0], "path": "a.mcap", "message_count": half + 1},
+                     {**info["files"][0], "path": "b.mcap", "message_count": dyn.count - half}]
+    meta_path.write_text(yaml.safe_dump(meta))
+    return bag

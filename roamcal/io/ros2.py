@@ -61,7 +61,9 @@ def read(path: Path, config: Config | None) -> list[SensorData]:
     folder = bag_folder(path)
     check_folder(folder)
     files = mcap_files(folder)
-    if files is None:
+    tf_poses = config is not None and any(s.parent_frame for s in config.sensors.values())
+    if files is None or (tf_poses and len(files) > 1):
+        # a tf chain needs the whole bag at once: /tf_static is recorded in the first file only
         return read_bag(str(folder), config, ros1=False)
     out: list[SensorData] = []
     for file in files:
