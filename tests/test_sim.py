@@ -374,8 +374,11 @@ def test_sample_logs_are_what_their_readme_commands_make() -> None:
     cfg = load_config(folder / "config.yaml")
     got = load_stream([folder / "drive.mcap"], cfg)
     for name, data in res.stream.items():
+        # stamps exactly; values to the last bits (numpy releases differ there in sin/cos)
+        np.testing.assert_array_equal(got[name].table["t_ns"], data.table["t_ns"])
         pd.testing.assert_frame_equal(got[name].table.loc[:, list(data.table.columns)],
-                                      data.table, check_exact=True, obj=name)
+                                      data.table, check_exact=False, rtol=1e-12, atol=1e-12,
+                                      obj=name)
     truth = pd.read_csv(folder / "truth.csv")
     np.testing.assert_array_equal(truth["t_ns"], res.truth["t_ns"])
     np.testing.assert_allclose(truth.drop(columns="t_ns"), res.truth.drop(columns="t_ns"),
