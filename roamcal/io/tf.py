@@ -17,8 +17,8 @@ from typing import Any
 from roamcal.errors import LogReadError
 from roamcal.io import detect_format
 from roamcal.io.ros.types import normalize_msgtype
+from roamcal.io.tf_poses import TF_MESSAGE, is_static_topic, strip_frame
 
-TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 MAX_TF_MESSAGES = 50  # /tf messages read at most (dynamic transforms repeat)
 
 
@@ -41,16 +41,11 @@ class LogFrames:
     frame_ids: dict[str, str] = field(default_factory=dict)  # topic -> header.frame_id
 
 
-def _strip(frame: str) -> str:
-    """Drop tf's optional leading slash."""
-    return frame.strip().lstrip("/")
-
-
 def _transforms(msg: Any, topic: str) -> list[Transform]:
     out = []
     for ts in msg.transforms:
         t, q = ts.transform.translation, ts.transform.rotation
-        out.append(Transform(_strip(ts.header.frame_id), _strip(ts.child_frame_id),
+        out.append(Transform(strip_frame(ts.header.frame_id), strip_frame(ts.child_frame_id),
                              (float(t.x), float(t.y), float(t.z)),
                              (float(q.w), float(q.x), float(q.y), float(q.z)), topic))
     return out
@@ -65,7 +60,7 @@ def _header_frame(data: bytes, ros1: bool) -> str | None:
     raw = data[at + 4:at + 4 + n]
     if len(raw) != n:
         return None
-    return _strip(raw.rstrip(b"\0").decode("utf-8", "replace"))
+    return strip_frame(raw.rstrip(b"\0").decode("utf-8", "replace"))
 
 
 def starts_with_header(msgdef: str) -> bool:
@@ -105,7 +100,7 @@ def _mcap_frames(path: Path, topics: set[str], tf_messages: int = MAX_TF_MESSAGE
                    else store.deserialize_cdr(data, TF_MESSAGE))
             return _transforms(msg, channel.topic)
 
-        static = [t for t in tf if t.endswith("tf_static")]
+        static = [t for t in tf if is_static_topic(t)]
         for _, channel, message in reader.iter_messages(topics=static) if static else ():
             got.transforms.extend(tf_of(channel, message.data))
         dynamic = [t for t in tf if t not in static]
@@ -132,10 +127,10 @@ def _rosbags_frames(path: Path, topics: set[str], ros1: bool,
     got = LogFrames()
     with open_bag(str(path), ros1=ros1) as reader:
         tf = [c for c in reader.connections if normalize_msgtype(c.msgtype) == TF_MESSAGE]
-        static = [c for c in tf if c.topic.endswith("tf_static")]
+        static = [c for c in tf if is_static_topic(c.topic)]
         for conn, _, data in reader.messages(static) if static else ():  # [] would read all
             got.transforms.extend(_transforms(reader.deserialize(data, conn.msgtype), conn.topic))
-        dynamic = [c for c in tf if not c.topic.endswith("tf_static")]
+        dynamic = [c for c in tf if not is_static_topic(c.topic)]
         for n, (conn, _, data) in enumerate(reader.messages(dynamic) if dynamic else ()):
             if n >= tf_messages:
                 break
@@ -145,7 +140,7 @@ def _rosbags_frames(path: Path, topics: set[str], ros1: bool,
             for conn, _, data in reader.messages(conns) if conns else ():
                 header = getattr(reader.deserialize(data, conn.msgtype), "header", None)
                 if header is not None and hasattr(header, "frame_id"):
-                    got.frame_ids[topic] = _strip(header.frame_id)
+                    got.frame_ids[topic] = strip_frame(header.frame_id)
                 break
     return got
 

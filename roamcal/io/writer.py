@@ -33,6 +33,7 @@ from roamcal import __version__
 from roamcal import geometry as geo
 from roamcal.errors import RoamcalError
 from roamcal.fsutil import atomic_write_text
+from roamcal.io.tf_poses import TF_MESSAGE
 from roamcal.stream import KIND_COLUMNS, MeasurementStream, SensorData, SensorKind
 from roamcal.units import FIELD_UNITS
 
@@ -42,7 +43,6 @@ class LogWriteError(RoamcalError):
 
 
 QUAD_ODOMETRY = "quadrivio/msg/QuadOdometry"
-TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 TF_STATIC_TOPIC = "/tf_static"
 
 #: Message definitions (ROS .msg syntax) of types the writers know beyond the standard stores
