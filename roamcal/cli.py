@@ -368,6 +368,7 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     from roamcal import batch as bt
 
     config = _load_config(config_path)
+    inherited: tuple = ()
     if track_mode and calibration_path is None:
         raise click.UsageError("--track needs --calibration CALIBRATION.yaml")
     if calibration_path is not None:  # merged here, so Dask workers need not see the file
@@ -376,6 +377,12 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
 
         config, skipped = (tracking_config(config, calibration_path) if track_mode
                            else merge_calibration(config, calibration_path))
+        if track_mode:  # the calibration's own failed checks carry over to every track
+            from roamcal.checks import calibration_failures
+            from roamcal.config import load_calibration
+
+            inherited = tuple(calibration_failures(load_calibration(calibration_path),
+                                                   str(calibration_path)))
         for key in skipped:
             err_console.print(f"roamcal: warning: {calibration_path}: {key} is not a parameter "
                               f"of this config; ignored", markup=False, soft_wrap=True)
@@ -383,7 +390,9 @@ def batch_cmd(logs: tuple[Path, ...], config_path: Path, out_dir: Path, jobs: in
     opts = bt.BatchOptions(logs=tuple(str(x) for x in logs), config=config, out_dir=out_dir,
                            jobs=jobs, scheduler=scheduler, gates=tuple(rules), junit=junit_path,
                            force=force, track=track_mode, timeout_s=timeout_s,
-                           accept_checks=accept_checks)
+                           accept_checks=accept_checks,
+                           calibration_path=str(calibration_path) if track_mode else None,
+                           inherited_checks=inherited)
     with _BatchProgress(err_console) as progress:
         outcome = bt.run_batch(opts, progress)
     for gate in outcome.gate_failures:

@@ -28,7 +28,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from roamcal import geometry as geo
 from roamcal import report as rp
-from roamcal.checks import Check, calibration_failures, run_checks
+from roamcal.checks import Check, CheckFailure, calibration_failures, run_checks
 from roamcal.config import (
     Config,
     calibration_datum,
@@ -84,6 +84,9 @@ class TrackOptions:
     drop_gnss: tuple[tuple[float, float], ...] = ()  # seconds from the log start
     sigmas: bool = True
     accept_checks: bool = False  # --accept-checks: failed built-in checks are warnings
+    # the calibration file's own failed checks (roamcal.checks.calibration_failures)
+    inherited_checks: tuple[CheckFailure, ...] = ()
+    calibration_path: str | None = None  # where the calibration came from (checked: shows it)
 
 
 @dataclass
@@ -840,8 +843,12 @@ def track_stream(stream: MeasurementStream, config: Config, options: TrackOption
         seconds["full_batch"] = time.perf_counter() - tic
     result.gaps = drift_report(result.solution, cut, held, options.drop_gnss, causal, dead,
                                result.full.trajectory if result.full is not None else None)
-    result.solution.checks = run_checks(result.solution, config, stream=cut,
-                                        accepted=options.accept_checks)
+    checks = run_checks(result.solution, config, stream=cut, accepted=options.accept_checks)
+    if options.calibration_path is not None:  # the calibration's own failures carry over
+        checks = replace(checks, failed=(*options.inherited_checks, *checks.failed),
+                         checked={**checks.checked,
+                                  Check.CALIBRATION.value: [options.calibration_path]})
+    result.solution.checks = checks
     return result
 
 
@@ -886,11 +893,9 @@ def track(logs: Sequence[str | Path], calibration: str | Path, config: Config | 
         config = config_from_stream(stream)
     cfg, skipped = tracking_config(config, doc, refine=options.refine, where=str(calibration))
     load_s = time.perf_counter() - tic
+    options = replace(options, calibration_path=str(calibration),
+                      inherited_checks=tuple(calibration_failures(doc, str(calibration))))
     result = track_stream(stream, cfg, options, progress)
-    checks = result.solution.checks  # the calibration's own failures carry over
-    result.solution.checks = replace(
-        checks, failed=(*calibration_failures(doc, str(calibration)), *checks.failed),
-        checked={**checks.checked, Check.CALIBRATION.value: [str(calibration)]})
     result.skipped = skipped
     result.seconds["load"] = load_s
     result.calibration_path = Path(calibration)

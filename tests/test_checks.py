@@ -123,6 +123,13 @@ def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypat
     code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
                            cal / "calibration.yaml", "--out", out, "--force", "--accept-checks")
     assert code == 0, err
+    # batch --track: the same failure, per log, in summary.json
+    code, _, err = run_cli(monkeypatch, capsys, "batch", log, "-c", config, "--out",
+                           tmp_path / "batch", "--track", "--calibration",
+                           cal / "calibration.yaml", "--jobs", "1")
+    assert code == 1, err
+    summary = json.loads((tmp_path / "batch" / "summary.json").read_text())
+    assert "\"check\": \"calibration\"" in json.dumps(summary["logs"]), summary["logs"]
     # a calibration whose failures were accepted at calibrate carries nothing over
     code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "-c", config, "--out", cal,
                            "--force", "--accept-checks")

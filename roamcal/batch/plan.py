@@ -11,6 +11,7 @@ from pathlib import Path, PurePosixPath
 
 from roamcal.batch.errors import BatchError, one_line
 from roamcal.batch.gates import Drift, Rule
+from roamcal.checks import CheckFailure
 from roamcal.config import Config
 
 #: Runs one log into a folder: (local log path, config, output folder) -> message count or None.
@@ -37,6 +38,8 @@ class BatchOptions:
     runner: Runner | None = None
     timeout_s: float | None = None  # stop a log running longer (local processes only)
     accept_checks: bool = False  # failed built-in quality checks are warnings, not failures
+    calibration_path: str | None = None  # --calibration (track: its failed checks carry over)
+    inherited_checks: tuple[CheckFailure, ...] = ()  # that file's own failed checks
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,8 @@ class LogJob:
     runner: Runner | None = None  # None: calibrate (or track) with roamcal's own pipeline
     track: bool = False  # track with the calibration in config instead of calibrating
     accept_checks: bool = False  # failed built-in quality checks are warnings, not failures
+    calibration_path: str | None = None  # track: the calibration file, for its checks
+    inherited_checks: tuple[CheckFailure, ...] = ()
 
 
 def is_url(log: str) -> bool:
@@ -190,5 +195,7 @@ def plan(opts: BatchOptions) -> list[LogJob]:
         log_folder(opts.out_dir, stem)
     return [LogJob(log, log if is_url(log) else str(Path(log.removeprefix("file://")).absolute()),
                    stem, str(opts.out_dir / stem), opts.config, ship=ship, runner=opts.runner,
-                   track=opts.track, accept_checks=opts.accept_checks)
+                   track=opts.track, accept_checks=opts.accept_checks,
+                   calibration_path=opts.calibration_path,
+                   inherited_checks=opts.inherited_checks)
             for log, stem in zip(opts.logs, stems, strict=True)]

@@ -19,6 +19,7 @@ from roamcal import pipeline
 from roamcal import track as tk
 from roamcal.batch.errors import layer_name, one_line
 from roamcal.batch.plan import LogJob, is_url
+from roamcal.checks import CheckFailure
 from roamcal.config import Config
 from roamcal.errors import LogReadError, RoamcalError
 from roamcal.fsutil import check_log_paths
@@ -51,12 +52,15 @@ def calibrate_runner(log: Path, config: Config, out: Path, *, accept_checks: boo
     return pipeline.calibrate([log], config, out, accept_checks=accept_checks).messages
 
 
-def track_runner(log: Path, config: Config, out: Path, *, accept_checks: bool = False
-                 ) -> int | None:
-    """Track one log with the calibration already in ``config`` (roamcal.track's batch mode)."""
+def track_runner(log: Path, config: Config, out: Path, *, accept_checks: bool = False,
+                 calibration_path: str | None = None,
+                 inherited_checks: tuple[CheckFailure, ...] = ()) -> int | None:
+    """Track one log with the calibration already in ``config`` (roamcal.track's batch mode);
+    the calibration file's own failed checks carry over, as in ``roamcal track``."""
     stream = load_stream([log], config)
-    tk.write_outputs(out, tk.track_stream(stream, config,
-                                          tk.TrackOptions(accept_checks=accept_checks)))
+    options = tk.TrackOptions(accept_checks=accept_checks, calibration_path=calibration_path,
+                              inherited_checks=inherited_checks)
+    tk.write_outputs(out, tk.track_stream(stream, config, options))
     return stream.n_messages
 
 
@@ -88,8 +92,10 @@ def run_log(job: LogJob) -> LogResult:
     """Run one log into its folder; never raise: a failure is a result with its error."""
     tic = time.perf_counter()
     host = socket.gethostname()
-    runner = job.runner or partial(track_runner if job.track else calibrate_runner,
-                                   accept_checks=job.accept_checks)
+    runner = job.runner or (
+        partial(track_runner, accept_checks=job.accept_checks,
+                calibration_path=job.calibration_path, inherited_checks=job.inherited_checks)
+        if job.track else partial(calibrate_runner, accept_checks=job.accept_checks))
     with tempfile.TemporaryDirectory(prefix="roamcal-batch-") as tmp:
         out = Path(tmp) / "out" if job.ship else Path(job.out_dir)
         try:
