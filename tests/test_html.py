@@ -176,3 +176,21 @@ def test_report_of_an_older_run_without_plot_files_still_builds(sim_run: SimRun,
     page = _page_text(build_report(old))
     assert 1 <= len(page.images) < len(_page(sim_run.out / "report.html").images)
     assert "wheels.k_speed" in build_report(old)
+
+
+def test_residual_plot_of_held_components_warns_nothing() -> None:
+    """A planar pose source holds z, roll and pitch: their residuals are all NaN-whitened."""
+    import warnings
+
+    import pandas as pd
+
+    from roamcal.report.plots import residual_figure
+
+    t = np.arange(20.0)
+    rows = [{"sensor": "pose", "component": c, "t": ti, "residual": r, "whitened": w,
+             "outlier": False, "downweighted": False}
+            for ti in t for c, r, w in (("x", 0.01 * ti, 0.2 * ti), ("z", 0.0, np.nan))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        png = residual_figure(pd.DataFrame(rows), "pose", 0.0)
+    assert png is not None and png[:4] == b"\x89PNG"

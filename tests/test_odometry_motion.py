@@ -74,3 +74,33 @@ def test_turtlebot_odometry_and_amcl_calibrate(tmp_path: Path) -> None:
     tab = sol.residuals["amcl_pose"].table
     assert np.sqrt(np.mean(tab["x"] ** 2)) < 0.15 and np.sqrt(np.mean(tab["y"] ** 2)) < 0.15
     assert (tmp_path / "out" / "calibration.yaml").exists()
+
+
+def test_slip_noise_grows_with_the_distance_driven_and_not_at_standstill() -> None:
+    from roamcal.models import factors as fx
+    from roamcal.models.twist import slip_variance
+
+    t = np.arange(0.0, 4.0, 0.02)  # 50 Hz readings, 1 s keyframes
+    speed = np.where(t < 2.0, 0.0, 1.5)  # standing, then 1.5 m/s
+    pieces = fx.twist_pieces(t, np.arange(0.0, 4.01, 1.0))
+    var = slip_variance(pieces, speed, slip=0.1, slip_yaw=0.01)
+    assert np.allclose(var[0], 0.0)  # standstill: no slip
+    assert var[1, 0] < 0.02 * var[3, 0]  # only the first moving reading's half-period
+    assert np.allclose(var[2:, 0], 0.1 ** 2 * 1.5, rtol=0.03)  # slip²·d, d = 1.5 m
+    assert np.allclose(var[2:, 3], 0.01 ** 2 * 1.5, rtol=0.03)
+    assert np.allclose(var[:, 2], 0.0)
+
+
+def test_configured_slip_noise_widens_the_odometry_sigmas() -> None:
+    sim = simulate(robot(duration=40.0, seed=3))
+    base = calibrate(sim.stream, parse_config(sim.config, "<sim>"))
+    cfg = {**sim.config, "sensors": {k: dict(v) for k, v in sim.config["sensors"].items()}}
+    cfg["sensors"]["diff"]["noise"] = {**cfg["sensors"]["diff"].get("noise", {}),
+                                       "slip": 0.02, "slip_yaw": 0.005}
+    slipped = calibrate(sim.stream, parse_config(cfg, "<sim>"))
+    assert slipped.solver.converged
+    truth = sim.calibration["sensors"]["diff"]
+    for name in ("wheel_radius_left", "track_width"):
+        a, b = base.param("diff", name), slipped.param("diff", name)
+        assert float(b.sigma) > 1.2 * float(a.sigma), name
+        assert abs(float(b.value) - truth[name]["value"]) < 3 * float(b.sigma), name

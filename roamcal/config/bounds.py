@@ -17,8 +17,11 @@ ROTATION = ANGLES
 
 #: Every noise setting is a sigma (or density) in its key's unit; robust_k is in sigmas.
 NOISE = Bound(1e-12, 1e6, "a noise sigma in its unit", positive=True)
-NOISE_SPECIAL: dict[str, Bound] = {"robust_k": Bound(0.1, 100.0, "a robust-kernel threshold "
-                                                                 "in sigmas")}
+NOISE_SPECIAL: dict[str, Bound] = {
+    "robust_k": Bound(0.1, 100.0, "a robust-kernel threshold in sigmas"),
+    "slip": Bound(0.0, 10.0, "a position sigma per square-root metre driven (0: none)"),
+    "slip_yaw": Bound(0.0, 10.0, "a heading sigma per square-root metre driven (0: none)"),
+}
 
 KEYFRAME_RATE = Bound(0.1, 200.0, "keyframes per second")
 MAX_ITERATIONS = Bound(1.0, 100_000.0, "solver iterations")

@@ -196,7 +196,8 @@ def _sensor(c: _Checker, name: str, raw: Any) -> SensorConfig:
     units = _units(c, s.get("units"), key, (*spec.unit_keys, "t") if file else spec.unit_keys)
     noise = c.mapping(s.get("noise"), f"{key}.noise")
     c.unknown_keys(noise, tuple(n.name for n in spec.noise), f"{key}.noise")
-    noise_f = {k: c.number(v, f"{key}.noise.{k}", positive=True) for k, v in noise.items()}
+    noise_f = {k: c.number(v, f"{key}.noise.{k}", positive=bounds.noise_bound(k).positive)
+               for k, v in noise.items()}
     for k, v in noise_f.items():
         c.within(v, f"{key}.noise.{k}", bounds.noise_bound(k))
     params = _params(c, s.get("params"), key, kind)

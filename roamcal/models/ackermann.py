@@ -12,6 +12,7 @@ import numpy as np
 
 from roamcal.models.spec import (
     RAW_GAIN,
+    SLIP_NOISE,
     TIME_OFFSET,
     Bound,
     ModelSpec,
@@ -45,6 +46,7 @@ SPEC = ModelSpec(
         NoiseSpec("yaw_rate", "rad/s", 0.02, "yaw rate sigma"),
         NoiseSpec("lateral", "m/s", 0.05, "lateral velocity pseudo-measurement sigma"),
         NoiseSpec("vertical", "m/s", 0.1, "vertical velocity pseudo-measurement sigma"),
+        *SLIP_NOISE,
     ),
     unit_keys=("speed", "steer"),
 )

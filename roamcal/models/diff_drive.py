@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from roamcal.models.spec import TIME_OFFSET, Bound, ModelSpec, NoiseSpec, ParamSpec, Physical
+from roamcal.models.spec import (
+    SLIP_NOISE,
+    TIME_OFFSET,
+    Bound,
+    ModelSpec,
+    NoiseSpec,
+    ParamSpec,
+    Physical,
+)
 from roamcal.models.twist import TwistSensor
 
 _RADIUS = Bound(0.0, 10.0, "a wheel radius in metres", positive=True)
@@ -27,6 +35,7 @@ SPEC = ModelSpec(
         NoiseSpec("yaw_rate", "rad/s", 0.02, "yaw rate sigma"),
         NoiseSpec("lateral", "m/s", 0.05, "lateral velocity pseudo-measurement sigma"),
         NoiseSpec("vertical", "m/s", 0.1, "vertical velocity pseudo-measurement sigma"),
+        *SLIP_NOISE,
     ),
     unit_keys=("wheel",),
 )

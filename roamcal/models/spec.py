@@ -133,6 +133,17 @@ class NoiseSpec:
     doc: str = ""
 
 
+#: Odometry noise that grows with the distance driven (wheel slip), beside the readings' own:
+#: an interval's position variance gains slip²·d and its heading variance slip_yaw²·d (d in m).
+#: 0 (the default) keeps the readings' white noise only, which is what the simulator draws.
+SLIP_NOISE = (
+    NoiseSpec("slip", "m/sqrt(m)", 0.0, "forward and lateral position sigma per square-root "
+              "metre driven (wheel slip; 0: none)"),
+    NoiseSpec("slip_yaw", "rad/sqrt(m)", 0.0, "heading sigma per square-root metre driven "
+              "(0: none)"),
+)
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """A sensor kind's parameters and noise settings, plus the ``units:`` keys it accepts."""

@@ -91,6 +91,7 @@ class TwistSensor(SensorBase):
     pieces: fx.TwistPieces  # at the configured time offset dt0
     t_key: np.ndarray
     dt0: float = 0.0
+    slip_var: np.ndarray | None = None  # (n_int, 4): the slip noise's variance per interval
     slots: tuple[CalibEntry | None, ...] = ()
     n_calib: int = 0
     _cache: list[tuple[float, fx.TwistPieces]] = field(default_factory=list, repr=False)
@@ -194,14 +195,25 @@ class TwistSensor(SensorBase):
         dt0 = float(cfg.param(TIME_OFFSET.name))
         timed = dt0 != 0.0 or TIME_OFFSET.name in cfg.estimate
         cut = fx.linear_pieces if timed else fx.twist_pieces
+        fixed = np.array([float(cfg.param(p)) for p in spec.param_names])
+        pieces = cut(t_s[ok] - dt0, frame.t_key)
+        slip = None
+        if noise["slip"] > 0 or noise["slip_yaw"] > 0:
+            speed = cls.reverse_speed(z, fixed)
+            slip = slip_variance(pieces, speed, noise["slip"], noise["slip_yaw"])
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s[ok],
-                   z=z,
-                   fixed=np.array([float(cfg.param(p)) for p in spec.param_names]),
+                   z=z, fixed=fixed,
                    r_bs=geo.rpy_to_matrix(np.asarray(cfg.rotation_rpy, float)),
                    t_bs=np.asarray(cfg.position, float),
                    sigma=np.array([noise["speed"], noise["lateral"], noise["vertical"],
                                    noise["yaw_rate"]]),
-                   pieces=cut(t_s[ok] - dt0, frame.t_key), t_key=frame.t_key, dt0=dt0)
+                   pieces=pieces, slip_var=slip, t_key=frame.t_key, dt0=dt0)
+
+    def interval_variance(self, pieces: fx.TwistPieces) -> np.ndarray:
+        """Return each interval's variance [speed, lateral, vertical, yaw]: held readings' white
+        noise (:func:`fx.twist_variance`) plus the slip noise of the distance driven."""
+        var = fx.twist_variance(pieces, self.sigma)
+        return var if self.slip_var is None else var + self.slip_var
 
     def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Return the kind's parameters listed under ``estimate:``, in spec order."""
@@ -292,8 +304,10 @@ class TwistSensor(SensorBase):
             noise = replace(pieces, covered=noise.covered & pieces.covered)
         if pieces.reading2 is None:  # held readings (no offset): as before
             return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull,
-                                 self.sigma)
+                                 self.sigma, self.interval_variance(noise))
         var, dvar = fx.linear_variance(pieces, self.sigma)
+        if self.slip_var is not None:  # held at the configured offset's distances
+            var = var + self.slip_var
         s = self.slots[self.n_model()]
         return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull, self.sigma,
                              var, dvar, None if s is None else s.start)
@@ -373,7 +387,7 @@ class TwistSensor(SensorBase):
 
         delta = self.motion(state.c)
         pieces = self.pieces_at(self.time_offset(state.c))
-        sd = np.sqrt(fx.twist_variance(pieces, self.sigma))  # speed, lateral, vertical, yaw
+        sd = np.sqrt(self.interval_variance(pieces))  # speed, lateral, vertical, yaw
         ok = pieces.covered & np.all(sd > 0, axis=1)
         t_bs = gtsam.Pose3(gtsam.Rot3(self.r_bs), self.t_bs)
         ad = t_bs.AdjointMap()
@@ -389,3 +403,20 @@ class TwistSensor(SensorBase):
             model = gtsam.noiseModel.Gaussian.Covariance(cov)
             out[k + 1] = [gtsam.BetweenFactorPose3(X(k), X(k + 1), rel_b, model)]
         return out
+
+
+def slip_variance(pieces: fx.TwistPieces, speed: np.ndarray, slip: float, slip_yaw: float
+                  ) -> np.ndarray:
+    """Return (n_int, 4) variances [speed, lateral, vertical, yaw] of wheel slip per interval.
+
+    Slip grows with the distance driven, not with time: an interval that drives d metres gains
+    slip²·d on its forward and lateral rows and slip_yaw²·d on its heading row (a standing
+    vehicle gains nothing). d comes from the readings at the configured parameters and time
+    offset, so the weights stay fixed while the solve moves them.
+    """
+    d = np.bincount(pieces.interval, weights=pieces.tau * np.abs(pieces.values(speed)),
+                    minlength=pieces.n_intervals)
+    out = np.zeros((pieces.n_intervals, 4))
+    out[:, 0] = out[:, 1] = slip ** 2 * d
+    out[:, 3] = slip_yaw ** 2 * d
+    return out

@@ -143,8 +143,9 @@ def residual_figure(table: pd.DataFrame, sensor: str, t0: float) -> bytes | None
         c = COLORS[i % len(COLORS)]
         v = part[col].to_numpy(float)
         ok = np.isfinite(v)
-        ax_h.hist(np.clip(v[ok], -lim, lim), bins=bins, density=True, histtype="step",
-                  color=c, label=str(comp))
+        if ok.any():  # a held component (planar z, roll, pitch) has no whitened residual
+            ax_h.hist(np.clip(v[ok], -lim, lim), bins=bins, density=True, histtype="step",
+                      color=c, label=str(comp))
         idx = stride_index(len(part), MAX_RESIDUAL_POINTS)
         tt = part["t"].to_numpy(float)[idx] - t0
         ax_t.plot(tt, v[idx], ".", ms=2, color=c, alpha=0.6, rasterized=True)
