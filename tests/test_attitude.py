@@ -153,6 +153,7 @@ def test_preintegration_matches_sequential_rotations() -> None:
     np.testing.assert_allclose(pre.d_r[0], rot.matrix(), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_two_magnetometers_share_one_world() -> None:
     stream, _ = handheld_stream(duration=40.0, disturbance=None)
     second = stream["mag"].table.copy()

@@ -365,6 +365,7 @@ def _modules_after(code: str) -> set[str]:
     return set(out.split())
 
 
+@pytest.mark.slow
 def test_batch_sits_on_top_and_draws_nothing() -> None:
     """No per-run module imports roamcal.batch; batch needs no terminal library (the CLI draws)."""
     below = _modules_after("import roamcal.pipeline, roamcal.track, roamcal.report, "

@@ -102,9 +102,8 @@ def test_gain_far_from_its_initial_value_fails_physical_range(tmp_path, monkeypa
     assert "initial value" in failed[0]["limit"]
 
 
-def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypatch,
-                                                             capsys) -> None:
-    """A calibration that failed physical_range gives track exit 1 (`calibration file`)."""
+def _failed_calibration(tmp_path: Path, monkeypatch, capsys) -> tuple[Path, Path, Path]:
+    """A drive whose calibration fails physical_range (k_speed 3x): (log, config, cal dir)."""
     def slip(config: dict) -> None:
         config["sensors"]["wheels"]["params"]["k_speed"] *= 3.0
 
@@ -112,6 +111,13 @@ def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypat
     cal = tmp_path / "cal"
     code, _, err = run_cli(monkeypatch, capsys, "calibrate", log, "-c", config, "--out", cal)
     assert code == 1, err
+    return log, config, cal
+
+
+def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypatch,
+                                                             capsys) -> None:
+    """A calibration that failed physical_range gives track exit 1 (`calibration file`)."""
+    log, _, cal = _failed_calibration(tmp_path, monkeypatch, capsys)
     out = tmp_path / "track"
     code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
                            cal / "calibration.yaml", "--out", out)
@@ -123,7 +129,24 @@ def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypat
     code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
                            cal / "calibration.yaml", "--out", out, "--force", "--accept-checks")
     assert code == 0, err
-    # batch --track: the same failure, per log, in summary.json
+
+
+def test_only_an_unaccepted_failed_calibration_fails_the_track() -> None:
+    failed = {"check": "physical_range", "sensor": "wheels", "parameter": "k_speed"}
+    out = checks.calibration_failures({"checks": {"status": "failed", "failed": [failed]}},
+                                      "cal.yaml")
+    assert len(out) == 1 and out[0].check is checks.Check.CALIBRATION
+    assert "cal.yaml" in out[0].message and "physical_range wheels.k_speed" in out[0].message
+    for status in ("passed", "accepted"):
+        doc = {"checks": {"status": status, "failed": [failed] if status != "passed" else []}}
+        assert checks.calibration_failures(doc, "cal.yaml") == []
+    assert checks.calibration_failures({}, "old.yaml") == []  # a file from before the checks
+
+
+@pytest.mark.slow
+def test_batch_track_inherits_the_failed_calibration_and_an_accepted_one_passes(
+        tmp_path, monkeypatch, capsys) -> None:
+    log, config, cal = _failed_calibration(tmp_path, monkeypatch, capsys)
     code, _, err = run_cli(monkeypatch, capsys, "batch", log, "-c", config, "--out",
                            tmp_path / "batch", "--track", "--calibration",
                            cal / "calibration.yaml", "--jobs", "1")
@@ -135,7 +158,7 @@ def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypat
                            "--force", "--accept-checks")
     assert code == 0, err
     code, _, err = run_cli(monkeypatch, capsys, "track", log, "--calibration",
-                           cal / "calibration.yaml", "--out", out, "--force")
+                           cal / "calibration.yaml", "--out", tmp_path / "track", "--force")
     assert code == 0, err
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from cliutil import run_main
 
 from roamcal.config import (
     Datum,
@@ -214,7 +215,9 @@ def _commands_taking_a_config() -> dict[str, list[str]]:
     return out
 
 
-def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
+def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing may land in the caller's folder
     commands = _commands_taking_a_config()
     if not commands:
         pytest.skip("no roamcal command takes --config yet")
@@ -222,15 +225,12 @@ def test_cli_exits_2_with_one_line_on_a_bad_config(tmp_path: Path) -> None:
     log = write(tmp_path, "t,gyro_x,gyro_y,gyro_z,accel_x,accel_y,accel_z\n0,0,0,0,0,0,9.8\n",
                 "imu.csv")
     dummy = write(tmp_path, "x: 1\n", "dummy.yaml")
-    for command, required in commands.items():
+    for command, required in commands.items():  # in-process: the next test runs a process
         extra = [a for opt in required for a in (opt, str(dummy))]
-        proc = subprocess.run(
-            [sys.executable, "-c", "from roamcal.cli import main; main()", command,
-             "--config", str(bad), *extra, str(log)],
-            capture_output=True, text=True, timeout=120, cwd=tmp_path)
-        assert proc.returncode == 2, (command, proc.stderr)
-        assert "Traceback" not in proc.stderr
-        assert "sensors.imu.units.gyro" in proc.stderr and str(bad.name) in proc.stderr
+        code, _, err = run_main(command, "--config", bad, *extra, log)
+        assert code == 2, (command, err)
+        assert "Traceback" not in err
+        assert "sensors.imu.units.gyro" in err and str(bad.name) in err
 
 
 def test_cli_main_turns_a_config_error_into_exit_2_and_one_line(tmp_path: Path) -> None:

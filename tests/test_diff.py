@@ -102,6 +102,7 @@ def test_cli_bad_file_is_one_line_exit_2(tmp_path: Path, monkeypatch, capsys) ->
     assert code == 2 and "missing.yaml" in err
 
 
+@pytest.mark.slow
 def test_two_simulated_runs_agree_within_their_sigmas(sim_run: SimRun, tmp_path: Path) -> None:
     """Same vehicle, two seeds: the calibrations differ by a few sigmas at most."""
     other = simulated_run(tmp_path / "b", seed=1)

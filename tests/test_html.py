@@ -142,6 +142,7 @@ print(*sys.modules)
 """
 
 
+@pytest.mark.slow  # a subprocess run; the full suite keeps it
 def test_report_is_built_from_the_run_folder_alone(sim_run: SimRun, tmp_path: Path) -> None:
     """The page comes from the run's files: no log read, no solve, no GTSAM (it stays quick).
 

@@ -7,6 +7,7 @@ module counts, including those inside functions, since a lazy import is still a 
 from __future__ import annotations
 
 import ast
+import functools
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,10 +35,20 @@ def type_only_lines(tree: ast.Module) -> set[int]:
     return lines
 
 
-def imports(path: Path, *, runtime_only: bool = False
-            ) -> Iterator[tuple[str, list[str], int]]:
-    """Yield (imported module, imported names, line) for every import in a file."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
+@functools.cache
+def parsed(path: Path) -> ast.Module:
+    """Return a module's syntax tree, parsed once for every rule (the tests only read it)."""
+    return ast.parse(path.read_text(encoding="utf-8"))
+
+
+@functools.cache
+def imports(path: Path, *, runtime_only: bool = False) -> tuple[tuple[str, list[str], int], ...]:
+    """Return (imported module, imported names, line) for every import in a file (read once)."""
+    return tuple(_imports(path, runtime_only))
+
+
+def _imports(path: Path, runtime_only: bool) -> Iterator[tuple[str, list[str], int]]:
+    tree = parsed(path)
     here = module_name(path)
     package = here if path.name == "__init__.py" else here.rpartition(".")[0]
     skip = type_only_lines(tree) if runtime_only else set()
@@ -122,7 +133,7 @@ def test_no_private_name_imported_across_modules() -> None:
 def test_no_private_attribute_of_another_roamcal_module() -> None:
     bad = []
     for mod, path in MODULES.items():
-        tree = ast.parse(path.read_text(encoding="utf-8"))
+        tree = parsed(path)
         aliases = {}
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("roamcal"):
@@ -180,7 +191,7 @@ def test_bench_scripts_import_what_exists() -> None:
 
     missing = []
     for path in sorted((PACKAGE.parent / "bench").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        for node in ast.walk(parsed(path)):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("roamcal"):
                 mod = importlib.import_module(node.module)
                 for alias in node.names:

@@ -43,8 +43,10 @@ def _assert_calibrated(sim, stream: MeasurementStream | None = None) -> None:
     # GNSS stopping 10 s before the IMU (stage one meets GTSAM's indeterminate IMU-only tail;
     # the single solve from the guess converges)
     pytest.param(dict(gnss_outage_s=(50.0, 60.0)), id="outage-to-the-end"),
-    pytest.param(dict(imu_rate_hz=10.0, gnss_rate_hz=1.0, truth_rate_hz=10.0), id="imu10-gnss1"),
-    pytest.param(dict(imu_rate_hz=200.0, gnss_rate_hz=10.0), id="imu200-gnss10"),
+    pytest.param(dict(imu_rate_hz=10.0, gnss_rate_hz=1.0, truth_rate_hz=10.0), id="imu10-gnss1",
+                 marks=pytest.mark.slow),
+    pytest.param(dict(imu_rate_hz=200.0, gnss_rate_hz=10.0), id="imu200-gnss10",
+                 marks=pytest.mark.slow),
     pytest.param(dict(gnss_rate_hz=0.5), id="gnss0.5"),
 ])
 def test_default_keyframe_rate_calibrates(opts) -> None:

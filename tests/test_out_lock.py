@@ -50,6 +50,7 @@ def error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.startswith("roamcal: error:")]
 
 
+@pytest.mark.slow  # a subprocess run; the full suite keeps it
 def test_a_second_run_into_a_busy_folder_exits_2_at_once_naming_the_pid(
         sim_run: SimRun, tmp_path: Path) -> None:
     out = tmp_path / "out"
@@ -83,6 +84,7 @@ def test_a_second_run_into_a_busy_folder_exits_2_at_once_naming_the_pid(
     assert not (out / LOCK_FILE).exists()  # released on exit
 
 
+@pytest.mark.slow  # a subprocess run; the full suite keeps it
 def test_the_lock_of_a_killed_run_does_not_block(sim_run: SimRun, tmp_path: Path) -> None:
     out = tmp_path / "out"
     first = start_calibrate(sim_run, out)

@@ -125,6 +125,7 @@ def test_a_full_disk_while_staging_leaves_the_old_set(
     assert snapshot(out) == before
 
 
+@pytest.mark.slow  # a subprocess run; the full suite keeps it
 def test_a_killed_batch_leaves_a_summary_that_agrees_with_the_log_folders(
         drives_20s: dict[int, Path], tmp_path: Path) -> None:
     out = tmp_path / "batch"

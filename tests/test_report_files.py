@@ -219,6 +219,7 @@ with atomic_open(sys.argv[1]) as fh:
 """
 
 
+@pytest.mark.slow  # a subprocess run; the full suite keeps it
 def test_killed_mid_write_leaves_calibration_intact(sim_run: SimRun, tmp_path: Path) -> None:
     out = tmp_path / "out"
     res = sim_run.result

@@ -92,7 +92,7 @@ def imu_wheels_run(tmp_path_factory):
     return folder, log
 
 
-@pytest.mark.parametrize("mode", ["batch", "fixed-lag"])
+@pytest.mark.parametrize("mode", ["batch", pytest.param("fixed-lag", marks=pytest.mark.slow)])
 def test_track_dead_reckons_imu_and_wheels(imu_wheels_run, mode, monkeypatch, capsys) -> None:
     """No position source: track writes a dead-reckoned trajectory whose sigmas grow."""
     folder, log = imu_wheels_run

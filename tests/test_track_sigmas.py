@@ -89,6 +89,7 @@ def _correlated_fixes(sim, sigma_m: float, tau_s: float, seed: int) -> None:
                                             list(g.warnings), dict(g.units))
 
 
+@pytest.mark.slow
 def test_correlated_fixes_widen_the_sigmas_toward_the_error() -> None:
     # real receivers' errors drift over seconds; the config still says 0.3 m white. One drive is
     # one draw of that drift (the whole track shares it), so this checks the sigmas widen to the
