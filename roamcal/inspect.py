@@ -25,6 +25,7 @@ from roamcal.io import FORMATS, detect_format
 from roamcal.io.ros.mapping import default_kind, sensor_name
 from roamcal.io.ros.types import TopicInfo, TopicScan
 from roamcal.io.tf import LogFrames
+from roamcal.models.pose import planar_reason
 from roamcal.pipeline import Readiness
 from roamcal.stream import MeasurementStream, SensorKind
 
@@ -288,28 +289,6 @@ def tf_candidate(frames: LogFrames, reports: Sequence[TopicReport]) -> TfCandida
         return TfCandidate(reports[0].file if reports else "", topic, world, str(base),
                            chain_text(chain, world), covered[0] if covered else None)
     return None
-
-
-#: A pose source is planar (2-D SLAM, amcl) when its z spans less than this over the log...
-PLANAR_Z_M = 0.02
-#: ...and its roll and pitch stay within this.
-PLANAR_TILT_RAD = float(np.radians(0.5))
-
-
-def planar_reason(z: np.ndarray, quat: np.ndarray) -> str | None:
-    """Say why a pose series looks planar (z flat, roll and pitch level), or None."""
-    ok = np.isfinite(z) & np.isfinite(quat).all(axis=1)
-    if ok.sum() < 2:
-        return None
-    from roamcal.geometry import matrix_to_rpy, quat_to_matrix
-
-    z_span = float(np.ptp(z[ok]))
-    tilt = float(np.abs(matrix_to_rpy(quat_to_matrix(quat[ok]))[:, :2]).max())
-    if z_span >= PLANAR_Z_M or tilt >= PLANAR_TILT_RAD:
-        return None
-    return (f"planar: over the log z spans {z_span * 100:.2g} cm and |roll|, |pitch| stay "
-            f"within {np.degrees(tilt):.2g} deg (a 2-D source: amcl or 2-D SLAM), so only x, y "
-            f"and yaw are used; set false for a source that measures height and tilt")
 
 
 def _planar_sources(file: str, topics: dict[str, str], cand: TfCandidate | None

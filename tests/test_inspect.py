@@ -17,12 +17,12 @@ from roamcal.config import load_config, parse_config
 from roamcal.inspect import (
     TopicReport,
     inspect_logs,
-    planar_reason,
     print_drop_summary,
     tf_candidate,
 )
 from roamcal.io import load_stream
 from roamcal.io.tf import LogFrames, Transform
+from roamcal.models.pose import planar_reason
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real"
 

@@ -62,6 +62,7 @@ def test_ackermann_without_imu_calibrates_k_speed() -> None:
 @pytest.mark.skipif(not TURTLEBOT.exists(), reason="turtlebot MCAP not present")
 def test_turtlebot_odometry_and_amcl_calibrate(tmp_path: Path) -> None:
     from roamcal.pipeline import calibrate as run
+    from roamcal.pipeline import summary_doc
 
     res = run([TURTLEBOT], None, tmp_path / "out")
     sol = res.solution
@@ -74,6 +75,9 @@ def test_turtlebot_odometry_and_amcl_calibrate(tmp_path: Path) -> None:
     tab = sol.residuals["amcl_pose"].table
     assert np.sqrt(np.mean(tab["x"] ** 2)) < 0.15 and np.sqrt(np.mean(tab["y"] ** 2)) < 0.15
     assert (tmp_path / "out" / "calibration.yaml").exists()
+    assert res.config.sensors["amcl_pose"].planar  # the auto config, like inspect's, sees 2-D
+    hints = {(h["sensor"], h["component"]) for h in summary_doc(res)["checks"]["noise_hints"]}
+    assert ("odom", "vertical") not in hints  # held by construction: no "lower it"
 
 
 def test_slip_noise_grows_with_the_distance_driven_and_not_at_standstill() -> None:

@@ -180,6 +180,11 @@ def test_noise_hints_say_which_way() -> None:
     rows = stat_rows({"sensors": {"gnss": {"downweighted": 2, "components": {
         "e": {"unit": "m", "count": 5, "whitened_rms": 3.0}}}}})
     assert rows[0]["hint"].startswith("noise too tight") and rows[0]["downweighted"] == 2
+    # a component the graph holds (residual exactly 0, e.g. z without an IMU) gets no hint
+    rows = stat_rows({"sensors": {"odom": {"components": {
+        "vertical": {"unit": "m/s", "count": 9, "rms": 0.0, "whitened_rms": 0.0},
+        "lateral": {"unit": "m/s", "count": 9, "rms": 1e-4, "whitened_rms": 0.01}}}}})
+    assert [r["hint"] != "" for r in rows] == [False, True]
 
 
 # ----------------------------------------------------------------------------- atomic writes

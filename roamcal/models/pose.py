@@ -42,6 +42,26 @@ if TYPE_CHECKING:
     from roamcal.stream import SensorData
 
 
+#: A pose source is planar (2-D SLAM, amcl) when its z spans less than this over the log...
+PLANAR_Z_M = 0.02
+#: ...and its roll and pitch stay within this.
+PLANAR_TILT_RAD = float(np.radians(0.5))
+
+
+def planar_reason(z: np.ndarray, quat: np.ndarray) -> str | None:
+    """Say why a pose series looks planar (z flat, roll and pitch level), or None."""
+    ok = np.isfinite(z) & np.isfinite(quat).all(axis=1)
+    if ok.sum() < 2:
+        return None
+    z_span = float(np.ptp(z[ok]))
+    tilt = float(np.abs(geo.matrix_to_rpy(geo.quat_to_matrix(quat[ok]))[:, :2]).max())
+    if z_span >= PLANAR_Z_M or tilt >= PLANAR_TILT_RAD:
+        return None
+    return (f"planar: over the log z spans {z_span * 100:.2g} cm and |roll|, |pitch| stay "
+            f"within {np.degrees(tilt):.2g} deg (a 2-D source: amcl or 2-D SLAM), so only x, y "
+            f"and yaw are used; set false for a source that measures height and tilt")
+
+
 @dataclass(frozen=True)
 class PoseInput:
     """One absolute-pose sensor's readings: x y z qw qx qy qz and [roll pitch yaw x y z] sigmas."""

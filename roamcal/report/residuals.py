@@ -121,6 +121,13 @@ def noise_hint(whitened_rms: float | None) -> str:
     return ""
 
 
+def _held(component: dict[str, Any]) -> bool:
+    """True for a component nothing else pulls on (residual exactly 0: z without an IMU, a
+    planar source's z, roll and pitch): its noise setting changes nothing, so it earns no hint."""
+    rms = component.get("rms")
+    return rms is not None and float(rms) == 0.0
+
+
 def stat_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
     """Return one row per sensor component of a residuals.json document, with its hint."""
     rows = []
@@ -131,7 +138,8 @@ def stat_rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
                          "whitened_rms": c.get("whitened_rms"), "p50": c.get("p50"),
                          "p95": c.get("p95"), "max": c.get("max"),
                          "downweighted": s.get("downweighted", 0),
-                         "hint": "" if comp in NO_HINT else noise_hint(c.get("whitened_rms"))})
+                         "hint": "" if comp in NO_HINT or _held(c)
+                         else noise_hint(c.get("whitened_rms"))})
     return rows
 
 
