@@ -215,8 +215,9 @@ def _range_failures(p: ParamEstimate, phys: Physical, initial: Any,
         out.append(CheckFailure(
             Check.PHYSICAL, p.sensor, f"{p.name}{label}", float(x),
             phys.limit + ("" if phys.relative else f" {p.unit}"),
-            f"{p.key}{label} = {shown}, outside {phys.limit} ({phys.why}): the solve put "
-            f"something else into it; check the config's initial values and units"))
+            f"{p.key}{label} = {shown}, outside {phys.limit} ({phys.why}): "
+            + (phys.advice or "the solve put something else into it; check the config's "
+                              "initial values and units")))
     return out
 
 

@@ -263,3 +263,17 @@ def test_real_logs_give_physical_results_or_a_named_check(log, config) -> None:
     for name, r in sol.residuals.items():
         share = r.downweighted / max(1, len(r.table))
         assert share <= 0.2 or ("downweighted", name, "") in named, name
+
+
+def test_an_odometry_scale_far_from_1_names_slip_as_well_as_units() -> None:
+    """The Jackal's skid steer turns at a fifth of its wheels' yaw rate: say so, not only units."""
+    from roamcal.config import parse_config
+
+    cfg = parse_config({"sensors": {"odom": {"kind": "odometry", "topic": "/odom",
+                                             "estimate": ["yaw_rate_scale"]}}})
+    sol = type("S", (), {"params": [ParamEstimate("odom", "yaw_rate_scale", np.asarray(0.1976),
+                                                  np.asarray(5e-4), "1", True)]})()
+    found, seen = checks.physical_ranges(sol, cfg)  # type: ignore[arg-type]
+    assert seen == ["odom.yaw_rate_scale"] and len(found) == 1
+    assert "slip" in found[0].message and "units" in found[0].message
+    assert "--accept-checks" in found[0].message

@@ -127,3 +127,19 @@ def test_jackal_without_config(tmp_path: Path) -> None:
     assert not any(f.check.value == "position_source" for f in res.checks.failed)
     assert "position_source" not in res.checks.checked
     assert any("speed_scale" in n for n in res.solution.notes)
+    # Its skid steer turns far less than its wheels say: the IMU's own orientation (a second
+    # way, not in the graph) travels 10.2 rad of yaw where the odometry's pose claims 47.9.
+    from roamcal import geometry as geo
+
+    imu, odo = res.stream["imu_data"].table, res.stream["jackal_velocity_controller_odom"].table
+
+    def yaw_travelled(table) -> float:
+        q = table[["qw", "qx", "qy", "qz"]].to_numpy(float)
+        yaw = np.unwrap(geo.matrix_to_rpy(geo.quat_to_matrix(q))[:, 2])
+        return float(np.abs(np.diff(yaw)).sum())
+
+    ratio = yaw_travelled(imu) / yaw_travelled(odo)
+    p = res.solution.param("jackal_velocity_controller_odom", "yaw_rate_scale")
+    assert abs(float(p.value) - ratio) < 0.03, (float(p.value), ratio)
+    failed = [f for f in res.checks.failed if f.parameter == "yaw_rate_scale"]
+    assert failed and "slip" in failed[0].message  # outside [0.5, 2], and says why it may be

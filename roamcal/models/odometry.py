@@ -18,16 +18,21 @@ from roamcal.models.spec import (
 )
 from roamcal.models.twist import TwistSensor
 
+#: What a scale far from 1 means: a wrong unit or topic, or wheels that truly slip that much.
+_SLIP = ("the solve put something else into it (check the config's initial values and units), "
+         "or the wheels slip that much (a skid-steer robot turning on grip); if the other "
+         "sensors agree, e.g. the gyro's yaw rate against the odometry's, pass --accept-checks")
+
 SPEC = ModelSpec(
     kind="odometry",
     params=(
         ParamSpec("speed_scale", (), "1", 1.0, 0.2, "forward speed scale",
                   Bound(-100.0, 100.0, "a speed scale factor"),
                   # a scale of m/s readings: a factor 2 off is a wrong unit or a wrong topic
-                  Physical("a speed scale far from 1", 0.5, 2.0)),
+                  Physical("a speed scale far from 1", 0.5, 2.0, advice=_SLIP)),
         ParamSpec("yaw_rate_scale", (), "1", 1.0, 0.2, "yaw rate scale",
                   Bound(-100.0, 100.0, "a yaw-rate scale factor"),
-                  Physical("a yaw-rate scale far from 1", 0.5, 2.0)),
+                  Physical("a yaw-rate scale far from 1", 0.5, 2.0, advice=_SLIP)),
         TIME_OFFSET,
     ),
     noise=(

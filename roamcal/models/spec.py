@@ -59,7 +59,8 @@ class Physical:
     the ratio of each element to its initial value instead (a gain whose unit is the log's own);
     ``max_condition``: a matrix must have a positive determinant and a condition number at most
     this; ``below_field``: the vector's norm must stay below the magnetometer field's norm.
-    ``why`` says, in a few words, what lies beyond.
+    ``why`` says, in a few words, what lies beyond; ``advice``, when given, what to do (the
+    check's generic advice otherwise).
     """
 
     why: str
@@ -68,6 +69,7 @@ class Physical:
     relative: bool = False
     max_condition: float | None = None
     below_field: bool = False
+    advice: str = ""
 
     @property
     def limit(self) -> str:
