@@ -114,6 +114,7 @@ def _failed_calibration(tmp_path: Path, monkeypatch, capsys) -> tuple[Path, Path
     return log, config, cal
 
 
+@pytest.mark.slow  # three CLI runs; the pure rule is tested in the fast loop below
 def test_track_inherits_a_calibration_that_failed_its_checks(tmp_path, monkeypatch,
                                                              capsys) -> None:
     """A calibration that failed physical_range gives track exit 1 (`calibration file`)."""
