@@ -65,6 +65,8 @@ class DropCounts:
     out_of_order: int = 0
     default_covariance: int = 0
     log_time_used: int = 0
+    tf_repeated: int = 0  # tf poses: lead-link stamps that republish the transform before them
+    tf_outside_span: int = 0  # tf poses: stamps outside another link's time span (no extrapolation)
 
     def as_dict(self) -> dict[str, int]:
         """Return the counts as a plain dict (for JSON reports)."""

@@ -37,6 +37,8 @@ def test_composed_poses_equal_thetruth(tmp_path: Path, monkeypatch: pytest.Monke
     assert np.abs(geo.so3_log(np.swapaxes(got, 1, 2) @ rot)).max() < 1e-9
     assert data.kind.value == "pose" and not any(c.startswith("var_") for c in data.table)
     assert data.drops.read == 29 and data.drops.default_covariance == len(t)
+    assert (data.drops.tf_repeated, data.drops.tf_outside_span) == (1, 5)  # as the notes say
+    assert data.drops.read - data.drops.tf_repeated - data.drops.tf_outside_span == len(t)
     notes = " | ".join(data.warnings)
     assert "dropped 5 of 29 poses" in notes  # 3 before the odometry starts, 2 after it ends
     assert "outside the time span of odom -> base_link" in notes or "base_link -> odom" in notes

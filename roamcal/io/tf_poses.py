@@ -332,7 +332,8 @@ def read_tf_pose(path: str, name: str, sensor: Any, raws: dict[str, RawTopic]) -
     q = geo.matrix_to_quat(got.r)
     table = {"t_ns": got.t_ns, "x": got.p[:, 0], "y": got.p[:, 1], "z": got.p[:, 2],
              "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]}
-    drops = DropCounts(read=len(lead.t_ns), default_covariance=len(got.t_ns))
+    drops = DropCounts(read=len(lead.t_ns), default_covariance=len(got.t_ns),
+                       tf_repeated=got.repeated, tf_outside_span=sum(got.outside.values()))
     if sensor.stamp == "log":
         drops.log_time_used = len(lead.t_ns)
     return screen(SensorData(name=name, kind=SensorKind.POSE, table=pd.DataFrame(table),
