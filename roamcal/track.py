@@ -480,14 +480,15 @@ def batch_track(stream: MeasurementStream, config: Config, *, sigmas: bool = Tru
                               verbose=config.solver.verbose)
     step("marginals", 0.0)
     sol = assemble(vg, res, Reporting("LevenbergMarquardt batch track", sigmas=False,
-                                      calibration_notes=False, field_spread=False),
+                                      calibration_notes=False, field_spread=False,
+                                      effective_sigmas=False),
                    started=tic)
     moved = {p.key for p in sol.params if p.estimated} - _state_keys(config)
     sol.solver.method += f" (calibration {'refined' if moved else 'fixed'})"
     factors = ex.noise_factors(vg, sol.residuals)
     if sigmas:
         sol.trajectory = track_sigmas(vg, res, factors)
-        sol.notes.extend(noise_notes(factors))
+        sol.notes.extend(ex.noise_notes(factors, "position sigmas"))
     sol.extras["noise_factors"] = {k: [round(float(x), 3) for x in v]
                                         for k, v in factors.items()}
     step("done", 1.0)
@@ -511,18 +512,6 @@ def track_sigmas(vg: VehicleGraph, res: LMResult, factors: dict[str, np.ndarray]
     if "sigma_x" not in traj:  # degenerate at the effective noise: the solve's own sigmas
         traj = ex.trajectory_table(vg, res.values, res.linear, None)
     return traj
-
-
-def noise_notes(factors: dict[str, np.ndarray]) -> list[str]:
-    """Return a note per sensor whose effective noise the sigmas use (a factor above 1.5)."""
-    out = []
-    for name, f in factors.items():
-        if float(np.max(f)) > 1.5:
-            out.append(f"{name}: position sigmas take its noise at "
-                       f"{', '.join(f'{x:.1f}' for x in f)}x its sigmas: its residuals are "
-                       f"correlated in time or larger than the noise setting, so its readings "
-                       f"inform less than as many independent ones")
-    return out
 
 
 def _state_keys(config: Config) -> set[str]:

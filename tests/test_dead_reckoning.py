@@ -143,3 +143,9 @@ def test_jackal_without_config(tmp_path: Path) -> None:
     assert abs(float(p.value) - ratio) < 0.03, (float(p.value), ratio)
     failed = [f for f in res.checks.failed if f.parameter == "yaw_rate_scale"]
     assert failed and "slip" in failed[0].message  # outside [0.5, 2], and says why it may be
+    # the odometry's yaw-rate residuals are ~10x its sigma and correlated: the scale's sigma
+    # takes that effective noise (its halves give 0.244 and 0.146; at the configured noise the
+    # sigma was 0.0005)
+    assert float(p.sigma) > 0.01
+    assert any(n.startswith("jackal_velocity_controller_odom: calibration sigmas take")
+               for n in res.solution.notes)

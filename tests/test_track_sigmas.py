@@ -107,3 +107,25 @@ def test_correlated_fixes_widen_the_sigmas_toward_the_error() -> None:
     sig_white = np.hypot(white.trajectory.sigma_x, white.trajectory.sigma_y).to_numpy(float)
     assert float(np.median(sig)) > 4.0 * float(np.median(sig_white[inside]))
     assert float(np.median(d[inside])) < 5.0  # the white-noise sigmas: about 25
+
+
+@pytest.mark.slow
+def test_calibration_sigmas_take_correlated_fixes_at_their_effective_noise() -> None:
+    """Fixes that drift (1 m, 5 s) under a 0.3 m white config: the calibration's sigmas widen
+    by the fixes' effective noise, so the lever arm and the GNSS lag cover their errors (at the
+    configured noise they were 3.9-6.7 and 4.9 sigmas off on this drive)."""
+    from roamcal.vehicle.calibrate import calibrate
+
+    white = simulate(SimOptions(duration_s=90.0, seed=2))
+    sim = simulate(SimOptions(duration_s=90.0, seed=2))
+    _correlated_fixes(sim, sigma_m=1.0, tau_s=5.0, seed=2)
+    base = calibrate(white.stream, parse_config(white.config))
+    sol = calibrate(sim.stream, parse_config(sim.config))
+    assert not any("calibration sigmas take" in n for n in base.notes)  # white: as configured
+    assert any(n.startswith("gnss: calibration sigmas take") for n in sol.notes)
+    truth = sim.calibration["sensors"]["gnss"]
+    for name in ("lever_arm", "time_offset"):
+        p, w = sol.param("gnss", name), base.param("gnss", name)
+        assert np.all(np.ravel(p.sigma)[:2] > 3.0 * np.ravel(w.sigma)[:2]), name
+        err = np.ravel(p.value) - np.ravel(truth[name]["value"])
+        assert np.all(np.abs(err) < 3.0 * np.ravel(p.sigma)), (name, err, p.sigma)

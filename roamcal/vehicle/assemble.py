@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from roamcal import diagnostics as dg
+from roamcal.errors import SolveError
 from roamcal.solution import ParamEstimate, Solution, SolverSummary
 from roamcal.vehicle import extract as ex
 from roamcal.vehicle.graph import VehicleGraph
 from roamcal.vehicle.inputs import Inputs
-from roamcal.vehicle.lm import LMResult
+from roamcal.vehicle.lm import LMResult, linear_system
 
 
 @dataclass(frozen=True)
@@ -26,7 +29,8 @@ class Reporting:
     ``every_sigma``: position sigmas at every keyframe (a track reports its gaps) rather than
     sampled and interpolated; ``sigmas``: any at all. ``calibration_notes``: notes on
     down-weighted fixes and GNSS lag (where time_offset is not estimated). ``field_spread``:
-    the magnetometers' field-norm spreads.
+    the magnetometers' field-norm spreads. ``effective_sigmas``: the calibration's sigmas at
+    each GNSS and odometry sensor's effective noise (:func:`at_effective_noise`).
     """
 
     method: str
@@ -34,6 +38,7 @@ class Reporting:
     every_sigma: bool = False
     calibration_notes: bool = True
     field_spread: bool = True
+    effective_sigmas: bool = True
 
 
 def lag_notes(inp: Inputs, params: list[ParamEstimate]) -> list[str]:
@@ -64,6 +69,12 @@ def assemble(vg: VehicleGraph, res: LMResult, reporting: Reporting, *, started: 
     params = ex.param_estimates(vg, state, marginals)
     residuals = ex.residuals(vg, state)
     all_notes = [*vg.notes, *notes]
+    if reporting.effective_sigmas:
+        factors = ex.noise_factors(vg, residuals)
+        widened = at_effective_noise(vg, res, params, factors)
+        if widened is not params:
+            params = widened
+            all_notes.extend(ex.noise_notes(factors, "calibration sigmas"))
     all_notes.extend(dg.observability_notes(params))
     if reporting.calibration_notes:
         robust_k = vg.inputs.gnss[0].robust_k if vg.inputs.gnss else 0.0
@@ -80,3 +91,34 @@ def assemble(vg: VehicleGraph, res: LMResult, reporting: Reporting, *, started: 
                     datum=vg.inputs.datum, bias_series=vg.imu.bias_table(res.values),
                     notes=all_notes, correlations=dg.correlated_pairs(labels, joint, estimated),
                     extras=extras)
+
+
+def at_effective_noise(vg: VehicleGraph, res: LMResult, params: list[ParamEstimate],
+                       factors: dict[str, np.ndarray]) -> list[ParamEstimate]:
+    """Return the parameters with their sigmas at the sensors' effective noise.
+
+    A GNSS or odometry sensor whose residuals are correlated in time, or larger than its noise
+    setting, informs less than as many independent readings (:func:`ex.noise_factors`): its
+    sigmas times its factor give the calibration's marginals, linearised at the solution (the
+    estimate itself is unchanged). A sigma never shrinks. ``params`` itself comes back when no
+    factor exceeds 1 or the system is degenerate at the effective noise.
+    """
+    if not any(np.any(f > 1.0) for f in factors.values()):
+        return params
+    cov = ex.effective_noise_graph(vg, factors)
+    try:
+        marginals, _, _ = ex.calibration_covariances(cov, linear_system(cov, res.values),
+                                                     res.values)
+    except SolveError:
+        return params
+    wide = {p.key: p for p in ex.param_estimates(cov, cov.state(res.values), marginals)}
+    out = []
+    for p in params:
+        w = wide.get(p.key)
+        if p.sigma is None or w is None or w.sigma is None:
+            out.append(p)
+            continue
+        out.append(replace(p, sigma=np.maximum(p.sigma, w.sigma), observable=(
+            p.observable if w.observable is None else w.observable and bool(p.observable))))
+    return out
+

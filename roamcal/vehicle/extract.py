@@ -142,6 +142,19 @@ def noise_factors(vg: VehicleGraph, residuals: dict[str, SensorResiduals]
     return out
 
 
+def noise_notes(factors: dict[str, np.ndarray], what: str) -> list[str]:
+    """Return a note per sensor whose effective noise ``what`` (e.g. "position sigmas") use
+    (a factor above 1.5)."""
+    out = []
+    for name, f in factors.items():
+        if float(np.max(f)) > 1.5:
+            out.append(f"{name}: {what} take its noise at "
+                       f"{', '.join(f'{x:.1f}' for x in f)}x its sigmas: its residuals are "
+                       f"correlated in time or larger than the noise setting, so its readings "
+                       f"inform less than as many independent ones")
+    return out
+
+
 def effective_noise_graph(vg: VehicleGraph, factors: dict[str, np.ndarray]) -> VehicleGraph:
     """Return a copy of the graph whose sensors' sigmas are multiplied by ``factors``.
 
@@ -149,7 +162,7 @@ def effective_noise_graph(vg: VehicleGraph, factors: dict[str, np.ndarray]) -> V
     odometry's rows are rebuilt with the larger sigmas. Linearised at the solved values, its
     marginals are those of the effective noise; its fixed-lag factors carry it too.
     """
-    graph = vg.nonlinear.clone()
+    graph = gtsam.NonlinearFactorGraph(vg.nonlinear)  # shares the factors; replace() is local
     sensors = list(vg.sensors)
     for i, s in enumerate(sensors):
         f = factors.get(s.name)
