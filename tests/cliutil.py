@@ -44,3 +44,13 @@ def run_main(*args: object) -> tuple[int, str, str]:
         except SystemExit as exc:
             code = int(exc.code or 0)
     return code, out.getvalue(), err.getvalue()
+
+
+def refused(code: int, err: str, *names: str) -> None:
+    """Assert exit 2 with one error line on stderr naming each of ``names``."""
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert len(lines) == 1 and lines[0].startswith("roamcal: error: "), err
+    for name in names:
+        assert name in lines[0], lines[0]

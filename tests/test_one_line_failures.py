@@ -16,23 +16,13 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from cliutil import run_cli
+from cliutil import refused, run_cli
 from logfactory import write
 
 from roamcal.attitude import AttitudeError, calibrate_attitude
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_logs" / "drive_60s"
 CSV_RUN = Path(__file__).resolve().parents[1] / "sample_logs" / "drive_30s_csv" / "drive_csv"
-
-
-def refused(code: int, err: str, *names: str) -> None:
-    """Assert exit 2 with one error line on stderr naming each of ``names``."""
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert code == 2, err
-    assert "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("roamcal: error: "), err
-    for name in names:
-        assert name in lines[0], lines[0]
 
 
 # ----------------------------------------------------------------------------- damaged logs

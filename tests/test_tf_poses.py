@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import tflog
 import yaml
-from cliutil import run_cli
+from cliutil import refused, run_cli
 from tflog import SEC, TURTLEBOT, tf_config, truth, write_tf_log
 
 from roamcal import geometry as geo
@@ -50,16 +50,6 @@ def test_stamp_log_uses_log_times(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     log = write_tf_log(tmp_path / "tf.mcap", "mcap", monkeypatch)
     data = load_stream([log], parse_config(tf_config(stamp="log")))["tf_pose"]
     assert np.array_equal(data.t_ns, truth(False)[0] + lf.LOG_DELAY_NS)
-
-
-def refused(code: int, err: str, *names: str) -> None:
-    """Assert exit 2 with one error line on stderr naming each of ``names``."""
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert code == 2, err
-    assert "Traceback" not in err
-    assert len(lines) == 1 and lines[0].startswith("roamcal: error: "), err
-    for name in names:
-        assert name in lines[0], lines[0]
 
 
 @pytest.mark.parametrize(("frames", "names"), [
