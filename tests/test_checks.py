@@ -278,3 +278,15 @@ def test_an_odometry_scale_far_from_1_names_slip_as_well_as_units() -> None:
     assert seen == ["odom.yaw_rate_scale"] and len(found) == 1
     assert "slip" in found[0].message and "units" in found[0].message
     assert "--accept-checks" in found[0].message
+
+
+def test_a_diff_drive_track_far_from_its_initial_value_names_skid_steer() -> None:
+    from roamcal.config import parse_config
+
+    cfg = parse_config({"sensors": {"diff": {"kind": "diff_drive", "topic": "/joint_states",
+                                             "params": {"track_width": 0.5},
+                                             "estimate": ["track_width"]}}})
+    sol = type("S", (), {"params": [ParamEstimate("diff", "track_width", np.asarray(1.2),
+                                                  np.asarray(0.01), "m", True)]})()
+    found, _ = checks.physical_ranges(sol, cfg)  # type: ignore[arg-type]
+    assert len(found) == 1 and "skid-steered" in found[0].message

@@ -17,6 +17,12 @@ from roamcal.models.twist import TwistSensor
 
 _RADIUS = Bound(0.0, 10.0, "a wheel radius in metres", positive=True)
 _NEAR_INITIAL = Physical("far from its initial value", 0.5, 2.0, relative=True)
+#: A skid-steer robot's wheels slide sideways in turns: it turns as if its track were wider.
+_TRACK = Physical("far from its initial value", 0.5, 2.0, relative=True, advice=(
+    "the solve put something else into it (check the config's initial values and units), or "
+    "the robot is skid-steered: its wheels slide sideways in turns, so it turns as if its "
+    "track were wider (often 1.5-2x the wheels' spacing, more on grip); if the gyro agrees, "
+    "pass --accept-checks"))
 
 SPEC = ModelSpec(
     kind="diff_drive",
@@ -27,7 +33,7 @@ SPEC = ModelSpec(
         ParamSpec("wheel_radius_right", (), "m", 0.1, 0.05, "right wheel radius", _RADIUS,
                   _NEAR_INITIAL),
         ParamSpec("track_width", (), "m", 0.5, 0.2, "distance between the wheels",
-                  Bound(0.0, 50.0, "a track width in metres", positive=True), _NEAR_INITIAL),
+                  Bound(0.0, 50.0, "a track width in metres", positive=True), _TRACK),
         TIME_OFFSET,
     ),
     noise=(
