@@ -95,6 +95,33 @@ def test_slip_noise_grows_with_the_distance_driven_and_not_at_standstill() -> No
     assert np.allclose(var[:, 2], 0.0)
 
 
+@pytest.mark.parametrize("vehicle", ["diff", "wheels"])
+def test_slip_distance_is_the_distance_driven(vehicle: str) -> None:
+    """Each interval's slip variance is slip²·d, d from the readings at the configured
+    parameters: summed, the simulated robot's (car's) path length from the truth (a diff
+    drive's reversing-test speed is twice the speed: it must not stand in for it)."""
+    from roamcal.models import SENSORS
+    from roamcal.models.sensor import Frame
+
+    sim = simulate(robot(duration=30.0, seed=4) if vehicle == "diff" else SimOptions(
+        duration_s=30.0, seed=4, leave_out=("imu", "gnss", "mag"), pose_rate_hz=5.0))
+    cfg = parse_config(sim.config, "<sim>")
+    sc = cfg.sensors[vehicle]
+    slipped = type(sc)(**{**sc.__dict__, "noise": {**sc.noise, "slip": 0.1}})
+    data = sim.stream[vehicle]
+    t0 = int(data.t_ns[0])
+    frame = Frame(t0, np.arange(0.0, (data.t_ns[-1] - t0) * 1e-9, 0.1), np.empty((0, 3, 3)))
+    sensor = SENSORS[sc.kind].create(data, slipped, frame)
+    driven = float(sensor.slip_var[:, 0].sum()) / 0.1 ** 2
+    tr = sim.truth
+    m = (tr["t_ns"] >= data.t_ns[0]) & (tr["t_ns"] <= data.t_ns[-1])
+    path = float(np.hypot(np.diff(tr["x"][m]), np.diff(tr["y"][m])).sum())
+    if vehicle == "wheels":  # the config's k_speed starts 10 % off: so does its distance
+        truth = sim.calibration["sensors"]["wheels"]["k_speed"]["value"]
+        path *= float(sc.param("k_speed")) / truth
+    assert abs(driven / path - 1.0) < 0.02, (driven, path)
+
+
 def test_configured_slip_noise_widens_the_odometry_sigmas() -> None:
     sim = simulate(robot(duration=40.0, seed=3))
     base = calibrate(sim.stream, parse_config(sim.config, "<sim>"))

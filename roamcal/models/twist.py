@@ -117,7 +117,7 @@ class TwistSensor(SensorBase):
 
         ``th`` is in SPEC order; its last entry, the time offset, does not enter the model.
         """
-        return cls.MODEL(*z, *th[:cls.n_model()])[0]
+        return cls.speed(z, th)
 
     @classmethod
     def n_model(cls) -> int:
@@ -177,11 +177,16 @@ class TwistSensor(SensorBase):
         return float((kk[i] + frac) * step), corr
 
     @classmethod
+    def speed(cls, z: tuple[np.ndarray, ...], th: np.ndarray) -> np.ndarray:
+        """Return the forward speed (m/s) of readings ``z`` at parameters ``th`` (SPEC order)."""
+        return cls.MODEL(*z, *th[:cls.n_model()])[0]
+
+    @classmethod
     def predicted_speed(cls, table: pd.DataFrame, value: Callable[[str], float]
                         ) -> np.ndarray:
         """Return the forward speed (m/s) of logged readings at the given parameter values."""
         z = tuple(table[c].to_numpy(float) for c in cls.COLUMNS)
-        return cls.MODEL(*z, *(value(p) for p in cls.SPEC.param_names[:cls.n_model()]))[0]
+        return cls.speed(z, np.array([value(p) for p in cls.SPEC.param_names[:cls.n_model()]]))
 
     # ------------------------------------------------------------------ building
 
@@ -199,7 +204,7 @@ class TwistSensor(SensorBase):
         pieces = cut(t_s[ok] - dt0, frame.t_key)
         slip = None
         if noise["slip"] > 0 or noise["slip_yaw"] > 0:
-            speed = cls.reverse_speed(z, fixed)
+            speed = cls.speed(z, fixed)
             slip = slip_variance(pieces, speed, noise["slip"], noise["slip_yaw"])
         return cls(name=cfg.name, kind=cfg.kind, config=cfg, t_s=t_s[ok],
                    z=z, fixed=fixed,
