@@ -52,6 +52,19 @@ class Check(StrEnum):
     CALIBRATION = "calibration"
 
 
+def subject(check: str, sensor: str | None, parameter: str | None) -> str:
+    """Return what a check failed on: ``sensor.parameter``, the sensor, or, for a check of
+    the whole run, ``solver`` (``file`` for ``calibration``: the calibration file)."""
+    if not sensor:
+        return "file" if check == Check.CALIBRATION else "solver"
+    return f"{sensor}.{parameter}" if parameter else sensor
+
+
+def entry_subject(entry: dict[str, Any]) -> str:
+    """Return the subject of a ``checks.failed`` entry read back from a run's file."""
+    return subject(str(entry.get("check")), entry.get("sensor"), entry.get("parameter"))
+
+
 @dataclass(frozen=True)
 class CheckFailure:
     """One failed check: which, on what (sensor, parameter element), the value and the limit."""
@@ -66,9 +79,7 @@ class CheckFailure:
     @property
     def subject(self) -> str:
         """Return what failed, e.g. ``imu.gyro_bias[1]``, ``gnss`` or ``solver``."""
-        if self.sensor is None:
-            return "file" if self.check == Check.CALIBRATION else "solver"
-        return f"{self.sensor}.{self.parameter}" if self.parameter else self.sensor
+        return subject(self.check, self.sensor, self.parameter)
 
     @property
     def name(self) -> str:
@@ -255,9 +266,7 @@ def calibration_failures(doc: Any, where: str) -> list[CheckFailure]:
     checks = doc.get("checks") if isinstance(doc, dict) else None
     if not isinstance(checks, dict) or checks.get("status") != "failed":
         return []
-    names = [f"{f.get('check')} {f.get('sensor') or 'solver'}"
-             + (f".{f['parameter']}" if f.get("parameter") else "")
-             for f in failures_from_doc(checks)]
+    names = [f"{f.get('check')} {entry_subject(f)}" for f in failures_from_doc(checks)]
     listed = "; ".join(names[:5]) + ("; ..." if len(names) > 5 else "")
     return [CheckFailure(Check.CALIBRATION, None, None, None, "its checks passed",
                          f"the calibration {where} failed its own built-in checks ({listed}), "

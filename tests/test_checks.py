@@ -142,6 +142,9 @@ def test_only_an_unaccepted_failed_calibration_fails_the_track() -> None:
         doc = {"checks": {"status": status, "failed": [failed] if status != "passed" else []}}
         assert checks.calibration_failures(doc, "cal.yaml") == []
     assert checks.calibration_failures({}, "old.yaml") == []  # a file from before the checks
+    # read back from track.json (batch's JUnit names, the report), it is named as track named it
+    assert checks.entry_subject(out[0].as_dict()) == out[0].subject == "file"
+    assert checks.entry_subject(failed) == "wheels.k_speed"
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from roamcal.batch.errors import one_line
 from roamcal.batch.gates import Drift, GateResult, Rule, check
 from roamcal.batch.plan import LogJob
 from roamcal.batch.workers import LogResult
-from roamcal.checks import failures_from_doc
+from roamcal.checks import entry_subject, failures_from_doc
 from roamcal.fsutil import atomic_write_bytes
 from roamcal.report import (
     CALIBRATION_FILE,
@@ -63,9 +63,7 @@ class LogRecord:
 
 def check_name(entry: dict[str, Any]) -> str:
     """Return a failed-check entry's name: ``check <check> <sensor.parameter>``."""
-    sensor, param = entry.get("sensor"), entry.get("parameter")
-    subject = "solver" if not sensor else (f"{sensor}.{param}" if param else str(sensor))
-    return f"check {entry.get('check', '?')} {subject}"
+    return f"check {entry.get('check', '?')} {entry_subject(entry)}"
 
 
 @dataclass

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from roamcal.checks import entry_subject
 from roamcal.config import load_calibration
 from roamcal.errors import ConfigError, RoamcalError
 from roamcal.fsutil import atomic_write_text
@@ -148,17 +149,9 @@ def checks_box(checks: Any) -> str:
     head = ("built-in quality checks failed, accepted as warnings (--accept-checks)" if accepted
             else "<b>built-in quality checks FAILED</b> (the command exited 1)")
     items = "".join(f"<li><code>{_e(f.get('check'))}</code> "
-                    f"<code>{_e(_subject(f))}</code>: value {_num(f.get('value'), 4)}, limit "
+                    f"<code>{_e(entry_subject(f))}</code>: value {_num(f.get('value'), 4)}, limit "
                     f"{_e(f.get('limit'))}; {_e(f.get('message'))}</li>" for f in failed)
     return f"<div class='box {'warn' if accepted else 'bad'}'>{head}<ul>{items}</ul></div>"
-
-
-def _subject(entry: dict[str, Any]) -> str:
-    """Return ``sensor.parameter`` (or the sensor, or 'solver') of a failed-check entry."""
-    sensor, param = entry.get("sensor"), entry.get("parameter")
-    if not sensor:
-        return "solver"
-    return f"{sensor}.{param}" if param else str(sensor)
 
 
 def _notes(cal: dict[str, Any]) -> str:
