@@ -68,7 +68,7 @@ def calibrate(stream: MeasurementStream, config: Config,
         notes.append(note)
     step("marginals", 0.0)
     sol = assemble(vg, res, Reporting(METHOD), started=tic, notes=notes)
-    if not vg.inputs.gnss and not vg.inputs.poses and vg.inputs.imu is not None:
+    if vg.inputs.dead_reckoned and vg.inputs.imu is not None:
         from roamcal.vehicle import dead_reckoning  # what IMU + wheels alone support
 
         sol = dead_reckoning.review(sol, config, lambda c: calibrate(stream, c, progress))
@@ -165,17 +165,6 @@ def placeholder_start(vg: VehicleGraph) -> bool:
     return False
 
 
-def dead_reckoned(vg: VehicleGraph) -> bool:
-    """True when no GNSS or pose source anchors the graph (IMU + wheels, dead-reckoned).
-
-    Then the start is the gyro's heading and the configured odometry's speed, and the gains
-    must first agree with that trajectory: on a 120 s diff-drive (IMU 0.96 m ahead of the
-    axle) from a config 10 % off, the joint solve crept for 100 iterations without this
-    stage and left gyro bias z 30 sigma off; with it, 4 + 8 iterations and 0.6 sigma.
-    """
-    return not vg.inputs.gnss and not vg.inputs.poses
-
-
 def fit_calibration(vg: VehicleGraph, values: gtsam.Values,
                     iterations: int = CALIB_ITERATIONS) -> tuple[gtsam.Values, int]:
     """Return the values with c0 fitted to the rows at the held trajectory (Gauss–Newton).
@@ -239,7 +228,11 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
        on a 300 s drive whose start was 50 m off in a 30 s outage).
     2. c0 alone at that trajectory (:func:`fit_calibration`): odometry and magnetometer,
        when a gain starts from a placeholder (:func:`placeholder_start`) or the log has no
-       position source (:func:`dead_reckoned`).
+       position source (``Inputs.dead_reckoned``): then the start is the gyro's heading and
+       the configured odometry's speed, and the gains must first agree with that trajectory
+       (a 120 s diff-drive, IMU 0.96 m ahead of the axle, from a config 10 % off: without
+       this stage the joint solve crept for 100 iterations and left gyro bias z 30 sigma off;
+       with it, 4 + 8 iterations and 0.6 sigma).
     3. Everything, with the configured kernels, to convergence.
     The result's iterations count every stage's; :data:`LAST_STAGES` says what each did.
     """
@@ -254,7 +247,7 @@ def solve_in_stages(vg: VehicleGraph, max_iterations: int, rel_tol: float,
             LAST_STAGES.append(StageReport("imu+fixes", one.iterations, one.initial_error,
                                            one.final_error, one.converged))
             values, used = one.values, one.iterations
-        if vg.layout.dim and (placeholder_start(vg) or dead_reckoned(vg)):
+        if vg.layout.dim and (placeholder_start(vg) or vg.inputs.dead_reckoned):
             before = row_error(vg, values)
             values, n = fit_calibration(vg, values)
             LAST_STAGES.append(StageReport("calibration", n, before, row_error(vg, values),

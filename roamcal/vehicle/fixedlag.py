@@ -224,9 +224,8 @@ def replay(vg: VehicleGraph, *, lag_s: float = 5.0, smoother: str = "incremental
     else:
         p0, v0 = start_state(vg)
     b0 = init.atConstantBias(B(0)) if imu else None
-    inp = vg.inputs
     # without a position source the first pose is the gauge, held as the batch graph holds it
-    prior = PRIOR_SIGMAS if inp.gnss or inp.poses else gauge_sigmas()
+    prior = gauge_sigmas() if vg.inputs.dead_reckoned else PRIOR_SIGMAS
     g.add(gtsam.PriorFactorPose3(X(0), p0, gtsam.noiseModel.Diagonal.Sigmas(prior)))
     if imu:
         g.add(gtsam.PriorFactorVector(V(0), v0,

@@ -237,7 +237,7 @@ def build(inp: Inputs, rot: np.ndarray, pos: np.ndarray, vel: np.ndarray, *,
     sink = FactorSink(g)
     for s in sensors:
         s.add_factors(sink, values)
-    if not inp.gnss and not inp.poses:
+    if inp.dead_reckoned:
         add_gauge_prior(sink, rot[0], pos[0])
     layout = CalibLayout()
     for s in sensors:

@@ -51,7 +51,7 @@ def start(inp: Inputs) -> InitialGuess:
     otherwise ran with the IMU's x axis 26° off the vehicle's: 569 of 591 fixes down-weighted).
     """
     checked = check_mounting(inp)
-    if not inp.gnss and not inp.poses:  # IMU + wheels only: gyro and odometry dead-reckoned
+    if inp.dead_reckoned:  # IMU + wheels only: gyro and odometry dead-reckoned
         from roamcal.vehicle.dead_reckoning import start as dead_reckoned
 
         return InitialGuess(*dead_reckoned(checked))

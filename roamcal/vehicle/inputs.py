@@ -52,6 +52,12 @@ class Inputs:
     notes: tuple[str, ...] = ()
 
     @property
+    def dead_reckoned(self) -> bool:
+        """True when no GNSS or pose source anchors the vehicle (IMU + wheels only): the
+        first pose is then the gauge, and the track is dead-reckoned from it."""
+        return not self.gnss and not self.poses
+
+    @property
     def twist(self) -> tuple[StreamInput, ...]:
         """Return the odometry-like readings (the initial guess dead-reckons with them)."""
         return tuple(s for s in self.readings if issubclass(SENSORS[s.config.kind], TwistSensor))

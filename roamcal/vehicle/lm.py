@@ -196,7 +196,7 @@ def levenberg_marquardt(vg: VehicleGraph, max_iterations: int = 100, rel_tol: fl
     # without a position source the dead-reckoned track is ill-conditioned along its heading
     # and distance drift (5 min drive: smallest eigenvalue 1e-3 of the whitened system):
     # Cholesky's pivot test refuses it, QR solves it (0.2 s a step)
-    qr = not vg.inputs.gnss and not vg.inputs.poses
+    qr = vg.inputs.dead_reckoned
     err = total_error(vg, values)
     err0 = err
     lam = 1e-4
