@@ -116,7 +116,7 @@ def inspect_logs(paths: Sequence[str | Path], warnings: list[str] | None = None
             continue
         scans = sorted(scan_log(Path(log), warnings), key=lambda s: s.info.topic)
         mine = [_report(str(log), scan, sensor_name(scan.info.topic)) for scan in scans]
-        cand = tf_candidate(log_tf(str(log), mine), mine) if _has_tf(mine) else None
+        cand = _frames_and_candidate(str(log), mine)[1] if _has_tf(mine) else None
         reports.extend(replace(r, tf_pose=cand.chain) if cand and r.topic == cand.topic else r
                        for r in mine)
     return reports
@@ -241,14 +241,6 @@ def _has_tf(reports: Sequence[TopicReport]) -> bool:
 
     return any(r.msgtype == TF_MESSAGE and not is_static_topic(r.topic) and r.count
                for r in reports)
-
-
-def log_tf(file: str, reports: Sequence[TopicReport]) -> LogFrames:
-    """Read a log's tf links and the frame ids of its pose and odometry topics."""
-    from roamcal.io.tf import read_frames
-
-    topics = [r.topic for r in reports if r.file == file and r.kind in ("pose", "odometry")]
-    return read_frames(file, topics, tf_messages=TF_SCAN_MESSAGES)
 
 
 def tf_candidate(frames: LogFrames, reports: Sequence[TopicReport]) -> TfCandidate | None:
