@@ -217,7 +217,11 @@ class TwistSensor(SensorBase):
     def interval_variance(self, pieces: fx.TwistPieces) -> np.ndarray:
         """Return each interval's variance [speed, lateral, vertical, yaw]: held readings' white
         noise (:func:`fx.twist_variance`) plus the slip noise of the distance driven."""
-        var = fx.twist_variance(pieces, self.sigma)
+        return self.with_slip(fx.twist_variance(pieces, self.sigma))
+
+    def with_slip(self, var: np.ndarray) -> np.ndarray:
+        """Return per-interval reading variances plus the slip noise (fixed at the configured
+        parameters and offset), if any is configured."""
         return var if self.slip_var is None else var + self.slip_var
 
     def calibration(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -311,8 +315,7 @@ class TwistSensor(SensorBase):
             return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull,
                                  self.sigma, self.interval_variance(noise))
         var, dvar = fx.linear_variance(pieces, self.sigma)
-        if self.slip_var is not None:  # held at the configured offset's distances
-            var = var + self.slip_var
+        var = self.with_slip(var)
         s = self.slots[self.n_model()]
         return fx.twist_rows(rot, pos, self.r_bs, self.t_bs, noise, delta, jfull, self.sigma,
                              var, dvar, None if s is None else s.start)
