@@ -25,7 +25,7 @@ from roamcal.io import FORMATS, detect_format
 from roamcal.io.ros.mapping import default_kind, sensor_name
 from roamcal.io.ros.types import TopicInfo, TopicScan
 from roamcal.io.tf import LogFrames
-from roamcal.models.pose import planar_reason
+from roamcal.models.pose import planar_source
 from roamcal.pipeline import Readiness
 from roamcal.stream import MeasurementStream, SensorKind
 
@@ -305,11 +305,8 @@ def _planar_sources(file: str, topics: dict[str, str], cand: TfCandidate | None
     except RoamcalError:
         return {}
     for name, data in stream.items():
-        if len(data):
-            why = planar_reason(data.table["z"].to_numpy(dtype=float),
-                                data.values("qw", "qx", "qy", "qz"))
-            if why:
-                out[name] = why
+        if why := planar_source(data):
+            out[name] = why
     return out
 
 

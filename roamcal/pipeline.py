@@ -24,7 +24,7 @@ from roamcal.checks import CheckReport, run_checks
 from roamcal.config import Config, default_estimate, parse_config
 from roamcal.errors import RoamcalError, SolveError
 from roamcal.models import SPECS
-from roamcal.models.pose import planar_reason
+from roamcal.models.pose import planar_source
 from roamcal.report import CALIBRATION_FILE, OUTPUT_FILES, write_outputs
 from roamcal.solution import Solution
 from roamcal.stream import MeasurementStream, SensorKind
@@ -129,8 +129,7 @@ def config_from_stream(stream: MeasurementStream) -> Config:
             entry["file"] = Path(data.source.file).name
         if data.kind == SensorKind.MAGNETOMETER and "mag" in data.units:
             entry["units"] = {"mag": data.units["mag"]}
-        if data.kind == SensorKind.POSE and len(data) and planar_reason(
-                data.table["z"].to_numpy(dtype=float), data.values("qw", "qx", "qy", "qz")):
+        if data.kind == SensorKind.POSE and planar_source(data):
             entry["planar"] = True  # as inspect's starter config: amcl, 2-D SLAM
         doc["sensors"][name] = entry  # type: ignore[index]
     return parse_config(doc, "<auto: sensors mapped by message type>")

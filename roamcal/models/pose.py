@@ -62,6 +62,14 @@ def planar_reason(z: np.ndarray, quat: np.ndarray) -> str | None:
             f"and yaw are used; set false for a source that measures height and tilt")
 
 
+def planar_source(data: SensorData) -> str | None:
+    """Say why a pose sensor's readings look planar (:func:`planar_reason`), or None."""
+    if not len(data):
+        return None
+    return planar_reason(data.table["z"].to_numpy(dtype=float),
+                         data.values("qw", "qx", "qy", "qz"))
+
+
 @dataclass(frozen=True)
 class PoseInput:
     """One absolute-pose sensor's readings: x y z qw qx qy qz and [roll pitch yaw x y z] sigmas."""
